@@ -1,0 +1,436 @@
+"""Host side of the bus: one python-can bus, per-node clients, counters, liveness.
+
+Layout after python-can and moteus: a `BusOwner` owns the one `can.BusABC`,
+decodes every frame once and hands it to the client of its node
+(`JointModule`, `BaseDrive`); a control cycle sends its commands in one
+`send_cycle()` call. The owner is not thread-safe by design: exactly one
+thread (the control loop's) does the bus I/O, which is what keeps the
+cycle's timing predictable. Receiving is by polling (`poll()` drains what has
+arrived without blocking), so a cycle reads the newest feedback and nothing
+runs behind its back.
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterable
+
+import can
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from firmware_interface.bus_load import FrameSpec, LoadReport, cycle_load, require_fits
+from firmware_interface.codec import Codec, UnknownFrame
+from firmware_interface.filters import install_node_filters, node_of
+from firmware_interface.protocol import FrameError, NODE_SHIFT
+from firmware_interface.types import (
+    BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, Fault, GripperAction, JointCommand, JointFeedback,
+    JointStatus, Mode, ModeAck, NodeCounters, ParamStatus, ParamValue,
+)
+
+
+class BusConfigError(ValueError):
+    """The bus configuration is unusable; raised at start-up with what and where."""
+
+
+class BusConfig(BaseModel):
+    """Which CAN bus to open and the figures of its load model."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    interface: str = Field("virtual", description="python-can interface: virtual, socketcan, or any other")
+    channel: str = Field("mrr-hil", description="channel: vcan0, can0, or the virtual bus' name")
+    fd: bool = Field(False, description="CAN FD frames (classic CAN by default)")
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="nominal bitrate, bit/s")
+    data_bitrate: int = Field(5_000_000, ge=10_000, le=8_000_000, description="FD data-phase bitrate, bit/s")
+    max_load: float = Field(0.70, gt=0.0, le=1.0, description="the highest worst-case load accepted")
+    options: dict[str, Any] = Field(default_factory=dict, description="extra keyword arguments for can.Bus")
+
+    @field_validator("interface")
+    @classmethod
+    def _known_interface(cls, v: str) -> str:
+        from can.interfaces import VALID_INTERFACES
+        if v not in VALID_INTERFACES:
+            raise ValueError(f"unknown python-can interface {v!r}; one of {sorted(VALID_INTERFACES)}")
+        return v
+
+
+def make_bus(config: BusConfig, **overrides: Any) -> can.BusABC:
+    """Open the configured bus; a clear BusConfigError if it cannot be opened."""
+    kwargs: dict[str, Any] = {"interface": config.interface, "channel": config.channel}
+    if config.fd:
+        kwargs["fd"] = True
+    if config.interface not in ("virtual", "socketcan"):
+        # socketcan's bitrate is the kernel's (ip link); virtual has none.
+        kwargs["bitrate"] = config.bitrate
+        if config.fd:
+            kwargs["data_bitrate"] = config.data_bitrate
+    kwargs.update(config.options)
+    kwargs.update(overrides)
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        raise BusConfigError(
+            f"cannot open CAN bus interface={config.interface!r} channel={config.channel!r}: {exc}") from exc
+
+
+@dataclass
+class BusCounters:
+    frames_in: int = 0
+    frames_out: int = 0
+    tx_errors: int = 0          # send() refused (buffer full, interface down)
+    error_frames: int = 0       # CAN error frames seen on the bus
+    unknown_ids: int = 0
+    malformed: int = 0          # wrong length, out-of-range values
+    own_broadcasts: int = 0     # our own broadcast frames echoed back (ignored)
+    filtered: int = 0           # other nodes' frames dropped by the software filter
+
+
+@dataclass(frozen=True)
+class Liveness:
+    heartbeat_age: float        # s since the last heartbeat (inf if never)
+    feedback_age: float         # s since the last feedback frame (inf if never)
+    alive: bool
+
+
+class _Client:
+    def __init__(self, owner: "BusOwner", node: int, name: str):
+        self.owner = owner
+        self.node = node
+        self.name = name
+        self.counters = NodeCounters()
+        self.heartbeat_time = -math.inf
+        self.feedback_time = -math.inf
+        self.params: dict[str, ParamValue] = {}
+        self.version_mismatch = False
+
+    def liveness(self, now: float | None = None, timeout: float | None = None) -> Liveness:
+        now = self.owner.clock() if now is None else now
+        timeout = self.owner.liveness_timeout if timeout is None else timeout
+        hb, fb = now - self.heartbeat_time, now - self.feedback_time
+        return Liveness(hb, fb, hb <= timeout and not self.version_mismatch)
+
+    def _check_version(self, version: int) -> None:
+        mismatch = version != self.owner.codec.protocol.version
+        if mismatch and not self.version_mismatch:
+            self.counters.extra["version_mismatch"] = self.counters.extra.get("version_mismatch", 0) + 1
+        self.version_mismatch = mismatch
+
+    def _on_param(self, p: ParamValue) -> None:
+        self.params[p.name] = p
+
+    def snapshot(self, now: float) -> dict[str, Any]:
+        lv = self.liveness(now)
+        return {"node": self.node, "name": self.name, "alive": lv.alive,
+                "heartbeat_age_s": _finite(lv.heartbeat_age), "feedback_age_s": _finite(lv.feedback_age),
+                "version_mismatch": self.version_mismatch, "counters": asdict(self.counters)}
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+class JointModule(_Client):
+    """Host-side client of one joint module: its newest feedback, status, acks, parameters."""
+
+    def __init__(self, owner: "BusOwner", node: int, name: str, index: int):
+        super().__init__(owner, node, name)
+        self.index = index
+        self.feedback: JointFeedback | None = None
+        self.status: JointStatus | None = None
+        self.last_ack: ModeAck | None = None
+        self._token = 0
+        self._last_seq: int | None = None
+
+    def _on(self, kind: str, p: Any) -> None:
+        if kind == "FEEDBACK":
+            if self._last_seq is not None:
+                gap = (p.seq - self._last_seq - 1) % 32
+                self.counters.dropped += gap
+            self._last_seq = p.seq
+            self.feedback = p
+            self.feedback_time = p.stamp
+        elif kind == "HEARTBEAT":
+            self.status = p
+            self.heartbeat_time = p.stamp
+            self._check_version(p.protocol_version)
+        elif kind == "MODE_ACK":
+            self.last_ack = p
+            if self.status is not None:
+                # The ack is the module's word on its mode; don't wait for the next heartbeat.
+                self.status.mode = p.actual
+        elif kind == "PARAM_VALUE":
+            self._on_param(p)
+        else:
+            self.owner.counters.unknown_ids += 1
+
+    @property
+    def mode(self) -> Mode | None:
+        """The mode the module acknowledged (not what was asked)."""
+        return None if self.status is None else self.status.mode
+
+    def next_token(self) -> int:
+        self._token = (self._token + 1) & 0xFF
+        return self._token
+
+    # Frames, built here and sent by the owner.
+    def command_frame(self, c: JointCommand) -> can.Message:
+        return self.owner.codec.command(self.node, c)
+
+    def send_mode(self, mode: Mode) -> int:
+        token = self.next_token()
+        self.owner.send(self.owner.codec.set_mode(self.node, mode, token))
+        return token
+
+    async def set_mode(self, mode: Mode, timeout: float = 0.5) -> ModeAck:
+        """Ask for a mode and wait for the module's acknowledgment."""
+        token = self.send_mode(mode)
+        ok = await self.owner.wait_for(lambda: self.last_ack is not None and self.last_ack.token == token, timeout)
+        if not ok:
+            raise TimeoutError(f"{self.name}: no MODE_ACK for {mode.name} within {timeout} s")
+        return self.last_ack
+
+    async def read_param(self, name: str, timeout: float = 0.5) -> ParamValue:
+        self.params.pop(name, None)
+        self.owner.send(self.owner.codec.param_read(self.node, name))
+        return await self._await_param(name, timeout)
+
+    async def write_param(self, name: str, value: float, timeout: float = 0.5) -> ParamValue:
+        self.params.pop(name, None)
+        self.owner.send(self.owner.codec.param_write(self.node, name, value))
+        p = await self._await_param(name, timeout)
+        if p.status is not ParamStatus.OK:
+            raise ValueError(f"{self.name}: writing {name} = {value} refused: {p.status.name}")
+        return p
+
+    async def _await_param(self, name: str, timeout: float) -> ParamValue:
+        if not await self.owner.wait_for(lambda: name in self.params, timeout):
+            raise TimeoutError(f"{self.name}: no PARAM_VALUE for {name} within {timeout} s")
+        return self.params[name]
+
+    def brake(self, engage: bool) -> None:
+        self.owner.send(self.owner.codec.brake(self.node, engage))
+
+    def home(self, direction: int = 1, speed: float = 0.1) -> None:
+        self.owner.send(self.owner.codec.homing(self.node, True, direction, speed))
+
+    def clear_faults(self, mask: Fault = Fault(0xFFFF)) -> None:
+        self.owner.send(self.owner.codec.clear_faults(self.node, mask))
+
+    def snapshot(self, now: float) -> dict[str, Any]:
+        out = super().snapshot(now)
+        out["feedback"] = None if self.feedback is None else asdict(self.feedback)
+        out["status"] = None if self.status is None else {
+            "state": self.status.state.name, "mode": self.status.mode.name,
+            "faults": [f.name for f in Fault if f and f in self.status.faults],
+            "brake_engaged": self.status.brake_engaged, "homed": self.status.homed}
+        return out
+
+
+class BaseDrive(_Client):
+    """Host-side client of the tracked base (and the gripper it drives)."""
+
+    def __init__(self, owner: "BusOwner", node: int):
+        super().__init__(owner, node, "base")
+        self.odometry: BaseOdometry | None = None
+        self.speeds: BaseSpeeds | None = None
+        self.status: BaseStatus | None = None
+        self._last_seq: int | None = None
+
+    def _on(self, kind: str, p: Any) -> None:
+        if kind == "ODOMETRY":
+            if self._last_seq is not None:
+                self.counters.dropped += (p.seq - self._last_seq - 1) % 256
+            self._last_seq = p.seq
+            self.odometry = p
+            self.feedback_time = p.stamp
+        elif kind == "SPEEDS":
+            self.speeds = p
+        elif kind == "HEARTBEAT":
+            self.status = p
+            self.heartbeat_time = p.stamp
+            self._check_version(p.protocol_version)
+        elif kind == "PARAM_VALUE":
+            self._on_param(p)
+        else:
+            self.owner.counters.unknown_ids += 1
+
+    def command_frame(self, c: BaseCommand) -> can.Message:
+        return self.owner.codec.base_command(c)
+
+    def gripper(self, action: GripperAction, angle: float = 0.0) -> None:
+        self.owner.send(self.owner.codec.gripper(action, angle))
+
+    def clear_faults(self, mask: Fault = Fault(0xFFFF)) -> None:
+        self.owner.send(self.owner.codec.clear_faults(self.node, mask))
+
+    async def write_param(self, name: str, value: float, timeout: float = 0.5) -> ParamValue:
+        self.params.pop(name, None)
+        self.owner.send(self.owner.codec.param_write(self.node, name, value))
+        if not await self.owner.wait_for(lambda: name in self.params, timeout):
+            raise TimeoutError(f"base: no PARAM_VALUE for {name} within {timeout} s")
+        return self.params[name]
+
+    def snapshot(self, now: float) -> dict[str, Any]:
+        out = super().snapshot(now)
+        out["odometry"] = None if self.odometry is None else asdict(self.odometry)
+        out["status"] = None if self.status is None else {
+            "state": self.status.state.name, "faults": [f.name for f in Fault if f and f in self.status.faults],
+            "gripper_closed": self.status.gripper_closed, "knob_turned": self.status.knob_turned}
+        return out
+
+
+class BusOwner:
+    """Owns one python-can bus and the clients of the robot's nodes."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec, joint_names: Iterable[str] | None = None,
+                 clock: Callable[[], float] = time.monotonic, liveness_timeout: float = 0.5,
+                 use_kernel_filters: bool = True):
+        self.bus = bus
+        self.codec = codec
+        self.clock = clock
+        self.liveness_timeout = liveness_timeout
+        names = list(joint_names or (f"J{i + 1}" for i in range(len(codec.joint_nodes))))
+        self.joints = [JointModule(self, n, names[i], i) for i, n in enumerate(codec.joint_nodes)]
+        self.base = BaseDrive(self, codec.base_node)
+        self._clients: dict[int, _Client] = {j.node: j for j in self.joints}
+        self._clients[self.base.node] = self.base
+        self.counters = BusCounters()
+        self.last_error: str | None = None
+        self.kernel_filters = False
+        if use_kernel_filters:
+            self.apply_filters()
+
+    def apply_filters(self) -> None:
+        """Receive only our nodes' frames; the kernel does it where the interface can (socketcan)."""
+        self.kernel_filters = install_node_filters(self.bus, self._clients)
+
+    # Receiving ---------------------------------------------------------------
+    def dispatch(self, msg: can.Message, stamp: float | None = None) -> None:
+        """Decode one frame and hand it to its node's client; bad frames are counted, never raised."""
+        stamp = self.clock() if stamp is None else stamp
+        c = self.counters
+        c.frames_in += 1
+        if msg.is_error_frame:
+            c.error_frames += 1
+            return
+        if not self.kernel_filters and node_of(msg) not in self._clients:
+            c.frames_in -= 1        # what a kernel filter would have kept out
+            c.filtered += 1
+            return
+        try:
+            d = self.codec.decode(msg, stamp)
+        except UnknownFrame:
+            c.unknown_ids += 1
+            return
+        except (FrameError, ValueError) as exc:
+            c.malformed += 1
+            client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
+            if client is not None:
+                client.counters.malformed += 1
+            self.last_error = str(exc)
+            return
+        if d.role == "broadcast":
+            c.own_broadcasts += 1
+            return
+        client = self._clients[d.node]
+        client.counters.frames_in += 1
+        client._on(d.kind, d.payload)
+
+    def poll(self, max_frames: int = 10_000) -> int:
+        """Dispatch every frame that has arrived, without blocking."""
+        n = 0
+        recv = self.bus.recv
+        while n < max_frames:
+            try:
+                msg = recv(timeout=0.0)
+            except can.CanError as exc:
+                self.counters.error_frames += 1
+                self.last_error = f"receive failed: {exc}"
+                break
+            if msg is None:
+                break
+            self.dispatch(msg)
+            n += 1
+        return n
+
+    def receive_until(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Block (in this thread) dispatching frames until predicate() holds or timeout passes."""
+        deadline = self.clock() + timeout
+        while not predicate():
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                return False
+            try:
+                msg = self.bus.recv(timeout=remaining)
+            except can.CanError as exc:
+                self.counters.error_frames += 1
+                self.last_error = f"receive failed: {exc}"
+                return False
+            if msg is not None:
+                self.dispatch(msg)
+        return True
+
+    async def wait_for(self, predicate: Callable[[], bool], timeout: float, interval: float = 0.0005) -> bool:
+        """Asyncio-friendly: poll the bus until predicate() holds or timeout passes."""
+        deadline = self.clock() + timeout
+        while True:
+            self.poll()
+            if predicate():
+                return True
+            if self.clock() >= deadline:
+                return False
+            await asyncio.sleep(interval)
+
+    # Sending -----------------------------------------------------------------
+    def send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.counters.tx_errors += 1
+            self.last_error = f"send 0x{msg.arbitration_id:03x} failed: {exc}"
+            return False
+        self.counters.frames_out += 1
+        client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
+        if client is not None:
+            client.counters.frames_out += 1
+        return True
+
+    def send_cycle(self, frames: Iterable[can.Message]) -> int:
+        """Send one control cycle's frames back to back; returns how many went out."""
+        return sum(self.send(f) for f in frames)
+
+    def estop(self, reason: int = 0) -> bool:
+        return self.send(self.codec.estop(reason))
+
+    def estop_clear(self) -> bool:
+        return self.send(self.codec.estop_clear())
+
+    # Plain data for the API and metrics ---------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        now = self.clock()
+        return {"interface": getattr(self.bus, "channel_info", str(self.bus)),
+                "counters": asdict(self.counters), "last_error": self.last_error,
+                "joints": [j.snapshot(now) for j in self.joints], "base": self.base.snapshot(now)}
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+def robot_cycle_load(config: BusConfig, rate_hz: float, n_joints: int = 5, base_divider: int = 10,
+                     heartbeat_hz: float = 10.0, codec: Codec | None = None) -> LoadReport:
+    """Worst-case load of the service's own traffic: per cycle one COMMAND and one
+    FEEDBACK per joint and a SYNC; the base's command, odometry and speeds every
+    base_divider cycles; every node's heartbeat at heartbeat_hz. Refuses above max_load."""
+    p = (codec or Codec()).protocol
+    share = 1.0 / max(1, base_divider)
+    per_cycle = [p.joint["COMMAND"].length, p.joint["FEEDBACK"].length] * n_joints + [
+        p.broadcast["SYNC"].length, (p.base["COMMAND"].length, share), (p.base["ODOMETRY"].length, share),
+        (p.base["SPEEDS"].length, share)]
+    periodic = [FrameSpec("joint heartbeats", p.joint["HEARTBEAT"].length, heartbeat_hz * n_joints),
+                FrameSpec("base heartbeat", p.base["HEARTBEAT"].length, heartbeat_hz)]
+    report = cycle_load(per_cycle, rate_hz, config.bitrate, periodic, config.fd,
+                        config.data_bitrate if config.fd else None, config.max_load)
+    return require_fits(report, f"{n_joints} joints + base on {'CAN FD' if config.fd else 'classic CAN'} "
+                                f"at {config.bitrate / 1e6:g} Mbit/s")

@@ -1,0 +1,234 @@
+"""Typed frames: SI dataclasses <-> python-can messages for a configured robot.
+
+The only place that knows which node id a joint has and which kind a frame
+is; the bit layouts come from `protocol.Protocol` (the DBC).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import can
+
+from firmware_interface.protocol import (
+    BROADCAST_NODE, FrameError, MessageLayout, Protocol, arbitration_id, default_protocol, split_id,
+)
+from firmware_interface.types import (
+    BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, BrakeRequest, ClearFaults, Estop, EstopClear, Fault,
+    GripperAction, GripperCommand, HomingRequest, JointCommand, JointFeedback, JointStatus, Mode, ModeAck,
+    ModeResult, ModuleState, ParamRead, ParamStatus, ParamValue, ParamWrite, SetMode, Sync,
+)
+
+SEQ_MODULO_FEEDBACK = 32
+SEQ_MODULO_ODOMETRY = 256
+
+
+class UnknownFrame(FrameError):
+    """A frame whose identifier is not part of this robot's protocol."""
+
+
+@dataclass(slots=True)
+class Decoded:
+    node: int
+    kind: str          # "FEEDBACK", "HEARTBEAT", ..., "SYNC"
+    role: str          # "joint" | "base" | "broadcast"
+    payload: Any
+
+
+def _flag(v: float) -> bool:
+    return v != 0
+
+
+class Codec:
+    """Encode and decode every message of the protocol for one robot's node ids."""
+
+    def __init__(self, protocol: Protocol | None = None, joint_nodes: Iterable[int] = (1, 2, 3, 4, 5),
+                 base_node: int = 8, fd: bool = False):
+        self.protocol = protocol or default_protocol()
+        self.joint_nodes = tuple(joint_nodes)
+        self.base_node = base_node
+        self.fd = fd
+        nodes = list(self.joint_nodes) + [base_node]
+        if len(set(nodes)) != len(nodes) or BROADCAST_NODE in nodes:
+            raise ValueError(f"node ids must be unique and non-zero: {nodes}")
+        self._role = {n: "joint" for n in self.joint_nodes}
+        self._role[base_node] = "base"
+        p = self.protocol
+        self._joint = p.joint
+        self._base = p.base
+        self._bc = p.broadcast
+        self._param_id = {name: pid for name, (pid, _) in p.params.items()}
+        self._param_name = p.param_names
+
+    # -- frame construction -------------------------------------------------
+    def _msg(self, node: int, layout: MessageLayout, values: dict[str, float]) -> can.Message:
+        return can.Message(arbitration_id=arbitration_id(node, layout.cmd), data=layout.encode(values),
+                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
+
+    def role(self, node: int) -> str | None:
+        return self._role.get(node)
+
+    # -- host -> joint -------------------------------------------------------
+    def command(self, node: int, c: JointCommand) -> can.Message:
+        return self._msg(node, self._joint["COMMAND"], {
+            "mode": int(c.mode), "brake": int(c.brake), "torque": c.torque,
+            "position": c.position, "velocity": c.velocity})
+
+    def set_mode(self, node: int, mode: Mode, token: int) -> can.Message:
+        return self._msg(node, self._joint["SET_MODE"], {"mode": int(mode), "token": token & 0xFF})
+
+    def brake(self, node: int, engage: bool) -> can.Message:
+        return self._msg(node, self._joint["BRAKE"], {"engage": int(engage)})
+
+    def homing(self, node: int, start: bool, direction: int = 1, speed: float = 0.1) -> can.Message:
+        return self._msg(node, self._joint["HOMING"], {"action": int(start), "direction": direction, "speed": speed})
+
+    def clear_faults(self, node: int, mask: Fault = Fault(0xFFFF)) -> can.Message:
+        table = self._joint if self._role.get(node) == "joint" else self._base
+        return self._msg(node, table["CLEAR_FAULTS"], {"mask": int(mask)})
+
+    def param_id(self, name: str) -> int:
+        try:
+            return self._param_id[name]
+        except KeyError:
+            raise ValueError(f"unknown parameter {name!r}; known: {sorted(self._param_id)}") from None
+
+    def param_read(self, node: int, name: str) -> can.Message:
+        table = self._joint if self._role.get(node) == "joint" else self._base
+        return self._msg(node, table["PARAM_READ"], {"param_id": self.param_id(name)})
+
+    def param_write(self, node: int, name: str, value: float) -> can.Message:
+        table = self._joint if self._role.get(node) == "joint" else self._base
+        return self._msg(node, table["PARAM_WRITE"], {"param_id": self.param_id(name), name: value})
+
+    # -- host -> base and broadcast -----------------------------------------
+    def base_command(self, c: BaseCommand) -> can.Message:
+        return self._msg(self.base_node, self._base["COMMAND"],
+                         {"speed": c.speed, "yaw_rate": c.yaw_rate, "enable": int(c.enable)})
+
+    def gripper(self, action: GripperAction, angle: float = 0.0) -> can.Message:
+        return self._msg(self.base_node, self._base["GRIPPER"], {"action": int(action), "angle": angle})
+
+    def sync(self, counter: int, period: float) -> can.Message:
+        return self._msg(BROADCAST_NODE, self._bc["SYNC"], {"counter": counter & 0xFF, "period": period})
+
+    def estop(self, reason: int = 0) -> can.Message:
+        return self._msg(BROADCAST_NODE, self._bc["ESTOP"], {"reason": reason})
+
+    def estop_clear(self) -> can.Message:
+        return self._msg(BROADCAST_NODE, self._bc["ESTOP_CLEAR"], {})
+
+    # -- module -> host ------------------------------------------------------
+    def feedback(self, node: int, f: JointFeedback) -> can.Message:
+        return self._msg(node, self._joint["FEEDBACK"], {
+            "position": f.position, "velocity": f.velocity, "torque": f.torque,
+            "limit_lower": int(f.limit_lower), "limit_upper": int(f.limit_upper),
+            "home_switch": int(f.home_switch), "seq": f.seq % SEQ_MODULO_FEEDBACK})
+
+    def heartbeat(self, node: int, s: JointStatus) -> can.Message:
+        return self._msg(node, self._joint["HEARTBEAT"], {
+            "state": int(s.state), "mode": int(s.mode), "faults": int(s.faults),
+            "brake_engaged": int(s.brake_engaged), "homed": int(s.homed),
+            "counter": s.counter & 0xFF, "protocol_version": s.protocol_version})
+
+    def mode_ack(self, node: int, a: ModeAck) -> can.Message:
+        return self._msg(node, self._joint["MODE_ACK"], {
+            "requested": int(a.requested), "actual": int(a.actual), "token": a.token & 0xFF,
+            "result": int(a.result)})
+
+    def param_value(self, node: int, p: ParamValue) -> can.Message:
+        table = self._joint if self._role.get(node) == "joint" else self._base
+        pid = self.param_id(p.name)
+        return self._msg(node, table["PARAM_VALUE"], {"param_id": pid, "status": int(p.status), p.name: p.value})
+
+    def odometry(self, o: BaseOdometry) -> can.Message:
+        return self._msg(self.base_node, self._base["ODOMETRY"],
+                         {"x": o.x, "y": o.y, "yaw": o.yaw, "seq": o.seq % SEQ_MODULO_ODOMETRY})
+
+    def base_speeds(self, s: BaseSpeeds) -> can.Message:
+        return self._msg(self.base_node, self._base["SPEEDS"], {
+            "left_track": s.left_track, "right_track": s.right_track, "speed": s.speed, "yaw_rate": s.yaw_rate})
+
+    def base_heartbeat(self, s: BaseStatus) -> can.Message:
+        return self._msg(self.base_node, self._base["HEARTBEAT"], {
+            "state": int(s.state), "faults": int(s.faults), "gripper_closed": int(s.gripper_closed),
+            "knob_turned": int(s.knob_turned), "counter": s.counter & 0xFF,
+            "protocol_version": s.protocol_version})
+
+    # -- decoding ------------------------------------------------------------
+    def decode(self, msg: can.Message, stamp: float = 0.0) -> Decoded:
+        """Decode any frame of the protocol. Raises UnknownFrame or FrameError."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            raise UnknownFrame(f"id 0x{msg.arbitration_id:x}: not a protocol frame "
+                               f"(extended={msg.is_extended_id}, remote={msg.is_remote_frame})")
+        node, cmd = split_id(msg.arbitration_id)
+        if node == BROADCAST_NODE:
+            role, table = "broadcast", self.protocol.broadcast_by_cmd
+        else:
+            role = self._role.get(node)
+            if role is None:
+                raise UnknownFrame(f"id 0x{msg.arbitration_id:03x}: node {node} is not on this robot")
+            table = self.protocol.joint_by_cmd if role == "joint" else self.protocol.base_by_cmd
+        layout = table.get(cmd)
+        if layout is None:
+            raise UnknownFrame(f"id 0x{msg.arbitration_id:03x}: node {node} has no command {cmd}")
+        v = layout.decode(msg.data)
+        return Decoded(node, layout.kind, role, self._typed(role, layout.kind, v, stamp))
+
+    def _typed(self, role: str, kind: str, v: dict[str, float], stamp: float) -> Any:
+        if role == "broadcast":
+            if kind == "SYNC":
+                return Sync(int(v["counter"]), v["period"])
+            if kind == "ESTOP":
+                return Estop(int(v["reason"]))
+            return EstopClear()
+        if role == "joint":
+            if kind == "FEEDBACK":
+                return JointFeedback(v["position"], v["velocity"], v["torque"], _flag(v["limit_lower"]),
+                                     _flag(v["limit_upper"]), _flag(v["home_switch"]), int(v["seq"]), stamp)
+            if kind == "COMMAND":
+                return JointCommand(Mode(int(v["mode"])), v["torque"], v["position"], v["velocity"],
+                                    _flag(v["brake"]))
+            if kind == "HEARTBEAT":
+                return JointStatus(ModuleState(int(v["state"])), Mode(int(v["mode"])), Fault(int(v["faults"])),
+                                   _flag(v["brake_engaged"]), _flag(v["homed"]), int(v["counter"]),
+                                   int(v["protocol_version"]), stamp)
+            if kind == "SET_MODE":
+                return SetMode(Mode(int(v["mode"])), int(v["token"]))
+            if kind == "MODE_ACK":
+                return ModeAck(Mode(int(v["requested"])), Mode(int(v["actual"])), int(v["token"]),
+                               ModeResult(int(v["result"])), stamp)
+            if kind == "BRAKE":
+                return BrakeRequest(_flag(v["engage"]))
+            if kind == "HOMING":
+                return HomingRequest(_flag(v["action"]), int(v["direction"]), v["speed"])
+        else:
+            if kind == "COMMAND":
+                return BaseCommand(v["speed"], v["yaw_rate"], _flag(v["enable"]))
+            if kind == "ODOMETRY":
+                return BaseOdometry(v["x"], v["y"], v["yaw"], int(v["seq"]), stamp)
+            if kind == "HEARTBEAT":
+                return BaseStatus(ModuleState(int(v["state"])), Fault(int(v["faults"])), _flag(v["gripper_closed"]),
+                                  _flag(v["knob_turned"]), int(v["counter"]), int(v["protocol_version"]), stamp)
+            if kind == "SPEEDS":
+                return BaseSpeeds(v["left_track"], v["right_track"], v["speed"], v["yaw_rate"], stamp)
+            if kind == "GRIPPER":
+                return GripperCommand(GripperAction(int(v["action"])), v["angle"])
+        # Kinds shared by joints and the base.
+        if kind == "CLEAR_FAULTS":
+            return ClearFaults(Fault(int(v["mask"])))
+        if kind == "PARAM_READ":
+            return ParamRead(self._param_name_of(int(v["param_id"])))
+        if kind == "PARAM_WRITE":
+            name = self._param_name_of(int(v["param_id"]))
+            return ParamWrite(name, v[name])
+        if kind == "PARAM_VALUE":
+            name = self._param_name_of(int(v["param_id"]))
+            return ParamValue(name, v[name], ParamStatus(int(v["status"])), stamp)
+        raise UnknownFrame(f"{role} message {kind} has no typed form")
+
+    def _param_name_of(self, pid: int) -> str:
+        try:
+            return self._param_name[pid]
+        except KeyError:
+            raise FrameError(f"unknown parameter id {pid}") from None

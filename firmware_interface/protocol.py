@@ -1,0 +1,319 @@
+"""The protocol as read from the DBC: message layouts and a fast bit codec.
+
+The DBC (`mrr_joint.dbc`) is the one definition. This module loads it with
+cantools once, checks it is self-consistent, and compiles every message into
+a `MessageLayout` whose encode/decode are plain integer arithmetic: a control
+cycle encodes and decodes a dozen frames, and cantools' general encoder costs
+tens of microseconds per frame (bench/codec.py compares the two).
+
+Identifiers are `node_id << 5 | cmd_id`. Node 0 is broadcast. Every joint
+node uses the layouts the DBC gives for J1, the base node those of BASE; the
+DBC lists the default node ids (J1..J5 = 1..5, BASE = 8) so that a candump
+of the default robot decodes with cantools and nothing else.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+
+import cantools
+
+NODE_SHIFT = 5
+CMD_MASK = (1 << NODE_SHIFT) - 1
+MAX_NODE = (0x7FF >> NODE_SHIFT)
+BROADCAST_NODE = 0
+JOINT_TEMPLATE = "J1_"
+BASE_TEMPLATE = "BASE_"
+JOINT_NODE_NAMES = ("J1_", "J2_", "J3_", "J4_", "J5_")
+
+
+class FrameError(ValueError):
+    """A frame that cannot be encoded or decoded: wrong length, out of range, NaN."""
+
+
+class ProtocolError(ValueError):
+    """The DBC itself is malformed or inconsistent."""
+
+
+def arbitration_id(node: int, cmd: int) -> int:
+    if not 0 <= node <= MAX_NODE or not 0 <= cmd <= CMD_MASK:
+        raise ValueError(f"node {node} / command {cmd} do not fit an 11-bit identifier")
+    return (node << NODE_SHIFT) | cmd
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    return arbitration_id >> NODE_SHIFT, arbitration_id & CMD_MASK
+
+
+@dataclass(frozen=True, slots=True)
+class SignalLayout:
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    unit: str
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+    def to_raw(self, value: float) -> int:
+        if not math.isfinite(value):
+            raise FrameError(f"{self.name}: {value} is not a finite number")
+        # Tolerate half a quantum of rounding at the range ends.
+        slack = abs(self.scale) * 0.5
+        if value < self.minimum - slack or value > self.maximum + slack:
+            raise FrameError(f"{self.name} = {value:g} {self.unit} outside [{self.minimum:g}, {self.maximum:g}]")
+        raw = round((value - self.offset) / self.scale)
+        return raw & self.mask
+
+    def from_raw(self, frame_value: int) -> float:
+        raw = (frame_value >> self.start) & self.mask
+        if self.signed and raw >> (self.length - 1):
+            raw -= 1 << self.length
+        value = raw * self.scale + self.offset
+        slack = abs(self.scale) * 0.5
+        if value < self.minimum - slack or value > self.maximum + slack:
+            raise FrameError(f"{self.name} = {value:g} {self.unit} outside [{self.minimum:g}, {self.maximum:g}]")
+        return value
+
+
+@dataclass(frozen=True)
+class MessageLayout:
+    """One message kind (e.g. "COMMAND" of a joint node), compiled from the DBC."""
+
+    kind: str
+    cmd: int
+    length: int
+    signals: tuple[SignalLayout, ...]
+    multiplexer: SignalLayout | None = None
+    multiplexed: dict[int, SignalLayout] | None = None   # mux value -> its signal
+
+    @cached_property
+    def by_name(self) -> dict[str, SignalLayout]:
+        out = {s.name: s for s in self.signals}
+        if self.multiplexer is not None:
+            out[self.multiplexer.name] = self.multiplexer
+            out.update({s.name: s for s in self.multiplexed.values()})
+        return out
+
+    @cached_property
+    def _fast(self):
+        return _compile(self) if self.multiplexer is None else None
+
+    def encode(self, values: dict[str, float]) -> bytes:
+        """Pack SI values into the frame's bytes; FrameError on NaN or out-of-range."""
+        if self._fast is not None:
+            try:
+                return self._fast[0](values)
+            except KeyError as exc:
+                raise FrameError(f"{self.kind}: missing signal {exc}") from None
+            except (FrameError, TypeError, ValueError, OverflowError):
+                pass    # the general path below says precisely what is wrong
+        word = 0
+        for s in self.signals:
+            try:
+                v = values[s.name]
+            except KeyError:
+                raise FrameError(f"{self.kind}: missing signal {s.name!r}") from None
+            word |= s.to_raw(float(v)) << s.start
+        if self.multiplexer is not None:
+            mux = int(values[self.multiplexer.name])
+            sig = self.multiplexed.get(mux)
+            if sig is None:
+                raise FrameError(f"{self.kind}: no multiplexed signal for {self.multiplexer.name} = {mux}")
+            word |= self.multiplexer.to_raw(mux) << self.multiplexer.start
+            word |= sig.to_raw(float(values[sig.name])) << sig.start
+        return word.to_bytes(self.length, "little")
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float]:
+        """Unpack a frame's bytes into SI values; FrameError on wrong length or out-of-range."""
+        if len(data) != self.length:
+            raise FrameError(f"{self.kind}: {len(data)} data bytes, expected {self.length}")
+        if self._fast is not None:
+            try:
+                return self._fast[1](data)
+            except _OutOfRange:
+                pass    # the general path below names the signal
+        word = int.from_bytes(data, "little")
+        out = {s.name: s.from_raw(word) for s in self.signals}
+        if self.multiplexer is not None:
+            mux = int(self.multiplexer.from_raw(word))
+            sig = self.multiplexed.get(mux)
+            if sig is None:
+                raise FrameError(f"{self.kind}: unknown {self.multiplexer.name} {mux}")
+            out[self.multiplexer.name] = mux
+            out[sig.name] = sig.from_raw(word)
+        return out
+
+
+class _OutOfRange(Exception):
+    pass
+
+
+def _needs_range_check(s: SignalLayout) -> bool:
+    """False when every raw value of the field lies inside the DBC's range."""
+    lo_raw = -(1 << (s.length - 1)) if s.signed else 0
+    hi_raw = (1 << (s.length - 1)) - 1 if s.signed else (1 << s.length) - 1
+    lo, hi = sorted((lo_raw * s.scale + s.offset, hi_raw * s.scale + s.offset))
+    slack = abs(s.scale) * 0.5
+    return lo < s.minimum - slack or hi > s.maximum + slack
+
+
+def _compile(layout: "MessageLayout"):
+    """Straight-line encode/decode functions for one layout.
+
+    Generated source, as dataclasses and namedtuple do: a cycle encodes and
+    decodes a dozen frames, and loops over signal descriptions cost more
+    than the arithmetic itself.
+    """
+    env = {"_isfinite": math.isfinite, "_Err": FrameError, "_OutOfRange": _OutOfRange}
+    enc = ["def encode(v):", "    w = 0"]
+    dec = ["def decode(data):", "    w = int.from_bytes(data, 'little')"]
+    names = []
+    for i, s in enumerate(layout.signals):
+        names.append(s.name)
+        env[f"lo{i}"], env[f"hi{i}"] = s.minimum - abs(s.scale) * 0.5, s.maximum + abs(s.scale) * 0.5
+        enc += [f"    x = float(v[{s.name!r}])",
+                f"    if not (lo{i} <= x <= hi{i}): raise _Err()",
+                f"    w |= (round((x - {s.offset!r}) / {s.scale!r}) & {s.mask}) << {s.start}"]
+        dec.append(f"    r = (w >> {s.start}) & {s.mask}")
+        if s.signed:
+            dec.append(f"    if r >> {s.length - 1}: r -= {1 << s.length}")
+        dec.append(f"    x{i} = r * {s.scale!r} + {s.offset!r}")
+        if _needs_range_check(s):
+            dec.append(f"    if not (lo{i} <= x{i} <= hi{i}): raise _OutOfRange()")
+    enc.append(f"    return w.to_bytes({layout.length}, 'little')")
+    dec.append("    return {" + ", ".join(f"{n!r}: x{i}" for i, n in enumerate(names)) + "}")
+    exec("\n".join(enc) + "\n" + "\n".join(dec), env)   # noqa: S102 - generated from the DBC only
+    return env["encode"], env["decode"]
+
+
+def _signal(sig) -> SignalLayout:
+    if sig.byte_order != "little_endian":
+        raise ProtocolError(f"signal {sig.name}: only little-endian signals are supported")
+    lo = sig.minimum if sig.minimum is not None else -math.inf
+    hi = sig.maximum if sig.maximum is not None else math.inf
+    return SignalLayout(sig.name, sig.start, sig.length, sig.is_signed, float(sig.scale), float(sig.offset),
+                        float(lo), float(hi), sig.unit or "")
+
+
+def _layout(msg, kind: str) -> MessageLayout:
+    plain, mux_sig, muxed = [], None, {}
+    for sig in msg.signals:
+        if sig.is_multiplexer:
+            mux_sig = _signal(sig)
+        elif sig.multiplexer_ids:
+            if len(sig.multiplexer_ids) != 1:
+                raise ProtocolError(f"{msg.name}.{sig.name}: one multiplexer value per signal expected")
+            muxed[sig.multiplexer_ids[0]] = _signal(sig)
+        else:
+            plain.append(_signal(sig))
+    _, cmd = split_id(msg.frame_id)
+    return MessageLayout(kind, cmd, msg.length, tuple(plain), mux_sig, muxed or None)
+
+
+def _signature(layout: MessageLayout) -> tuple:
+    sigs = layout.signals + (() if layout.multiplexer is None else (layout.multiplexer,)
+                             + tuple(layout.multiplexed[k] for k in sorted(layout.multiplexed)))
+    return layout.cmd, layout.length, sigs
+
+
+class Protocol:
+    """The message layouts of the three node classes: broadcast, joint, base."""
+
+    def __init__(self, db: cantools.database.can.Database, source: str = "<dbc>"):
+        self.source = source
+        self.db = db
+        self.version = self._version(db)
+        self.broadcast: dict[str, MessageLayout] = {}
+        self.joint: dict[str, MessageLayout] = {}
+        self.base: dict[str, MessageLayout] = {}
+        copies: dict[str, list[tuple[str, MessageLayout]]] = {}
+        for msg in db.messages:
+            if msg.is_extended_frame:
+                raise ProtocolError(f"{source}: {msg.name} uses a 29-bit id; the protocol is 11-bit")
+            node, _ = split_id(msg.frame_id)
+            if node == BROADCAST_NODE:
+                self.broadcast[msg.name] = _layout(msg, msg.name)
+            elif msg.name.startswith(BASE_TEMPLATE):
+                kind = msg.name[len(BASE_TEMPLATE):]
+                self.base[kind] = _layout(msg, kind)
+            else:
+                prefix = next((p for p in JOINT_NODE_NAMES if msg.name.startswith(p)), None)
+                if prefix is None:
+                    raise ProtocolError(f"{source}: message {msg.name} belongs to no known node")
+                kind = msg.name[len(prefix):]
+                copies.setdefault(kind, []).append((prefix, _layout(msg, kind)))
+        for kind, found in copies.items():
+            template = dict(found).get(JOINT_TEMPLATE)
+            if template is None:
+                raise ProtocolError(f"{source}: {kind} has no {JOINT_TEMPLATE} template message")
+            for prefix, layout in found:
+                if _signature(layout) != _signature(template):
+                    raise ProtocolError(f"{source}: {prefix}{kind} differs from {JOINT_TEMPLATE}{kind}")
+            self.joint[kind] = template
+        for need, table in (("SYNC", self.broadcast), ("ESTOP", self.broadcast), ("ESTOP_CLEAR", self.broadcast),
+                            ("COMMAND", self.joint), ("FEEDBACK", self.joint), ("HEARTBEAT", self.joint),
+                            ("SET_MODE", self.joint), ("MODE_ACK", self.joint), ("PARAM_VALUE", self.joint),
+                            ("COMMAND", self.base), ("ODOMETRY", self.base), ("HEARTBEAT", self.base)):
+            if need not in table:
+                raise ProtocolError(f"{source}: required message {need} is missing")
+        self.joint_by_cmd = {m.cmd: m for m in self.joint.values()}
+        self.base_by_cmd = {m.cmd: m for m in self.base.values()}
+        self.broadcast_by_cmd = {m.cmd: m for m in self.broadcast.values()}
+
+    @staticmethod
+    def _version(db) -> int:
+        try:
+            return int(db.dbc.attributes["ProtocolVersion"].value)
+        except (AttributeError, KeyError, TypeError, ValueError):
+            raise ProtocolError("the DBC must carry the database attribute ProtocolVersion") from None
+
+    @cached_property
+    def params(self) -> dict[str, tuple[int, SignalLayout]]:
+        """Parameter name -> (parameter id, its signal in PARAM_WRITE)."""
+        layout = self.joint["PARAM_WRITE"]
+        return {sig.name: (pid, sig) for pid, sig in layout.multiplexed.items()}
+
+    @cached_property
+    def param_names(self) -> dict[int, str]:
+        return {pid: name for name, (pid, _) in self.params.items()}
+
+
+def load_protocol(path: str | Path | None = None) -> Protocol:
+    """Load and check the DBC; the packaged `mrr_joint.dbc` by default.
+
+    A malformed file fails here, at start-up, with the file and the problem.
+    """
+    if path is None:
+        ref = resources.files("firmware_interface").joinpath("mrr_joint.dbc")
+        text, source = ref.read_text(), "firmware_interface/mrr_joint.dbc"
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ProtocolError(f"{source}: cannot read: {exc}") from exc
+    try:
+        db = cantools.database.load_string(text, database_format="dbc")
+    except Exception as exc:  # cantools raises several types; all mean a bad file
+        raise ProtocolError(f"{source}: malformed DBC: {exc}") from exc
+    return Protocol(db, source)
+
+
+_DEFAULT: Protocol | None = None
+
+
+def default_protocol() -> Protocol:
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = load_protocol()
+    return _DEFAULT

@@ -1,0 +1,265 @@
+"""Emulated module firmware on the bus: one node per joint module and one for the base.
+
+Each node runs the module-side protocol handler of firmware_interface
+(`JointFirmware`, `BaseFirmware`) against the plant: torque commands reach
+the plant through the firmware (watchdog, limits, brake) and the plant's
+joint-module physics, never straight into MuJoCo.
+
+Clocks:
+- lockstep: a SYNC from the host advances the plant by exactly the period it
+  carries, then the nodes answer with feedback. Same frames in, same frames
+  out, bit for bit; as fast as the host goes.
+- realtime: the plant paces itself by the wall clock in its own thread; a
+  SYNC is answered at once with the plant's present state.
+"""
+from __future__ import annotations
+
+import enum
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol as TypingProtocol
+
+import can
+
+from firmware_interface.codec import Codec, UnknownFrame
+from firmware_interface.module_firmware import BaseFirmware, JointFirmware
+from firmware_interface.filters import install_node_filters, node_of
+from firmware_interface.protocol import FrameError
+from firmware_interface.types import BaseSpeeds, GripperAction, Sync
+from mrr_hil.robot_description import RobotDescription
+
+
+class Clock(str, enum.Enum):
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class PlantPort(TypingProtocol):
+    """What the emulator needs of a plant (sim.plant.Plant implements it)."""
+
+    timestep: float
+    time: float
+
+    def step(self, duration: float) -> None: ...
+    def set_joint_torque(self, i: int, torque: float) -> None: ...
+    def set_brake(self, i: int, engaged: bool) -> None: ...
+    def set_base_velocity(self, speed: float, yaw_rate: float) -> None: ...
+    def joint_sensors(self, i: int) -> Any: ...
+    def base_odometry(self) -> tuple[float, float, float]: ...
+    def base_speeds(self) -> tuple[float, float]: ...
+    def grasp(self) -> bool: ...
+    def release(self) -> None: ...
+    def turn_knob(self, angle: float) -> None: ...
+    def release_knob(self) -> None: ...
+
+
+@dataclass
+class EmulatorStats:
+    syncs: int = 0
+    frames_in: int = 0
+    frames_out: int = 0
+    malformed: int = 0
+    unknown_ids: int = 0
+    error_frames: int = 0
+    tx_errors: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    real_time_factor: float = 0.0
+    max_lag_s: float = 0.0      # realtime: how far the plant fell behind the wall clock
+    steps: int = 0              # plant substeps
+
+
+class Emulator:
+    """The robot's CAN nodes in front of a plant."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec, robot: RobotDescription, plant: PlantPort,
+                 clock: Clock = Clock.LOCKSTEP, *, watchdog_timeout: float = 0.05, heartbeat_rate: float = 10.0,
+                 base_feedback_divider: int = 10):
+        self.bus = bus
+        self.codec = codec
+        self.robot = robot
+        self.plant = plant
+        self.clock = Clock(clock)
+        self.joints = [JointFirmware(node, spec, codec, watchdog_timeout=watchdog_timeout,
+                                     heartbeat_rate=heartbeat_rate)
+                       for node, spec in zip(codec.joint_nodes, robot.joints)]
+        b = robot.base
+        self.base = BaseFirmware(codec, max_speed=b.max_speed, max_yaw_rate=b.max_yaw_rate, max_accel=b.max_accel,
+                                 max_yaw_accel=b.max_yaw_accel, heartbeat_rate=heartbeat_rate,
+                                 feedback_divider=base_feedback_divider)
+        self._by_node = {fw.node: fw for fw in self.joints}
+        self._by_node[self.base.node] = self.base
+        self.stats = EmulatorStats()
+        self.last_error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._listen = {0, *self._by_node}
+        self.kernel_filters = install_node_filters(bus, self._listen)
+
+    @property
+    def now(self) -> float:
+        return self.plant.time
+
+    # The plant under the firmware ----------------------------------------------
+    def advance(self, duration: float) -> None:
+        """Step the plant by `duration`, the firmware deciding each substep's torque."""
+        dt = self.plant.timestep
+        n = max(1, round(duration / dt))
+        for _ in range(n):
+            t = self.plant.time
+            for i, fw in enumerate(self.joints):
+                act = fw.actuate(t, self.plant.joint_sensors(i))
+                self.plant.set_joint_torque(i, act.torque)
+                self.plant.set_brake(i, act.brake)
+            self.plant.set_base_velocity(*self.base.actuate(t))
+            self.plant.step(dt)
+        self.stats.steps += n
+        self.stats.sim_time_s = self.plant.time
+        self._apply_gripper()
+
+    def _apply_gripper(self) -> None:
+        for action in self.base.take_gripper_actions():
+            if action.action is GripperAction.CLOSE:
+                self.base.gripper_closed = self.plant.grasp()
+            elif action.action is GripperAction.OPEN:
+                self.plant.release()
+                self.base.gripper_closed = False
+            elif action.action is GripperAction.TURN_KNOB:
+                self.plant.turn_knob(action.angle)
+                self.base.knob_turned = self.base.gripper_closed
+            elif action.action is GripperAction.RELEASE_KNOB:
+                self.plant.release_knob()
+                self.base.knob_turned = False
+            self._send(self.base.status_frame())
+
+    # Frames ----------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+            self.stats.frames_out += 1
+        except (can.CanError, OSError) as exc:
+            self.stats.tx_errors += 1
+            self.last_error = f"send failed: {exc}"
+
+    def handle(self, msg: can.Message) -> None:
+        """One received frame: decode once, hand to the node(s) it is for, send replies."""
+        self.stats.frames_in += 1
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            return
+        if not self.kernel_filters and node_of(msg) not in self._listen:
+            self.stats.frames_in -= 1
+            return
+        try:
+            d = self.codec.decode(msg)
+        except UnknownFrame:
+            self.stats.unknown_ids += 1
+            return
+        except (FrameError, ValueError) as exc:
+            self.stats.malformed += 1
+            self.last_error = str(exc)
+            return
+        now = self.now
+        if isinstance(d.payload, Sync):
+            self._on_sync(d.payload)
+            return
+        targets = self._by_node.values() if d.role == "broadcast" else [self._by_node.get(d.node)]
+        for fw in targets:
+            if fw is None:
+                continue
+            for reply in fw.receive(d, now):
+                self._send(reply)
+
+    def _on_sync(self, sync: Sync) -> None:
+        self.stats.syncs += 1
+        if self.clock is Clock.LOCKSTEP:
+            self.advance(sync.period)
+        self._emit_cycle(sync.counter)
+
+    def _emit_cycle(self, counter: int) -> None:
+        now = self.now
+        for i, fw in enumerate(self.joints):
+            for f in fw.on_sync(counter, now, self.plant.joint_sensors(i)):
+                self._send(f)
+        v, w = self.plant.base_speeds()
+        half = self.robot.base.track_gauge / 2
+        speeds = BaseSpeeds(v - w * half, v + w * half, v, w)
+        for f in self.base.on_sync(counter, now, self.plant.base_odometry(), speeds):
+            self._send(f)
+        self._heartbeats()
+
+    def _heartbeats(self) -> None:
+        now = self.now
+        for fw in self._by_node.values():
+            for f in fw.poll(now):
+                self._send(f)
+
+    # Running -----------------------------------------------------------------------
+    def run_idle(self, duration: float, period: float = 0.002) -> EmulatorStats:
+        """Lockstep with no host: advance as fast as possible, answering nothing but heartbeats."""
+        wall0 = time.perf_counter()
+        end = self.plant.time + duration - 1e-12
+        while self.plant.time < end:
+            self.advance(period)
+            self._heartbeats()
+        return self._finish(wall0)
+
+    def _finish(self, wall0: float) -> EmulatorStats:
+        s = self.stats
+        s.wall_time_s = time.perf_counter() - wall0
+        s.sim_time_s = self.plant.time
+        s.real_time_factor = s.sim_time_s / s.wall_time_s if s.wall_time_s > 0 else 0.0
+        return s
+
+    def serve_forever(self) -> EmulatorStats:
+        """Answer the bus until stop(): lockstep on SYNCs, or realtime by the wall clock."""
+        wall0 = time.perf_counter()
+        sim0 = self.plant.time
+        self._heartbeats()
+        if self.clock is Clock.LOCKSTEP:
+            while not self._stop.is_set():
+                msg = self.bus.recv(timeout=0.05)
+                if msg is not None:
+                    self.handle(msg)
+        else:
+            self._run_realtime(wall0, sim0)
+        return self._finish(wall0)
+
+    def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
+        recv = self.bus.recv
+        while not self._stop.is_set():
+            # Answer everything that has arrived, then catch the plant up with the wall clock.
+            while (msg := recv(timeout=0.0)) is not None:
+                self.handle(msg)
+            target = sim0 + (time.perf_counter() - wall0)
+            behind = target - self.plant.time
+            if behind >= chunk:
+                self.advance(chunk)
+                self.stats.max_lag_s = max(self.stats.max_lag_s, behind - chunk)
+                if self.stats.steps % 50 == 0:
+                    self._heartbeats()
+            else:
+                # Sleep until the next chunk is due, waking for frames.
+                msg = recv(timeout=max(0.0, chunk - behind))
+                if msg is not None:
+                    self.handle(msg)
+
+    def start(self) -> "Emulator":
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve_guarded, name="mrr-hil-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def _serve_guarded(self) -> None:
+        try:
+            self.serve_forever()
+        except Exception as exc:   # reported, not swallowed: the host sees the nodes go silent
+            self.last_error = f"emulator stopped: {exc!r}"
+            raise
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
