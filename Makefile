@@ -26,7 +26,7 @@ test-unit: $(STAMP)
 	$(PY) -m pytest -q
 
 test-vcan: $(STAMP)
-	$(PY) -m tools.vcan.run_suite
+	$(PY) -m tools.vcan.run_suite $(VCAN_ARGS)
 
 bench: $(STAMP)
 	$(PY) bench/codec.py

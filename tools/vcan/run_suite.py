@@ -1,0 +1,304 @@
+"""Run ``pytest -m vcan tests/vcan`` on a real SocketCAN stack.
+
+Usage (from the repository root)::
+
+    python -m tools.vcan.run_suite [extra pytest args...]
+
+1. ``vcan0`` is up here (an AF_CAN raw socket binds to it): run pytest natively.
+2. Otherwise, as root on Linux x86_64 with apt: install qemu-system-x86, busybox-static,
+   kmod and can-utils if missing, fetch Debian's stock kernel (``apt-get download``),
+   build a tiny initramfs (all cached in ``<repo>/.cache/vcan``) and run pytest inside
+   a QEMU TCG guest that shares the host root READ-ONLY over 9p and has ``vcan0`` up.
+   The result comes only from the exit-code file the guest writes into its own
+   writable results share.
+3. Otherwise print ``vcan suite did NOT run: <reason>`` and exit 0, or 1 when
+   ``MRR_HIL_REQUIRE_VCAN=1``.
+
+Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
+``MRR_HIL_VCAN_TIMEOUT`` (seconds for boot + tests, default 900),
+``MRR_HIL_VCAN_CACHE`` (cache folder, default ``<repo>/.cache/vcan``),
+``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import platform
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from tools.vcan import guest_image
+
+REPO = Path(__file__).resolve().parents[2]
+TEST_DIR = "tests/vcan"
+APT_PACKAGES = {  # package -> a file it provides that we use
+    "qemu-system-x86": "/usr/bin/qemu-system-x86_64",
+    "busybox-static": "/bin/busybox",
+    "kmod": "/usr/bin/kmod",
+    "can-utils": "/usr/bin/cansend",
+}
+STAGE2 = REPO / "tools" / "vcan" / "guest_stage2.sh"
+IFF_UP = 0x1
+
+
+class NotRunnable(Exception):
+    """The suite cannot run in this environment (reported, not a test failure)."""
+
+
+def log(msg: str) -> None:
+    print(f"[vcan] {msg}", flush=True)
+
+
+@contextlib.contextmanager
+def stage(name: str, timings: dict):
+    t0 = time.monotonic()
+    try:
+        yield
+    finally:
+        dt = time.monotonic() - t0
+        timings[name] = dt
+        log(f"stage '{name}' took {dt:.1f} s")
+
+
+def require_vcan() -> bool:
+    return os.environ.get("MRR_HIL_REQUIRE_VCAN", "") == "1"
+
+
+def pytest_cmd(python: str, extra: list[str]) -> list[str]:
+    # Explicit test paths/node ids in the extra args replace the default tests/vcan.
+    names_path = any(not a.startswith("-") and (REPO / a.split("::")[0]).exists() for a in extra)
+    where = [] if names_path else [TEST_DIR]
+    return [python, "-m", "pytest", "-m", "vcan", *where, "-p", "no:cacheprovider", *extra]
+
+
+# ----------------------------------------------------------------------- native path
+def native_vcan(ifname: str = "vcan0") -> bool:
+    sysdir = Path("/sys/class/net") / ifname
+    if not sysdir.exists() or not hasattr(socket, "AF_CAN"):
+        return False
+    try:
+        if not int((sysdir / "flags").read_text().strip(), 16) & IFF_UP:
+            return False
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((ifname,))
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def run_native(extra: list[str]) -> int:
+    cmd = pytest_cmd(sys.executable, extra)
+    log("vcan0 is up natively; running: " + shlex.join(cmd))
+    env = dict(os.environ, MRR_HIL_REQUIRE_VCAN="1")
+    rc = subprocess.call(cmd, cwd=REPO, env=env)
+    return report_rc(rc, "native")
+
+
+def report_rc(rc: int, where: str) -> int:
+    if rc == 0:
+        log(f"vcan suite PASSED ({where})")
+    elif rc == 5:
+        log(f"vcan suite FAILED ({where}): pytest collected no tests (exit 5); the suite must have tests")
+    else:
+        log(f"vcan suite FAILED ({where}): pytest exit code {rc}")
+    return rc
+
+
+# ------------------------------------------------------------------------ guest path
+def check_host() -> None:
+    if sys.platform != "linux" or platform.machine() != "x86_64":
+        raise NotRunnable(f"no vcan0 here and the QEMU guest needs Linux x86_64 (this is {sys.platform} {platform.machine()})")
+    if os.geteuid() != 0:
+        raise NotRunnable("no vcan0 here and the QEMU guest needs root (to install packages); run `sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0`, or run as root")
+    for tool in ("apt-get", "apt-cache", "dpkg", "dpkg-query"):
+        if not shutil.which(tool):
+            raise NotRunnable(f"no vcan0 here and the QEMU guest needs apt/dpkg ({tool} not found)")
+    if any(c.isspace() for c in str(REPO)):
+        raise NotRunnable(f"repository path {str(REPO)!r} contains whitespace (kernel command line)")
+
+
+def _installed(pkg: str) -> bool:
+    res = subprocess.run(["dpkg-query", "-W", "-f=${Status}", pkg], capture_output=True, text=True)
+    return res.returncode == 0 and res.stdout.strip() == "install ok installed"
+
+
+def _apt(args: list[str]) -> subprocess.CompletedProcess:
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    return subprocess.run(["apt-get", *args], capture_output=True, text=True, env=env)
+
+
+def apt_update() -> None:
+    log("apt-get update")
+    res = _apt(["-q", "update"])
+    if res.returncode != 0:
+        raise NotRunnable(f"apt-get update failed: {res.stderr.strip()[-300:]}")
+
+
+def ensure_packages() -> None:
+    missing = [p for p, f in APT_PACKAGES.items() if not (_installed(p) and os.path.exists(f))]
+    if not missing:
+        log("packages present: " + " ".join(APT_PACKAGES))
+        return
+    cmd = ["-q", "-y", "--no-install-recommends", "install", *missing]
+    log("apt-get " + " ".join(cmd))
+    res = _apt(cmd)
+    if res.returncode != 0:  # stale or absent package lists: refresh once
+        apt_update()
+        res = _apt(cmd)
+    if res.returncode != 0:
+        raise NotRunnable(f"apt-get install {' '.join(missing)} failed: {res.stderr.strip()[-300:]}")
+    still = [p for p, f in APT_PACKAGES.items() if not os.path.exists(f)]
+    if still:
+        raise NotRunnable(f"after apt-get install, still missing: {' '.join(still)}")
+
+
+def ensure_kernel(cache: Path) -> guest_image.Kernel:
+    cached = guest_image.cached_kernels(cache)
+    try:
+        try:
+            pkg, ver = guest_image.current_kernel_package()
+        except guest_image.GuestImageError:
+            apt_update()
+            pkg, ver = guest_image.current_kernel_package()
+        try:
+            return guest_image.fetch_kernel(cache, pkg, ver, log)
+        except guest_image.GuestImageError as e:
+            if "apt-get download" not in str(e):
+                raise
+            apt_update()  # the lists may name a version the mirror dropped
+            pkg, ver = guest_image.current_kernel_package()
+            return guest_image.fetch_kernel(cache, pkg, ver, log)
+    except (guest_image.GuestImageError, NotRunnable) as e:
+        if cached:
+            log(f"cannot get the current kernel ({e}); using cached {cached[-1].root.name}")
+            return cached[-1]
+        raise NotRunnable(f"could not fetch Debian's kernel: {e}") from e
+
+
+@contextlib.contextmanager
+def cache_lock(cache: Path):
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(cache / "lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"another vcan run holds {cache / 'lock'}; waiting for it")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def boot_and_test(kernel: guest_image.Kernel, initrd: Path, results_root: Path, extra: list[str]) -> int:
+    results_root.mkdir(parents=True, exist_ok=True)
+    results = Path(tempfile.mkdtemp(prefix="run-", dir=results_root))
+    try:
+        return _boot(kernel, initrd, results, extra)
+    finally:
+        shutil.rmtree(results, ignore_errors=True)
+
+
+def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[str]) -> int:
+    python = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
+    cmd = pytest_cmd(python, extra)
+    (results / "job.sh").write_text(shlex.join(cmd) + "\n")
+    timeout = int(os.environ.get("MRR_HIL_VCAN_TIMEOUT", "900"))
+    append = " ".join([
+        "console=ttyS0", "panic=-1", "quiet", "loglevel=3",
+        f"mrr_stage2={STAGE2}", f"mrr_repo={REPO}", f"mrr_results={results}",
+    ])
+    qemu = [
+        "timeout", "-k", "10", str(timeout),
+        "qemu-system-x86_64", "-accel", "tcg,thread=multi", "-cpu", "max",
+        "-m", "2048", "-smp", "2",
+        "-display", "none", "-monitor", "none", "-serial", "stdio",
+        "-no-reboot", "-nic", "none",
+        "-kernel", str(kernel.vmlinuz), "-initrd", str(initrd), "-append", append,
+        "-virtfs", "local,path=/,mount_tag=hostroot,security_model=passthrough,"
+                   "id=hostroot,multidevs=remap,readonly=on",
+        "-virtfs", f"local,path={results},mount_tag=results,security_model=passthrough,id=results",
+    ]
+    log(f"booting {kernel.package} {kernel.version} under QEMU TCG (timeout {timeout} s); guest runs: {shlex.join(cmd)}")
+    console = results.parent / "last-console.log"
+    t0 = time.monotonic()
+    with open(console, "w") as logf:
+        proc = subprocess.Popen(qemu, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        assert proc.stdout is not None
+        try:
+            for raw in proc.stdout:
+                line = raw.decode("utf-8", "replace").replace("\r", "")
+                sys.stdout.write(line)
+                sys.stdout.flush()
+                logf.write(line)
+            qrc = proc.wait()
+        except BaseException:  # Ctrl-C etc.: `timeout` runs QEMU in its own process group
+            proc.terminate()  # timeout(1) forwards SIGTERM to QEMU
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            raise
+    dt = time.monotonic() - t0
+    rc_file = results / "rc"
+    if not rc_file.exists():
+        why = f"timed out after {timeout} s" if qrc in (124, 137) else f"QEMU exited with {qrc}"
+        log(f"vcan suite FAILED (guest): no exit-code file from the guest ({why}, {dt:.0f} s); "
+            f"the guest crashed, hung or never reached the tests; console log: {console}")
+        return 1
+    text = rc_file.read_text().strip()
+    try:
+        rc = int(text)
+    except ValueError:
+        log(f"vcan suite FAILED (guest): unreadable exit-code file content {text!r}")
+        return 1
+    return report_rc(rc, "QEMU guest")
+
+
+def run_guest(extra: list[str]) -> int:
+    check_host()
+    cache = Path(os.environ.get("MRR_HIL_VCAN_CACHE", REPO / ".cache" / "vcan")).resolve()
+    timings: dict[str, float] = {}
+    # One run at a time (2-core machines; the cache is also pruned during set-up).
+    with cache_lock(cache):
+        with stage("package install", timings):
+            ensure_packages()
+        with stage("kernel fetch", timings):
+            kernel = ensure_kernel(cache)
+        with stage("initramfs build", timings):
+            try:
+                initrd = guest_image.build_initramfs(cache, kernel)
+            except guest_image.GuestImageError as e:
+                raise NotRunnable(str(e)) from e
+        with stage("boot+tests", timings):
+            rc = boot_and_test(kernel, initrd, cache / "results", extra)
+    log("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
+        + f", total {sum(timings.values()):.1f} s")
+    return rc
+
+
+def main(argv: list[str] | None = None) -> int:
+    extra = list(sys.argv[1:] if argv is None else argv)
+    os.chdir(REPO)
+    if native_vcan() and os.environ.get("MRR_HIL_VCAN_FORCE_GUEST") != "1":
+        return run_native(extra)
+    try:
+        return run_guest(extra)
+    except KeyboardInterrupt:
+        log("interrupted; QEMU stopped")
+        return 130
+    except NotRunnable as e:
+        print(f"vcan suite did NOT run: {e}", flush=True)
+        return 1 if require_vcan() else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
