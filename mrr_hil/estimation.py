@@ -1,0 +1,466 @@
+"""Door parameter estimation from the grasped knob's path (paper section III.A).
+
+While the end effector holds the knob and the door turns a little, the tool
+centre point moves on a horizontal circle about the hinge axis (eq. 16-17).
+Fitting that circle gives the door radius r, the hinge position, the robot's
+start position in the door frame G (x1, y1) and the knob height h.
+
+Frames: points are given in the robot base frame O (origin on the floor below
+J1, x forward, y left, z up). The door frame G has its origin where the hinge
+axis meets the floor and axes parallel to O at the start of the estimation, so
+O's origin in G is simply ``-hinge_xy``. SI units: metres and radians.
+
+Three fits are offered:
+
+* ``"kasa"``: the paper's linear least squares (eq. 21-23, rewritten as
+  x^2 + y^2 = 2 a x + 2 b y + c). Cheap but biased toward small radii on short
+  arcs because it minimises an algebraic, not a geometric, error.
+* ``"geometric"``: orthogonal-distance fit (Gauss-Newton / Levenberg-Marquardt
+  via scipy, started from Kasa). Asymptotically unbiased and efficient: it
+  reaches the Cramer-Rao bound.
+* ``"pose"``: uses the measured tool yaw. With a rigid grasp the knob is
+  p_i = c + R(yaw_i - yaw_0) v, linear in the hinge c and the lever v, so the
+  rotation angles are known instead of being nuisance parameters; far better
+  on short arcs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+METHODS = ("kasa", "geometric", "pose")
+
+#: Below this arc (rad) no fit is trusted: the sagitta r*(1 - cos(arc/2)) of a
+#: 0.8 m door over 2 deg is 0.1 mm, far below any realistic position noise.
+MIN_ARC = np.deg2rad(2.0)
+
+#: A fit whose 1-sigma radius uncertainty exceeds this fraction of the radius
+#: is rejected: its 2-sigma interval would span [0, 2r], i.e. no information.
+MAX_RELATIVE_STD = 0.5
+
+#: The curvature must be detected at this F statistic (line vs circle, 1 extra
+#: parameter): 9 is a 3-sigma detection. Below it the samples could as well lie
+#: on a straight line and the radius is meaningless.
+MIN_CURVATURE_F = 9.0
+
+#: Relative size of the smallest singular value of the centred xy samples
+#: below which the points are taken as collinear (or all the same).
+_COLLINEAR_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class DoorEstimate:
+    """Door parameters estimated from the knob's path.
+
+    radius: door radius r, hinge axis to grasp point (m).
+    hinge_xy: hinge axis position in O (m).
+    base_xy: (x1, y1), O's origin in the door frame G (m); = -hinge_xy.
+    knob_height: h, grasp point height above the floor (m).
+    radius_std: 1-sigma uncertainty of ``radius`` (m).
+    knob_height_std: 1-sigma uncertainty of ``knob_height`` (m).
+    hinge_std: 1-sigma uncertainty of each hinge coordinate (m).
+    method: the fit used, one of METHODS.
+    residual_rms: RMS of the fit residuals in the horizontal plane (m).
+    arc: angle spanned by the samples about the hinge (rad).
+    door_angle: signed rotation of the knob from the first to the last
+        sample about the hinge (rad, counter-clockwise positive seen from above).
+    closed_bearing: bearing of the first sample seen from the hinge in O (rad);
+        -pi/2 for a left door squarely in front of the robot, +pi/2 for a right one.
+    side: "left" if the hinge is on the robot's left of the knob, else "right".
+    n_points: number of samples used.
+    """
+
+    radius: float
+    hinge_xy: tuple[float, float]
+    base_xy: tuple[float, float]
+    knob_height: float
+    radius_std: float
+    knob_height_std: float
+    hinge_std: tuple[float, float]
+    method: str
+    residual_rms: float
+    arc: float
+    door_angle: float
+    closed_bearing: float
+    side: str
+    n_points: int
+
+
+# ----------------------------------------------------------------------------
+# input checks
+# ----------------------------------------------------------------------------
+
+def _validate_points(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be an (N, 3) array of positions in m, got shape {pts.shape}")
+    if pts.shape[0] < 3:
+        raise ValueError(f"a circle fit needs at least 3 points, got {pts.shape[0]}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points contain NaN or inf")
+    return pts
+
+
+def _validate_yaw(yaw: np.ndarray | None, n: int) -> np.ndarray | None:
+    if yaw is None:
+        return None
+    y = np.asarray(yaw, dtype=float)
+    if y.ndim != 1 or y.shape[0] != n:
+        raise ValueError(f"yaw must be an ({n},) array in rad matching the points, got shape {y.shape}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("yaw contains NaN or inf")
+    # The tool yaw may wrap at +-pi while the door turns; only differences matter.
+    return np.unwrap(y)
+
+
+def _check_not_collinear(xy: np.ndarray) -> None:
+    centred = xy - xy.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[0] == 0.0 or sv[1] <= _COLLINEAR_TOL * max(sv[0], 1e-300) or sv[0] < 1e-12:
+        raise ValueError("points are collinear (or identical) in the horizontal plane: no circle to fit")
+
+
+# ----------------------------------------------------------------------------
+# the three fits: each returns (hinge centre (2,), radius, covariance of
+# (cx, cy, r) (3,3), residuals (N,))
+# ----------------------------------------------------------------------------
+
+def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Algebraic fit x^2 + y^2 = 2 a x + 2 b y + c (eq. 21-23, corrected)."""
+    # Centre the data first: the normal equations are far better conditioned.
+    mean = xy.mean(axis=0)
+    d = xy - mean
+    A = np.column_stack([2.0 * d[:, 0], 2.0 * d[:, 1], np.ones(len(d))])
+    w = np.sum(d**2, axis=1)
+    (a, b, c), *_ = np.linalg.lstsq(A, w, rcond=None)
+    r2 = c + a * a + b * b
+    if r2 <= 0:
+        raise ValueError("Kasa fit failed: negative squared radius (points do not lie on a circle)")
+    centre = mean + np.array([a, b])
+    radius = float(np.sqrt(r2))
+    residuals = np.hypot(*(xy - centre).T) - radius
+    # Kasa has no honest covariance of its own; report the geometric one at its
+    # solution, which is what its scatter approaches when its bias is small.
+    cov = _geometric_covariance(xy, centre, radius, residuals)
+    return centre, radius, cov, residuals
+
+
+def _kasa_checked(xy: np.ndarray, check: bool = True) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Kasa's fit with an honest uncertainty and the curvature test on the best circle.
+
+    Kasa's scatter alone hides its bias; the distance to the orthogonal fit's
+    radius (the ML estimate) estimates that bias and is added in quadrature.
+    Whether the samples are curved at all is a property of the data, not of
+    Kasa's circle, so the test uses the orthogonal fit's residuals.
+    """
+    centre, radius, cov, res = _kasa(xy)
+    _, r_ml, _, res_ml = _geometric(xy, (centre, radius))
+    if check:
+        _check_curvature(xy, res_ml)
+    cov = cov.copy()
+    cov[2, 2] += (radius - r_ml) ** 2
+    return centre, radius, cov, res
+
+
+def _geometric_jacobian(xy: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """d(residual_i)/d(cx, cy, r) for residual_i = |p_i - c| - r."""
+    d = xy - centre
+    dist = np.hypot(d[:, 0], d[:, 1])
+    dist = np.where(dist > 0, dist, 1e-300)
+    return np.column_stack([-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(xy))])
+
+
+def _noise_variance(residuals: np.ndarray, n_params: int) -> float:
+    dof = residuals.size - n_params
+    # With exactly as many equations as unknowns the residual says nothing about
+    # the noise: report an infinite uncertainty rather than a false zero.
+    return float(np.sum(residuals**2) / dof) if dof > 0 else np.inf
+
+
+def _covariance(J: np.ndarray, sigma2: float) -> np.ndarray:
+    JtJ = J.T @ J
+    try:
+        return sigma2 * np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        return np.full(JtJ.shape, np.inf)
+
+
+def _geometric_covariance(xy: np.ndarray, centre: np.ndarray, radius: float,
+                          residuals: np.ndarray) -> np.ndarray:
+    J = _geometric_jacobian(xy, centre)
+    return _covariance(J, _noise_variance(residuals, 3))
+
+
+def _geometric(xy: np.ndarray, start: tuple[np.ndarray, float] | None = None
+               ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Orthogonal distance fit, Levenberg-Marquardt from Kasa (or a warm start)."""
+    if start is None:
+        c0, r0, _, _ = _kasa(xy)
+    else:
+        c0, r0 = start
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
+
+    def jac(p: np.ndarray) -> np.ndarray:
+        return _geometric_jacobian(xy, p[:2])
+
+    sol = least_squares(fun, np.r_[c0, r0], jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    centre, radius = sol.x[:2], float(abs(sol.x[2]))
+    residuals = fun(np.r_[centre, radius])
+    return centre, radius, _geometric_covariance(xy, centre, radius, residuals), residuals
+
+
+def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Linear fit p_i = c + R(psi_i) v with psi_i = yaw_i - yaw_0 known."""
+    psi = yaw - yaw[0]
+    cos, sin = np.cos(psi), np.sin(psi)
+    n = len(xy)
+    A = np.zeros((2 * n, 4))
+    A[0::2] = np.column_stack([np.ones(n), np.zeros(n), cos, -sin])
+    A[1::2] = np.column_stack([np.zeros(n), np.ones(n), sin, cos])
+    rhs = xy.reshape(-1)
+    theta, *_ = np.linalg.lstsq(A, rhs, rcond=None)
+    centre, v = theta[:2], theta[2:]
+    radius = float(np.hypot(*v))
+    res2 = (rhs - A @ theta).reshape(n, 2)
+    # Noise per coordinate from 2N equations and 4 unknowns.
+    sigma2 = _noise_variance(res2.reshape(-1), 4)
+    cov4 = _covariance(A, sigma2)
+    # Delta method for r = |v|: dr/dv = v/|v|.
+    G = np.zeros((3, 4))
+    G[0, 0] = G[1, 1] = 1.0
+    G[2, 2:] = v / max(radius, 1e-300)
+    cov = G @ cov4 @ G.T
+    radial = np.hypot(*(xy - centre).T) - radius
+    return centre, radius, cov, radial
+
+
+# ----------------------------------------------------------------------------
+# public API
+# ----------------------------------------------------------------------------
+
+def _bearings(xy: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    d = xy - centre
+    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+
+
+def _side(xy: np.ndarray, centre: np.ndarray) -> str:
+    # G's y is O's y: a hinge to the left (+y) of the knob is a left door.
+    return "left" if centre[1] > xy[0, 1] else "right"
+
+
+def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
+             method: str | None = None, check: bool = True) -> DoorEstimate:
+    """Estimate the door from end-effector positions (and optionally tool yaw).
+
+    points: (N, 3) grasp point positions in O (m), N >= 3.
+    yaw: optional (N,) tool yaw about the vertical in O (rad); with a rigid
+        grasp its differences are the door's rotation.
+    method: "kasa", "geometric" or "pose"; default "pose" when yaw is given,
+        "geometric" otherwise.
+
+    check: refuse fits too poor to plan with (see below); False only to
+        study the estimators themselves (benchmarks): the input checks stay.
+
+    Raises ValueError on bad shapes, NaN/inf, fewer than 3 points, collinear
+    points and, with check: an arc shorter than MIN_ARC, samples whose
+    curvature is insignificant (MIN_CURVATURE_F), or a radius uncertainty
+    larger than MAX_RELATIVE_STD of the radius.
+    """
+    pts = _validate_points(points)
+    yaw_u = _validate_yaw(yaw, pts.shape[0])
+    if method is None:
+        method = "pose" if yaw_u is not None else "geometric"
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; use one of {METHODS}")
+    if method == "pose" and yaw_u is None:
+        raise ValueError("method 'pose' needs the tool yaw")
+    xy = pts[:, :2]
+    _check_not_collinear(xy)
+    if method == "kasa":
+        centre, radius, cov, res = _kasa_checked(xy, check)
+    elif method == "geometric":
+        centre, radius, cov, res = _geometric(xy)
+    else:
+        centre, radius, cov, res = _pose(xy, yaw_u)
+    return _make_estimate(pts, yaw_u, method, centre, radius, cov, res, check)
+
+
+def _check_curvature(xy: np.ndarray, circle_res: np.ndarray) -> None:
+    """Refuse samples whose curvature is not significant against a straight line."""
+    n = len(xy)
+    rss_line = float(np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)[1] ** 2)
+    rss_circle = float(np.sum(circle_res**2))
+    if n <= 3:
+        return  # three points always fit a circle exactly: nothing to test against
+    f = (rss_line - rss_circle) / max(rss_circle / (n - 3), 1e-300)
+    if f < MIN_CURVATURE_F:
+        raise ValueError(f"arc too short for a useful radius: the {n} samples are indistinguishable "
+                         f"from a straight line (F = {f:.1f} < {MIN_CURVATURE_F})")
+
+
+def _check_useful(xy: np.ndarray, method: str, res: np.ndarray, arc: float, radius: float,
+                  radius_std: float) -> None:
+    """Refuse a fit too poor to plan with (thresholds at the top of the module)."""
+    if arc < MIN_ARC:
+        raise ValueError(f"arc too short: {np.degrees(arc):.2f} deg spanned, need at least "
+                         f"{np.degrees(MIN_ARC):.1f} deg for a useful radius")
+    if method == "geometric":
+        _check_curvature(xy, res)
+    if not np.isfinite(radius_std) or radius_std > MAX_RELATIVE_STD * radius:
+        raise ValueError(f"arc too short for a useful radius: r = {radius:.3f} m +- {radius_std:.3f} m "
+                         f"(1 sigma) over {np.degrees(arc):.1f} deg")
+
+
+def _make_estimate(pts: np.ndarray, yaw_u: np.ndarray | None, method: str, centre: np.ndarray,
+                   radius: float, cov: np.ndarray, res: np.ndarray, check: bool = True) -> DoorEstimate:
+    xy = pts[:, :2]
+    if method == "pose":
+        # Rotation is measured directly; it is more accurate than bearings.
+        turn = yaw_u - yaw_u[0]
+    else:
+        turn = _bearings(xy, centre)
+        turn = turn - turn[0]
+    arc = float(np.ptp(turn))
+    radius_std = float(np.sqrt(max(cov[2, 2], 0.0)))
+    if check:
+        _check_useful(xy, method, res, arc, radius, radius_std)
+    z = pts[:, 2]
+    bearing0 = float(np.arctan2(xy[0, 1] - centre[1], xy[0, 0] - centre[0]))
+    return DoorEstimate(
+        radius=radius,
+        hinge_xy=(float(centre[0]), float(centre[1])),
+        base_xy=(float(-centre[0]), float(-centre[1])),
+        knob_height=float(z.mean()),
+        radius_std=radius_std,
+        knob_height_std=float(z.std(ddof=1) / np.sqrt(z.size)),
+        hinge_std=(float(np.sqrt(max(cov[0, 0], 0.0))), float(np.sqrt(max(cov[1, 1], 0.0)))),
+        method=method,
+        residual_rms=float(np.sqrt(np.mean(res**2))),
+        arc=arc,
+        door_angle=float(turn[-1]),
+        closed_bearing=bearing0,
+        side=_side(xy, centre),
+        n_points=int(pts.shape[0]),
+    )
+
+
+def cramer_rao_radius_std(radius: float, arc: float, n: int, sigma: float,
+                          known_rotation: bool = False) -> float:
+    """Cramer-Rao lower bound (1 sigma, m) on the radius of a circle fit.
+
+    radius: circle radius (m); arc: angle spanned (rad), n points evenly spread
+    over it; sigma: isotropic position noise per coordinate in the plane (m).
+
+    known_rotation=False: the per-point angles are unknown nuisance parameters
+    (the geometric fit's situation). Eliminating each angle leaves only the
+    radial component, so point i contributes g g^T / sigma^2 with
+    g = (cos t_i, sin t_i, 1) to the information on (cx, cy, r).
+    known_rotation=True: the rotations are measured (the pose fit); parameters
+    (cx, cy, vx, vy), and the bound on r = |v| by the delta method.
+    """
+    if radius <= 0 or sigma <= 0 or arc <= 0:
+        raise ValueError("radius, arc and sigma must be positive (m, rad, m)")
+    if n < 3:
+        raise ValueError(f"need at least 3 points, got {n}")
+    t = np.linspace(-arc / 2, arc / 2, int(n))
+    if not known_rotation:
+        g = np.column_stack([np.cos(t), np.sin(t), np.ones_like(t)])
+        fisher = g.T @ g / sigma**2
+        return float(np.sqrt(np.linalg.inv(fisher)[2, 2]))
+    psi = t - t[0]
+    v = radius * np.array([np.cos(t[0]), np.sin(t[0])])
+    cos, sin = np.cos(psi), np.sin(psi)
+    A = np.zeros((2 * len(t), 4))
+    A[0::2] = np.column_stack([np.ones_like(t), np.zeros_like(t), cos, -sin])
+    A[1::2] = np.column_stack([np.zeros_like(t), np.ones_like(t), sin, cos])
+    cov = sigma**2 * np.linalg.inv(A.T @ A)
+    grad = np.r_[0.0, 0.0, v / radius]
+    return float(np.sqrt(grad @ cov @ grad))
+
+
+class OnlineDoorEstimator:
+    """Accumulates knob samples as the door keeps opening; refits on demand.
+
+    Samples are kept in a growing buffer; ``estimate()`` refits only if samples
+    arrived since the last call, and the geometric fit is warm-started from the
+    previous solution so a refit costs a few Gauss-Newton iterations.
+    Either every sample carries a yaw or none does.
+    """
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._pts = np.empty((max(int(capacity), 4), 3))
+        self._yaw = np.empty(self._pts.shape[0])
+        self._n = 0
+        self._has_yaw: bool | None = None
+        self._cache: dict[str | None, DoorEstimate] = {}
+        self._last: DoorEstimate | None = None
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples accumulated."""
+        return self._n
+
+    def reset(self) -> None:
+        """Forget every sample."""
+        self._n = 0
+        self._has_yaw = None
+        self._cache.clear()
+        self._last = None
+
+    def add(self, point: np.ndarray, yaw: float | None = None) -> None:
+        """Add one grasp point position in O (m, shape (3,)) and optional tool yaw (rad)."""
+        p = np.asarray(point, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"point must be a finite (3,) position in m, got {point!r}")
+        has_yaw = yaw is not None
+        if self._has_yaw is not None and has_yaw != self._has_yaw:
+            raise ValueError("either every sample carries a yaw or none does")
+        if has_yaw and not np.isfinite(yaw):
+            raise ValueError(f"yaw must be finite, got {yaw!r}")
+        self._has_yaw = has_yaw
+        self._grow()
+        self._pts[self._n] = p
+        self._yaw[self._n] = float(yaw) if has_yaw else 0.0
+        self._n += 1
+        self._cache.clear()
+
+    def add_many(self, points: np.ndarray, yaw: np.ndarray | None = None) -> None:
+        """Add (N, 3) positions (m) and optional (N,) yaws (rad)."""
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+        yaws = _validate_yaw(yaw, pts.shape[0]) if yaw is not None else None
+        for i, p in enumerate(pts):
+            self.add(p, None if yaws is None else float(yaws[i]))
+
+    def _grow(self) -> None:
+        if self._n < self._pts.shape[0]:
+            return
+        size = 2 * self._pts.shape[0]
+        self._pts = np.resize(self._pts, (size, 3))
+        self._yaw = np.resize(self._yaw, size)
+
+    def estimate(self, method: str | None = None) -> DoorEstimate:
+        """Fit the samples so far (see fit_door for methods and errors)."""
+        if method in self._cache:
+            return self._cache[method]
+        pts = self._pts[: self._n]
+        yaw = self._yaw[: self._n] if self._has_yaw else None
+        if method in (None, "geometric") and yaw is None and self._last is not None:
+            est = self._warm_geometric(pts, self._last)
+        else:
+            est = fit_door(pts, yaw, method)
+        self._cache[method] = est
+        self._last = est
+        return est
+
+    def _warm_geometric(self, pts: np.ndarray, previous: DoorEstimate) -> DoorEstimate:
+        pts = _validate_points(pts)
+        _check_not_collinear(pts[:, :2])
+        start = (np.array(previous.hinge_xy), previous.radius)
+        centre, radius, cov, res = _geometric(pts[:, :2], start)
+        return _make_estimate(pts, None, "geometric", centre, radius, cov, res)

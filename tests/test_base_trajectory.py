@@ -1,0 +1,101 @@
+"""Time parametrisation and closed-loop tracking of the base path (mrr_hil.base_trajectory)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrr_hil.base_trajectory import (BaseLimits, TrackingController, simulate_unicycle,
+                                     time_parametrise, tracking_error, trajectory_from_plan)
+from mrr_hil.planning import OpeningGeometry, j5_position, plan_opening
+from mrr_hil.robot_description import load_robot
+
+ROBOT = load_robot()
+LIMITS = BaseLimits.from_spec(ROBOT.base)
+
+
+@pytest.fixture(scope="module", params=["shortest", "ellipse"])
+def trajectory(request):
+    g = OpeningGeometry.from_robot(ROBOT, 0.80, 0.95, "left")
+    start = j5_position(g, 0.0) - g.d15 * np.array([1.0, 0.0])
+    plan = plan_opening(g, start, 0.0, np.pi / 2, request.param)
+    return plan, trajectory_from_plan(plan, LIMITS)
+
+
+def test_limits_are_respected(trajectory):
+    _, tr = trajectory
+    dt = np.diff(tr.t)
+    assert np.all(dt > 0)
+    tol = 1e-6
+    assert np.max(np.abs(tr.v)) <= LIMITS.max_speed + tol
+    assert np.max(np.abs(tr.w)) <= LIMITS.max_yaw_rate + tol
+    assert np.max(np.abs(np.diff(tr.v) / dt)) <= LIMITS.max_accel * 1.01
+    assert np.max(np.abs(np.diff(tr.w) / dt)) <= LIMITS.max_yaw_accel * 1.01
+
+
+def test_reference_is_consistent_with_a_unicycle(trajectory):
+    _, tr = trajectory
+    dt = np.diff(tr.t)
+    v_mid, w_mid = 0.5 * (tr.v[1:] + tr.v[:-1]), 0.5 * (tr.w[1:] + tr.w[:-1])
+    heading = tr.yaw[:-1]
+    # Motion is along the heading, signed by v (no side slip).
+    dx, dy = np.diff(tr.x), np.diff(tr.y)
+    along = np.cos(heading) * dx + np.sin(heading) * dy
+    lateral = -np.sin(heading) * dx + np.cos(heading) * dy
+    assert np.allclose(along / dt, v_mid, atol=5e-3)
+    assert np.max(np.abs(lateral)) < 5e-4
+    assert np.allclose(np.diff(tr.yaw) / dt, w_mid, atol=1e-2)
+
+
+def test_trajectory_follows_the_plan(trajectory):
+    plan, tr = trajectory
+    assert np.allclose([tr.x[0], tr.y[0]], plan.base_xy[0])
+    assert np.allclose([tr.x[-1], tr.y[-1]], plan.base_xy[-1], atol=1e-9)
+    assert tr.yaw[0] == pytest.approx(plan.start_yaw)
+    assert tr.v[0] == 0 and abs(tr.v[-1]) < 1e-12
+    assert np.any(tr.v < 0)
+    # Time-optimal-ish: no slower than twice the path at full speed plus the turns.
+    bound = plan.path_length / LIMITS.max_speed + plan.total_turning / LIMITS.max_yaw_rate
+    assert tr.duration < 2 * bound + 10
+
+
+def test_turn_in_place_first():
+    xy = np.column_stack([np.linspace(0, -1, 11), np.zeros(11)])
+    tr = time_parametrise(xy, np.zeros(11), -np.ones(11), LIMITS, start_yaw=1.0)
+    turning = np.abs(tr.w) > 1e-9
+    first_move = int(np.argmax(np.abs(tr.v) > 0))
+    assert turning[:first_move].any() and not turning[first_move:].any()
+    assert np.allclose(tr.x[:first_move], 0.0) and tr.yaw[first_move] == pytest.approx(0.0)
+    assert tr.x[-1] == pytest.approx(-1.0)
+    assert np.max(np.abs(tr.w)) <= LIMITS.max_yaw_rate + 1e-9
+
+
+def test_bad_paths_are_refused():
+    with pytest.raises(ValueError, match="base_xy"):
+        time_parametrise(np.zeros((1, 2)), np.zeros(1), np.ones(1), LIMITS)
+    with pytest.raises(ValueError, match="NaN"):
+        time_parametrise(np.array([[0, 0], [np.nan, 1]]), np.zeros(2), np.ones(2), LIMITS)
+    with pytest.raises(ValueError, match="positive"):
+        BaseLimits(0.4, 0.5, 0.0, 2.0)
+
+
+def test_closed_loop_tracking_from_a_start_error(trajectory):
+    plan, tr = trajectory
+    ctl = TrackingController(tr, LIMITS)
+    pose0 = np.array([tr.x[0] + 0.05 * np.cos(2.0), tr.y[0] + 0.05 * np.sin(2.0),
+                      tr.yaw[0] + np.radians(5.0)])
+    t, poses, cmds = simulate_unicycle(ctl, pose0, tr.duration + 2.0)
+    errors = np.array([tracking_error(p, tr.sample(tt)[0]) for tt, p in zip(t, poses)])
+    dist = np.hypot(errors[:, 0], errors[:, 1])
+    assert dist[0] == pytest.approx(0.05, abs=1e-9)
+    assert np.max(np.abs(cmds[:, 0])) <= LIMITS.max_speed + 1e-9
+    assert np.max(np.abs(cmds[:, 1])) <= LIMITS.max_yaw_rate + 1e-9
+    settled = t > 3.0
+    assert dist[settled].max() < 0.03          # shrinks and stays small
+    assert dist[-1] < 0.01
+    assert np.abs(errors[settled, 2]).max() < np.radians(3.0)
+
+
+def test_controller_refuses_bad_pose(trajectory):
+    _, tr = trajectory
+    with pytest.raises(ValueError, match="pose"):
+        TrackingController(tr, LIMITS)(np.array([0.0, np.nan, 0.0]), 0.0)

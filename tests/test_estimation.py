@@ -1,0 +1,191 @@
+"""Door estimation on synthetic knob arcs (mrr_hil.estimation)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrr_hil.estimation import (METHODS, OnlineDoorEstimator, cramer_rao_radius_std, fit_door)
+
+R = 0.80
+HINGE = np.array([0.95, 0.80])   # hinge in O: a left door, knob straight ahead
+H = 0.95
+SIGMA = 1e-3
+
+
+def arc(arc_deg: float, n: int = 50, rng: np.random.Generator | None = None, sigma: float = SIGMA,
+        side: str = "left") -> tuple[np.ndarray, np.ndarray]:
+    """Knob samples (N, 3) in O and tool yaw (N,) for a door opening by arc_deg."""
+    s = 1.0 if side == "left" else -1.0
+    start = -s * np.pi / 2                       # knob on the robot's side of the hinge
+    t = start - s * np.linspace(0.0, np.radians(arc_deg), n)   # pulling turns it toward the robot
+    hinge = HINGE * np.array([1.0, s])
+    xy = hinge + R * np.column_stack([np.cos(t), np.sin(t)])
+    z = np.full(n, H)
+    if rng is not None:
+        xy = xy + rng.normal(0.0, sigma, xy.shape)
+        z = z + rng.normal(0.0, sigma, n)
+    return np.column_stack([xy, z]), t - t[0] + 0.3
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_exact_arc_recovers_the_door(method):
+    pts, yaw = arc(30.0)
+    est = fit_door(pts, yaw, method)
+    assert est.radius == pytest.approx(R, abs=1e-9)
+    assert np.allclose(est.hinge_xy, HINGE, atol=1e-9)
+    assert np.allclose(est.base_xy, -HINGE, atol=1e-9)
+    assert est.knob_height == pytest.approx(H)
+    assert est.arc == pytest.approx(np.radians(30.0), abs=1e-9)
+    assert est.side == "left"
+    assert est.method == method
+
+
+def test_default_method_depends_on_yaw():
+    pts, yaw = arc(30.0, rng=np.random.default_rng(1))
+    assert fit_door(pts).method == "geometric"
+    assert fit_door(pts, yaw).method == "pose"
+
+
+def test_right_door_is_recognised():
+    pts, yaw = arc(30.0, side="right")
+    est = fit_door(pts, yaw)
+    assert est.side == "right"
+    assert est.hinge_xy[1] == pytest.approx(-HINGE[1])
+
+
+def _trials(arc_deg: float, n_trials: int, seed: int = 7) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    out = {m: ([], []) for m in METHODS}
+    for _ in range(n_trials):
+        pts, yaw = arc(arc_deg, rng=rng)
+        for m in METHODS:
+            e = fit_door(pts, yaw, m)
+            out[m][0].append(e.radius - R)
+            out[m][1].append(e.radius_std)
+    return {m: (np.array(a), np.array(b)) for m, (a, b) in out.items()}
+
+
+def test_kasa_is_biased_short_where_geometric_and_pose_are_not():
+    res = _trials(15.0, 150)
+    err_k, _ = res["kasa"]
+    for m in ("geometric", "pose"):
+        err, _ = res[m]
+        standard_error = err.std() / np.sqrt(err.size)
+        assert abs(err.mean()) < 4 * standard_error + 1e-4, m
+    assert err_k.mean() < -5 * err_k.std() / np.sqrt(err_k.size)      # toward small radii
+    assert abs(err_k.mean()) > 5 * abs(res["geometric"][0].mean())
+
+
+@pytest.mark.parametrize("arc_deg", [20.0, 45.0])
+def test_radius_std_is_honest(arc_deg):
+    res = _trials(arc_deg, 150, seed=11)
+    for m in ("geometric", "pose"):
+        err, std = res[m]
+        ratio = err.std() / np.median(std)
+        assert 1 / 1.5 < ratio < 1.5, (m, ratio)
+
+
+def test_radius_std_grows_on_short_arcs_and_matches_the_bound():
+    rng = np.random.default_rng(3)
+    stds = [fit_door(arc(a, rng=rng)[0]).radius_std for a in (15.0, 30.0, 60.0)]
+    assert stds[0] > stds[1] > stds[2]
+    for a, s in zip((15.0, 30.0, 60.0), stds):
+        crb = cramer_rao_radius_std(R, np.radians(a), 50, SIGMA)
+        assert 0.6 < s / crb < 1.6
+
+
+def test_cramer_rao_bound_scaling():
+    base = cramer_rao_radius_std(R, np.radians(20), 50, SIGMA)
+    assert cramer_rao_radius_std(R, np.radians(20), 50, 2 * SIGMA) == pytest.approx(2 * base)
+    assert cramer_rao_radius_std(R, np.radians(20), 200, SIGMA) == pytest.approx(base / 2, rel=0.05)
+    assert cramer_rao_radius_std(R, np.radians(10), 50, SIGMA) > 3 * base   # ~ arc^-2
+    assert cramer_rao_radius_std(R, np.radians(20), 50, SIGMA, known_rotation=True) < base / 5
+    # A full circle: every point sees r directly; var = sigma^2 / n.
+    full = cramer_rao_radius_std(R, 2 * np.pi * 49 / 50, 50, SIGMA)
+    assert full == pytest.approx(SIGMA / np.sqrt(50), rel=0.05)
+
+
+@pytest.mark.parametrize("points, message", [
+    (np.zeros((2, 3)), "at least 3"),
+    (np.zeros((5, 2)), "(N, 3)"),
+    (np.zeros(9), "(N, 3)"),
+    (np.array([[0, 0, 1], [1, 1, 1], [np.nan, 2, 1]], float), "NaN"),
+    (np.array([[0, 0, 1], [1, 1, 1], [np.inf, 2, 1]], float), "NaN"),
+    (np.column_stack([np.linspace(0, 1, 10), np.linspace(0, 2, 10), np.ones(10)]), "collinear"),
+    (np.ones((10, 3)), "collinear"),
+])
+def test_degenerate_points_are_refused(points, message):
+    with pytest.raises(ValueError, match=message):
+        fit_door(points)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_too_short_an_arc_is_refused(method):
+    pts, yaw = arc(1.0, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="arc too short"):
+        fit_door(pts, yaw, method)
+
+
+def test_noisy_short_arc_is_refused_by_its_uncertainty():
+    # 4 deg with 5 mm noise: above the 2 deg floor but the radius is unknowable.
+    pts, _ = arc(4.0, rng=np.random.default_rng(0), sigma=5e-3)
+    with pytest.raises(ValueError, match="arc too short"):
+        fit_door(pts)
+
+
+def test_bad_yaw_and_method_are_refused():
+    pts, yaw = arc(30.0)
+    with pytest.raises(ValueError, match="yaw"):
+        fit_door(pts, yaw[:-1])
+    with pytest.raises(ValueError, match="yaw"):
+        fit_door(pts, yaw[:, None])
+    with pytest.raises(ValueError, match="NaN"):
+        fit_door(pts, np.where(np.arange(yaw.size) == 3, np.nan, yaw))
+    with pytest.raises(ValueError, match="needs the tool yaw"):
+        fit_door(pts, None, "pose")
+    with pytest.raises(ValueError, match="unknown method"):
+        fit_door(pts, yaw, "hough")
+
+
+def test_yaw_wrapping_does_not_matter():
+    pts, yaw = arc(30.0, rng=np.random.default_rng(5))
+    wrapped = (yaw + np.pi - 0.35 + np.pi) % (2 * np.pi) - np.pi   # crosses +-pi mid-arc
+    a, b = fit_door(pts, yaw), fit_door(pts, wrapped)
+    assert a.radius == pytest.approx(b.radius, abs=1e-9)
+
+
+def test_online_estimator_matches_batch_and_refits_as_samples_arrive():
+    pts, yaw = arc(40.0, n=80, rng=np.random.default_rng(9))
+    online = OnlineDoorEstimator(capacity=8)
+    online.add_many(pts[:40])
+    first = online.estimate()
+    assert online.estimate() is first                     # cached until new samples
+    for p in pts[40:]:
+        online.add(p)
+    assert online.n_samples == 80
+    later = online.estimate()
+    batch = fit_door(pts)
+    assert later.radius == pytest.approx(batch.radius, abs=1e-7)
+    assert later.radius_std < first.radius_std
+    with_yaw = OnlineDoorEstimator()
+    with_yaw.add_many(pts, yaw)
+    assert with_yaw.estimate().method == "pose"
+    with pytest.raises(ValueError, match="every sample"):
+        with_yaw.add(pts[0])
+    with pytest.raises(ValueError, match="at least 3"):
+        OnlineDoorEstimator().estimate()
+
+
+def test_kasa_radius_std_owns_up_to_its_bias():
+    res = _trials(20.0, 100, seed=13)
+    err, std = res["kasa"]
+    rmse = np.sqrt(np.mean(err**2))
+    assert 1 / 1.5 < rmse / np.median(std) < 1.5
+
+
+def test_unchecked_fit_still_validates_input_but_not_usefulness():
+    pts, yaw = arc(1.0, rng=np.random.default_rng(0))
+    est = fit_door(pts, yaw, "pose", check=False)
+    assert est.arc < np.radians(2.0)
+    with pytest.raises(ValueError, match="NaN"):
+        fit_door(np.full((5, 3), np.nan), check=False)
