@@ -69,6 +69,7 @@ class _Node:
         self.heartbeat_counter = 0
         self._next_heartbeat = 0.0
         self._last_command = 0.0
+        self._syncs = 0
         self.refused = 0
 
     # Parameters ------------------------------------------------------------
@@ -156,7 +157,10 @@ class _Node:
         return [frame]
 
     def _sync_due(self, counter: int) -> bool:
-        return counter % max(1, int(self.params["feedback_divider"])) == 0
+        # Count SYNCs received rather than use the 8-bit counter, which wraps unevenly.
+        due = self._syncs % max(1, int(self.params["feedback_divider"])) == 0
+        self._syncs += 1
+        return due
 
 
 class JointFirmware(_Node):

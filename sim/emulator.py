@@ -48,6 +48,9 @@ class PlantPort(TypingProtocol):
     def joint_sensors(self, i: int) -> Any: ...
     def base_odometry(self) -> tuple[float, float, float]: ...
     def base_speeds(self) -> tuple[float, float]: ...
+    grasped: bool
+    knob_turned: bool
+
     def grasp(self) -> bool: ...
     def release(self) -> None: ...
     def turn_knob(self, angle: float) -> None: ...
@@ -119,18 +122,20 @@ class Emulator:
         self._apply_gripper()
 
     def _apply_gripper(self) -> None:
+        before = (self.base.gripper_closed, self.base.knob_turned)
         for action in self.base.take_gripper_actions():
             if action.action is GripperAction.CLOSE:
-                self.base.gripper_closed = self.plant.grasp()
+                self.plant.grasp()
             elif action.action is GripperAction.OPEN:
                 self.plant.release()
-                self.base.gripper_closed = False
             elif action.action is GripperAction.TURN_KNOB:
                 self.plant.turn_knob(action.angle)
-                self.base.knob_turned = self.base.gripper_closed
             elif action.action is GripperAction.RELEASE_KNOB:
                 self.plant.release_knob()
-                self.base.knob_turned = False
+        # What the gripper's own sensors report (the knob turns over a few hundred ms).
+        self.base.gripper_closed = bool(self.plant.grasped)
+        self.base.knob_turned = bool(self.plant.knob_turned)
+        if (self.base.gripper_closed, self.base.knob_turned) != before:
             self._send(self.base.status_frame())
 
     # Frames ----------------------------------------------------------------------
@@ -178,15 +183,16 @@ class Emulator:
         self._emit_cycle(sync.counter)
 
     def _emit_cycle(self, counter: int) -> None:
+        # The base answers first: a host that has all five joints' feedback has the base's too.
         now = self.now
-        for i, fw in enumerate(self.joints):
-            for f in fw.on_sync(counter, now, self.plant.joint_sensors(i)):
-                self._send(f)
         v, w = self.plant.base_speeds()
         half = self.robot.base.track_gauge / 2
         speeds = BaseSpeeds(v - w * half, v + w * half, v, w)
         for f in self.base.on_sync(counter, now, self.plant.base_odometry(), speeds):
             self._send(f)
+        for i, fw in enumerate(self.joints):
+            for f in fw.on_sync(counter, now, self.plant.joint_sensors(i)):
+                self._send(f)
         self._heartbeats()
 
     def _heartbeats(self) -> None:

@@ -79,3 +79,7 @@ class ToyPlant:
 
     def release_knob(self) -> None:
         self.knob = 0.0
+
+    @property
+    def knob_turned(self) -> bool:
+        return self.grasped and self.knob != 0.0

@@ -1,0 +1,234 @@
+"""Joint module physics: friction (eq. 2), brake, encoder, torque sensor, switches.
+
+Used by the plant every substep, vectorised over the arm's joints.
+
+Friction, eq. 2:  f = b_m*gamma*qdot + (f_c + f_s*exp(-f_tau*qdot^2))*sgn(qdot).
+  * the viscous part b_m*gamma is MuJoCo's dof_damping (integrated implicitly
+    by the implicitfast integrator, so it never destabilises);
+  * the Coulomb + Stribeck part is MuJoCo's dry friction: dof_frictionloss is
+    set every substep to f_c + f_s*exp(-f_tau*qdot^2) at the current velocity.
+    The constraint solver then applies exactly that magnitude against the
+    motion while sliding, and any torque up to it while stuck (static
+    friction f_c + f_s at qdot = 0): no chattering sign function, no creep
+    beyond the solver's regularisation.
+Brake: a spring-applied brake on the motor side, modelled as a position lock
+  (a MuJoCo joint equality q = q_lock, activated when the brake engages at
+  the current angle) whose torque is capped: if the lock would need more
+  than the holding torque BRAKE_FACTOR * max_torque (2.5x, far above any
+  gravity load) the brake slips (lock off, dof_frictionloss = holding torque,
+  i.e. a sliding brake) and re-locks when the joint stops.  A position lock
+  rather than a raised frictionloss: MuJoCo's dry friction is a velocity-level
+  constraint, so a joint held by it creeps slowly under a steady load and a
+  braked arm holding a welded knob would slowly hand its weight to the grasp.
+Encoder: absolute, quantised to encoder_counts per output revolution
+  (round to the nearest count).  Velocity as the module computes it: the
+  difference of quantised positions over a fixed window (default 2 ms) of
+  substeps, divided by the window: a short moving-average differentiator.
+Torque sensor: tau_s, the coupling torque transmitted from the drive output
+  to the link (eq. 1):  tau_s = tau_m - f_viscous - f_dry - I_m*gamma^2*qddot,
+  with f_dry the frictionloss/brake constraint force MuJoCo applied (efc rows
+  of type FRICTION_DOF) and qddot MuJoCo's acceleration of the same step,
+  plus Gaussian noise.  At rest on the brake it reads the gravity load.
+Switches: limit switches close within `limit_margin` of the MJCF range ends;
+  the home switch closes for |q| < home_window.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+# plain ints: comparing numpy arrays with the pybind enum objects is slow
+_EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+_FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+
+from mrr_hil.robot_description import JointSpec
+
+BRAKE_FACTOR = 2.5
+
+
+@dataclass(frozen=True, slots=True)
+class JointSensors:
+    position: float       # rad, quantised encoder position
+    velocity: float       # rad/s, from quantised positions
+    torque: float         # N m, joint torque sensor (noisy)
+    limit_lower: bool
+    limit_upper: bool
+    home_switch: bool
+
+
+def eq2_friction(qdot, b_m, gamma, f_c, f_s, f_tau):
+    """Eq. 2 of the paper (vectorised), sgn(0) = 0."""
+    qdot = np.asarray(qdot, float)
+    return b_m * gamma * qdot + (f_c + f_s * np.exp(-f_tau * qdot**2)) * np.sign(qdot)
+
+
+class JointModules:
+    """The arm's joint modules as the plant simulates them (true, perturbed parameters)."""
+
+    def __init__(self, model: mujoco.MjModel, joints: list[JointSpec], dof_ids: np.ndarray,
+                 actuator_ids: np.ndarray, brake_eq_ids: np.ndarray, encoder_counts: np.ndarray, *,
+                 limit_margin: float,
+                 home_window: float, velocity_window_steps: int, torque_noise_std: float,
+                 rng: np.random.Generator):
+        self.model = model
+        self.n = len(joints)
+        self.dof = np.asarray(dof_ids, int)
+        self.act = np.asarray(actuator_ids, int)
+        self.qadr = np.array([model.jnt_qposadr[model.dof_jntid[d]] for d in self.dof])
+        self.b_m = np.array([j.b_m for j in joints])
+        self.gamma = np.array([j.gear_ratio for j in joints])
+        self.f_c = np.array([j.f_c for j in joints])
+        self.f_s = np.array([j.f_s for j in joints])
+        self.f_tau = np.array([j.f_tau for j in joints])
+        self.max_torque = np.array([j.max_torque for j in joints])
+        self.armature = np.array([j.armature for j in joints])
+        self.viscous = self.b_m * self.gamma
+        self.lower = np.array([j.lower for j in joints])
+        self.upper = np.array([j.upper for j in joints])
+        self.resolution = 2 * np.pi / np.asarray(encoder_counts, float)
+        self.limit_margin = limit_margin
+        self.home_window = home_window
+        self.noise_std = torque_noise_std
+        self.rng = rng
+        self.hold = BRAKE_FACTOR * self.max_torque
+        self.brake_eq = np.asarray(brake_eq_ids, int)
+        self.brake = np.ones(self.n, bool)         # engaged (commanded)
+        self.locked = np.ones(self.n, bool)        # engaged and not slipping
+        self._eq_lut = np.full(model.neq, -1, int)
+        self._eq_lut[self.brake_eq] = np.arange(self.n)
+        self._dof_lut = np.full(model.nv, -1, int)
+        self._dof_lut[self.dof] = np.arange(self.n)
+        self._efc_key = None
+        self._efc_cache = (np.zeros(self.n), np.zeros(self.n))
+        self.command = np.zeros(self.n)
+        self.window = max(1, int(velocity_window_steps))
+        self._hist = np.zeros((self.window + 1, self.n))
+        self._hist_i = 0
+        self._latched: list[JointSensors] = []
+
+    # -- commands ------------------------------------------------------------------------
+    def set_torque(self, i: int, torque: float) -> None:
+        t = float(torque)
+        if not np.isfinite(t):
+            raise ValueError(f"joint {i + 1}: torque command {torque!r} is not finite")
+        self.command[i] = min(max(t, -self.max_torque[i]), self.max_torque[i])
+
+    def set_brake(self, i: int, engaged: bool, data: mujoco.MjData | None = None) -> None:
+        engaged = bool(engaged)
+        if engaged and not self.brake[i] and data is not None:
+            self._lock(i, data)
+        elif not engaged:
+            self.locked[i] = False
+            if data is not None:
+                data.eq_active[self.brake_eq[i]] = 0
+        self.brake[i] = engaged
+
+    def _lock(self, i: int, data: mujoco.MjData) -> None:
+        # joint equality: q - qpos0 - polycoef[0] = 0 (qpos0 of the arm joints is 0)
+        self.model.eq_data[self.brake_eq[i], 0] = data.qpos[self.qadr[i]] - self.model.qpos0[self.qadr[i]]
+        data.eq_active[self.brake_eq[i]] = 1
+        self.locked[i] = True
+
+    def relock_all(self, data: mujoco.MjData) -> None:
+        """After a teleport: engaged brakes lock at the new angles."""
+        for i in range(self.n):
+            if self.brake[i]:
+                self._lock(i, data)
+            else:
+                data.eq_active[self.brake_eq[i]] = 0
+
+    # -- per substep -----------------------------------------------------------------------
+    def before_step(self, data: mujoco.MjData) -> None:
+        """Set the dry friction for the coming substep and the motor torques."""
+        qdot = data.qvel[self.dof]
+        dry = self.f_c + self.f_s * np.exp(-self.f_tau * qdot * qdot)
+        slipping = self.brake & ~self.locked
+        self.model.dof_frictionloss[self.dof] = np.where(slipping, self.hold, dry)
+        data.ctrl[self.act] = self.command
+
+    def after_step(self, data: mujoco.MjData) -> None:
+        """Brake slip / re-lock, then record the quantised position for the velocity estimate."""
+        if self.brake.any():
+            if self.locked.any():
+                f = self._brake_forces(data)
+                over = self.locked & (np.abs(f) > self.hold)
+                for i in np.nonzero(over)[0]:
+                    self.locked[i] = False
+                    data.eq_active[self.brake_eq[i]] = 0
+            slipping = self.brake & ~self.locked
+            if slipping.any():
+                for i in np.nonzero(slipping & (np.abs(data.qvel[self.dof]) < 1e-3))[0]:
+                    self._lock(i, data)
+        self._hist_i = (self._hist_i + 1) % (self.window + 1)
+        self._hist[self._hist_i] = self.quantised(data.qpos[self.qadr])
+
+    def reset_history(self, data: mujoco.MjData) -> None:
+        self._hist[:] = self.quantised(data.qpos[self.qadr])
+
+    def sample(self, data: mujoco.MjData) -> None:
+        """Latch all sensors at the end of a plant step (one torque-noise draw per sample)."""
+        torque = self.coupling_torque(data)
+        if self.noise_std > 0:
+            torque = torque + self.rng.normal(0.0, self.noise_std, self.n)
+        q = data.qpos[self.qadr]
+        now = self._hist[self._hist_i]
+        then = self._hist[(self._hist_i + 1) % (self.window + 1)]
+        vel = (now - then) / (self.window * self.model.opt.timestep)
+        lo = q <= self.lower + self.limit_margin
+        up = q >= self.upper - self.limit_margin
+        home = np.abs(q) < self.home_window
+        self._latched = [JointSensors(*row) for row in zip(
+            now.tolist(), vel.tolist(), torque.tolist(), lo.tolist(), up.tolist(), home.tolist())]
+
+    # -- sensors -----------------------------------------------------------------------------
+    def quantised(self, q: np.ndarray) -> np.ndarray:
+        return np.round(q / self.resolution) * self.resolution
+
+    def _efc_forces(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """(brake torque, dry-friction force) per arm joint from the last substep's efc rows.
+
+        Cached per substep (keyed by data.time): after_step and sample share one pass.
+        """
+        if self._efc_key == data.time:
+            return self._efc_cache
+        brake, dry = np.zeros(self.n), np.zeros(self.n)
+        nefc = data.nefc
+        if nefc:
+            typ = data.efc_type[:nefc]
+            ids = data.efc_id[:nefc]
+            force = data.efc_force[:nefc]
+            # a joint equality's / a dof friction's Jacobian row is +1 on the joint's dof:
+            # the row's force is the generalised force on that joint
+            eq = typ == _EQUALITY
+            if eq.any():
+                k = self._eq_lut[ids[eq]]
+                ok = k >= 0
+                brake[k[ok]] = force[eq][ok]
+            fr = typ == _FRICTION_DOF
+            if fr.any():
+                k = self._dof_lut[ids[fr]]
+                ok = k >= 0
+                dry[k[ok]] = force[fr][ok]
+        self._efc_key, self._efc_cache = data.time, (brake, dry)
+        return brake, dry
+
+    def _brake_forces(self, data: mujoco.MjData) -> np.ndarray:
+        """Torque each brake lock applied in the last substep (0 if not locked)."""
+        return self._efc_forces(data)[0]
+
+    def dry_friction_force(self, data: mujoco.MjData) -> np.ndarray:
+        """Generalised force of the drive-side dry friction and the brake on each arm dof."""
+        brake, dry = self._efc_forces(data)
+        return brake + dry
+
+    def coupling_torque(self, data: mujoco.MjData) -> np.ndarray:
+        """tau_s: motor torque minus friction minus rotor-inertia reaction (noise-free)."""
+        tau_m = data.actuator_force[self.act]
+        viscous = -self.viscous * data.qvel[self.dof]
+        return tau_m + viscous + self.dry_friction_force(data) - self.armature * data.qacc[self.dof]
+
+    def read(self, i: int, data: mujoco.MjData) -> JointSensors:
+        """The module's sensors as latched by the last sample()."""
+        return self._latched[i]

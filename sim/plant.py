@@ -1,0 +1,442 @@
+"""The MuJoCo plant: tracked base + 5-joint arm + door, driven through joint module physics.
+
+The emulated firmware (sim/nodes.py) calls exactly this API.  Units SI.
+Deterministic: the same scenario and the same sequence of calls give
+bit-identical sensor outputs (all randomness from numpy Generators seeded by
+Scenario.seed, one independent stream per noise source).
+"""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+# plain ints: comparing numpy arrays with the pybind enum objects is slow
+_EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+_FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+
+from mrr_hil.robot_description import RobotDescription
+
+from . import scene as S
+from .joint_physics import JointModules, JointSensors
+from .probes import GroundTruth
+from .scenario import Scenario, opening_configuration
+
+__all__ = ["Plant", "JointSensors", "perturbed_robot"]
+
+# Base drive: body-frame PD of the base to its tracks' integrated pose (velocity time constants ~5 ms / ~10 ms).
+BASE_KV = 14000.0        # N per m/s, along and across the heading
+BASE_KW = 500.0          # N m per rad/s, yaw
+BASE_KP = 7.0e5          # N/m: ground anchor (critically damped with BASE_KV for ~70 kg)
+BASE_KPW = 1.5e4         # N m/rad
+
+
+def perturbed_robot(robot: RobotDescription, scenario: Scenario) -> tuple[RobotDescription, np.ndarray]:
+    """A copy of the description with the scenario's per-joint perturbations, and the encoder counts."""
+    joints, counts = [], []
+    for i, j in enumerate(robot.joints):
+        p = scenario.joints[i]
+        upd = {
+            "b_m": p.b_m if p.b_m is not None else j.b_m * p.b_m_scale,
+            "f_c": p.f_c if p.f_c is not None else j.f_c * p.f_c_scale,
+            "f_s": p.f_s if p.f_s is not None else j.f_s * p.f_s_scale,
+            "f_tau": p.f_tau if p.f_tau is not None else j.f_tau * p.f_tau_scale,
+            "gear_ratio": j.gear_ratio * p.gear_ratio_scale,
+            "rotor_inertia": j.rotor_inertia * p.rotor_inertia_scale,
+            "link_mass": j.link_mass * p.link_mass_scale,
+        }
+        if p.encoder_counts is not None:
+            upd["encoder_counts"] = p.encoder_counts
+        jj = j.model_copy(update=upd)
+        joints.append(jj)
+        counts.append(jj.encoder_counts)
+    return robot.model_copy(update={"joints": tuple(joints)}), np.array(counts)
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class Plant:
+    """Lockstep MuJoCo plant.  `step(duration)` advances by an integer number of substeps."""
+
+    def __init__(self, robot: RobotDescription, scenario: Scenario):
+        self.robot = robot                       # nominal (what the host knows)
+        self.scenario = scenario
+        self.true_robot, counts = perturbed_robot(robot, scenario)
+        self.n_joints = robot.n
+        self.start_pose = scenario.true_base_start(robot)
+        self._xml = S.scene_xml(self.true_robot, scenario, start_pose=self.start_pose)
+        self.model = mujoco.MjModel.from_xml_string(self._xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.timestep = float(m.opt.timestep)
+        self._steps = 0
+
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        self._arm_jnt = np.array([jid(f"J{i + 1}") for i in range(self.n_joints)])
+        arm_dof = np.array([m.jnt_dofadr[j] for j in self._arm_jnt])
+        arm_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in S.ARM_ACTUATORS])
+        self._base_qadr = np.array([m.jnt_qposadr[jid(n)] for n in S.BASE_JOINTS])
+        self._base_dof = np.array([m.jnt_dofadr[jid(n)] for n in S.BASE_JOINTS])
+        self._bq = [int(a) for a in self._base_qadr]
+        self._bd = [int(a) for a in self._base_dof]
+        self._base_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in S.BASE_ACTUATORS])
+        self._ba = [int(a) for a in self._base_act]
+        self._hinge_qadr = m.jnt_qposadr[jid(S.DOOR_HINGE)]
+        self._hinge_dof = m.jnt_dofadr[jid(S.DOOR_HINGE)]
+        self._knob_qadr = m.jnt_qposadr[jid(S.KNOB_JOINT)]
+        self._grasp_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, S.GRASP_EQ)
+        self._latch_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, S.LATCH_EQ)
+        self._gripper = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.GRIPPER_BODY)
+        self._knob_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.KNOB_BODY)
+        self._tcp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, S.TCP_SITE)
+        self._knob_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, S.KNOB_SITE)
+        self._base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.BASE_BODY)
+
+        seeds = np.random.SeedSequence(scenario.seed).spawn(3)
+        self._rng_torque, self._rng_odo, self._rng_vision = (np.random.default_rng(s) for s in seeds)
+        sc = scenario.sensors
+        brake_eq = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, e) for e in S.BRAKE_EQ])
+        self.joints = JointModules(
+            m, list(self.true_robot.joints), arm_dof, arm_act, brake_eq, counts,
+            limit_margin=sc.limit_switch_margin_rad, home_window=sc.home_window_rad,
+            velocity_window_steps=max(1, round(sc.velocity_window_s / self.timestep)),
+            torque_noise_std=sc.torque_noise_std_nm, rng=self._rng_torque)
+
+        # Base drive state: commands, the tracks' speeds (rate-limited), odometry.
+        self._cmd_v = self._cmd_w = 0.0
+        self._track_v = self._track_w = 0.0
+        self._meas_v = self._meas_w = 0.0
+        self._odo = np.zeros(3)
+        self._base_ref = np.array(self.start_pose, float)   # where the tracks would put the base (G)
+        self._odo_noise = (0.0, 0.0)
+        # Gripper / knob state.
+        self._grasped = False
+        self._roll = 0.0              # finger roll (rad) relative to the grasp
+        self._roll_target = 0.0
+        self._weld_ref: tuple[np.ndarray, np.ndarray] | None = None
+        self._closer = (scenario.door.closer_preload, scenario.door.closer_stiffness)
+
+        mujoco.mj_resetDataKeyframe(m, self.data, 0)
+        self.data.eq_active[self._grasp_eq] = 0
+        self.data.eq_active[self._latch_eq] = 1
+        mujoco.mj_forward(m, self.data)
+        self.joints.reset_history(self.data)
+        self.joints.sample(self.data)
+        self.truth = GroundTruth(self)
+
+    # -- time -------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return self._steps * self.timestep
+
+    def step(self, duration: float) -> None:
+        """Advance by `duration` seconds: an integer number of substeps, else ValueError."""
+        n = round(duration / self.timestep)
+        if duration < 0 or abs(n * self.timestep - duration) > 1e-9 * max(1.0, abs(duration)):
+            raise ValueError(f"step({duration!r}): not an integer number of {self.timestep} s substeps")
+        if n == 0:
+            return
+        if self._grasped:
+            self._calibrate_grasp()
+        self._draw_odometry_noise()
+        m, d = self.model, self.data
+        for _ in range(n):
+            self.joints.before_step(d)
+            self._base_drive()
+            self._door_and_knob()
+            mujoco.mj_step(m, d)
+            self.joints.after_step(d)
+            self._integrate_odometry()
+            self._steps += 1
+        self.joints.sample(d)
+        # poses (xpos, site_xpos) consistent with the integrated qpos, for the probes and vision;
+        # the efc_* arrays stay those of the last substep (the constraint forces that acted in it)
+        mujoco.mj_kinematics(m, d)
+
+    # -- joints -----------------------------------------------------------------------------
+    def set_joint_torque(self, i: int, torque: float) -> None:
+        """Motor torque at the joint output (N m), saturated to the joint's max_torque."""
+        self.joints.set_torque(self._check(i), torque)
+
+    def set_brake(self, i: int, engaged: bool) -> None:
+        self.joints.set_brake(self._check(i), engaged, self.data)
+
+    def brake_engaged(self, i: int) -> bool:
+        return bool(self.joints.brake[self._check(i)])
+
+    def joint_sensors(self, i: int) -> JointSensors:
+        return self.joints.read(self._check(i), self.data)
+
+    def set_arm_configuration(self, q) -> None:
+        """Teleport the arm's joints (initialisation only); velocities zero."""
+        q = np.asarray(q, float)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"expected {self.n_joints} joint angles, got shape {q.shape}")
+        d = self.data
+        d.qpos[self.joints.qadr] = q
+        d.qvel[self.joints.dof] = 0.0
+        d.qacc_warmstart[:] = 0.0
+        self.joints.relock_all(d)
+        mujoco.mj_forward(self.model, d)
+        self.joints.reset_history(d)
+        self.joints.sample(d)
+
+    def arm_configuration(self) -> np.ndarray:
+        """True joint angles (not quantised): for tests and probes."""
+        return self.data.qpos[self.joints.qadr].copy()
+
+    def _check(self, i: int) -> int:
+        if not 0 <= int(i) < self.n_joints:
+            raise IndexError(f"joint index {i} out of range 0..{self.n_joints - 1}")
+        return int(i)
+
+    # -- opening configurations ---------------------------------------------------------
+    def nominal_opening_configuration(self) -> np.ndarray:
+        """The paper's opening configuration for the scenario's knob height (q1 = q4 = q5 = 0, q3 = -q2).
+
+        From the nominal start pose it puts the TCP exactly on the grasp point;
+        with the scenario's start error it misses by that error.
+        """
+        return opening_configuration(self.robot, self.scenario.door.knob_height_m)
+
+    def grasp_configuration(self) -> np.ndarray:
+        """Joint angles putting the TCP on the (true) grasp point with the gripper along the door normal.
+
+        Exact inverse kinematics from the true base pose: the 'perfect vision' configuration.
+        """
+        d = self.data
+        p = self.truth.knob_in_O()
+        yaw = float(d.qpos[self._base_qadr[2]])
+        n_g = self.truth.door_normal()
+        n_o = _rot_z(yaw).T @ n_g
+        j5 = p + self.robot.gripper.length * n_o
+        l2 = float(np.linalg.norm(self.robot.joints[2].offset))
+        l3 = float(np.linalg.norm(self.robot.joints[3].offset))
+        q1 = math.atan2(j5[1], j5[0])
+        r = math.hypot(j5[0], j5[1])
+        z = j5[2] - self.robot.shoulder_height
+        c3 = (r * r + z * z - l2 * l2 - l3 * l3) / (2 * l2 * l3)
+        if not -1.0 <= c3 <= 1.0:
+            raise ValueError("the knob is out of the arm's reach from the current base pose")
+        q3 = -math.acos(c3)
+        q2 = math.atan2(z, r) - math.atan2(l3 * math.sin(q3), l2 + l3 * math.cos(q3))
+        q4 = -(q2 + q3)
+        q5 = _wrap(math.atan2(-n_o[1], -n_o[0]) - q1)
+        return np.array([q1, q2, q3, q4, q5])
+
+    # -- base -------------------------------------------------------------------------------
+    def set_base_velocity(self, speed: float, yaw_rate: float) -> None:
+        """Forward speed along the heading (m/s) and yaw rate (rad/s), clipped to the base's limits."""
+        b = self.robot.base
+        if not (math.isfinite(speed) and math.isfinite(yaw_rate)):
+            raise ValueError("base velocity command must be finite")
+        self._cmd_v = min(max(float(speed), -b.max_speed), b.max_speed)
+        self._cmd_w = min(max(float(yaw_rate), -b.max_yaw_rate), b.max_yaw_rate)
+
+    def base_odometry(self) -> tuple[float, float, float]:
+        """(x, y, yaw) of O in the odometry frame (the true start pose is (0, 0, 0))."""
+        return float(self._odo[0]), float(self._odo[1]), float(self._odo[2])
+
+    def base_speeds(self) -> tuple[float, float]:
+        """Measured forward speed and yaw rate (the tracks' encoders)."""
+        return float(self._meas_v), float(self._meas_w)
+
+    def _base_drive(self) -> None:
+        """Tracks: rate-limited speeds; the ground: a stiff PD anchor to the tracks' integrated pose.
+
+        Below the traction limits the base follows its tracks exactly (no slip,
+        no lateral motion); at a limit the force saturates and the anchor is
+        dragged along (the tracks slip, the odometry does not know).
+        """
+        b, pc, dt = self.robot.base, self.scenario.plant, self.timestep
+        dv = self._cmd_v - self._track_v
+        self._track_v += min(max(dv, -b.max_accel * dt), b.max_accel * dt)
+        dw = self._cmd_w - self._track_w
+        self._track_w += min(max(dw, -b.max_yaw_accel * dt), b.max_yaw_accel * dt)
+        ref = self._base_ref
+        ref[2] += self._track_w * dt
+        ref[0] += self._track_v * math.cos(ref[2]) * dt
+        ref[1] += self._track_v * math.sin(ref[2]) * dt
+        d = self.data
+        qpos, qvel = d.qpos, d.qvel
+        x, y, yaw = float(qpos[self._bq[0]]), float(qpos[self._bq[1]]), float(qpos[self._bq[2]])
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy, w = float(qvel[self._bd[0]]), float(qvel[self._bd[1]]), float(qvel[self._bd[2]])
+        v_long = vx * c + vy * s
+        v_lat = -vx * s + vy * c
+        ex, ey = ref[0] - x, ref[1] - y
+        e_long = ex * c + ey * s
+        e_lat = -ex * s + ey * c
+        e_yaw = ref[2] - yaw
+        F, T = pc.traction_force_n, pc.traction_torque_nm
+        # anti-windup: the anchor never pulls harder than the traction limit
+        lim, lim_w = F / BASE_KP, T / BASE_KPW
+        e_long_c = min(max(e_long, -lim), lim)
+        e_lat_c = min(max(e_lat, -lim), lim)
+        e_yaw_c = min(max(e_yaw, -lim_w), lim_w)
+        if e_long_c != e_long or e_lat_c != e_lat:
+            ref[0] = x + e_long_c * c - e_lat_c * s
+            ref[1] = y + e_long_c * s + e_lat_c * c
+        if e_yaw_c != e_yaw:
+            ref[2] = yaw + e_yaw_c
+        f_long = min(max(BASE_KP * e_long_c + BASE_KV * (self._track_v - v_long), -F), F)
+        f_lat = min(max(BASE_KP * e_lat_c - BASE_KV * v_lat, -F), F)
+        tq = min(max(BASE_KPW * e_yaw_c + BASE_KW * (self._track_w - w), -T), T)
+        ctrl, ba = d.ctrl, self._ba
+        ctrl[ba[0]] = f_long * c - f_lat * s
+        ctrl[ba[1]] = f_long * s + f_lat * c
+        ctrl[ba[2]] = tq
+
+    def _draw_odometry_noise(self) -> None:
+        o = self.scenario.odometry
+        if o.speed_noise_std > 0 or o.yaw_rate_noise_std > 0:
+            e = self._rng_odo.normal(0.0, 1.0, 2)
+            self._odo_noise = (o.speed_noise_std * e[0], o.yaw_rate_noise_std * e[1])
+
+    def _integrate_odometry(self) -> None:
+        o = self.scenario.odometry
+        moving = self._track_v != 0.0 or self._track_w != 0.0
+        nv, nw = self._odo_noise if moving else (0.0, 0.0)
+        self._meas_v = self._track_v * (1 + o.speed_scale_error) + nv
+        self._meas_w = self._track_w * (1 + o.yaw_rate_scale_error) + nw
+        dt = self.timestep
+        yaw_mid = self._odo[2] + 0.5 * self._meas_w * dt
+        self._odo[0] += self._meas_v * math.cos(yaw_mid) * dt
+        self._odo[1] += self._meas_v * math.sin(yaw_mid) * dt
+        self._odo[2] += self._meas_w * dt
+
+    # -- door, knob, grasp -----------------------------------------------------------------
+    def _door_and_knob(self) -> None:
+        d = self.data
+        preload, k = self._closer
+        if preload or k:
+            d.qfrc_applied[self._hinge_dof] = -(preload + k * d.qpos[self._hinge_qadr])
+        if self._grasped and self._roll != self._roll_target:
+            step = self.scenario.plant.knob_turn_rate * self.timestep
+            self._roll += min(max(self._roll_target - self._roll, -step), step)
+            self._set_weld_roll(self._roll)
+        knob = abs(d.qpos[self._knob_qadr])
+        thr = self.scenario.door.latch_threshold_rad
+        if d.eq_active[self._latch_eq]:
+            if knob >= thr:
+                d.eq_active[self._latch_eq] = 0
+        elif knob < thr and d.qpos[self._hinge_qadr] < 0.005:
+            d.eq_active[self._latch_eq] = 1          # the latch bolt springs back into a closed door
+
+    def _set_weld_roll(self, roll: float) -> None:
+        pos0, quat0 = self._weld_ref
+        qr = np.array([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, qr, quat0)
+        c, s = math.cos(roll), math.sin(roll)
+        rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        self.model.eq_data[self._grasp_eq, 3:6] = rx @ pos0
+        self.model.eq_data[self._grasp_eq, 6:10] = quat
+
+    def grasp_error(self) -> tuple[float, float]:
+        """(distance m, angle rad) between the TCP and the knob's grasp point / approach axis."""
+        d = self.data
+        dist = float(np.linalg.norm(d.site_xpos[self._tcp] - d.site_xpos[self._knob_site]))
+        gx = d.xmat[self._gripper].reshape(3, 3)[:, 0]
+        kx = d.xmat[self._knob_body].reshape(3, 3)[:, 0]
+        ang = float(math.acos(min(1.0, max(-1.0, float(gx @ kx)))))
+        return dist, ang
+
+    @property
+    def grasped(self) -> bool:
+        return self._grasped
+
+    def grasp(self) -> bool:
+        """Close the gripper on the knob: only within the scenario's tolerance.  Returns whether it grasped."""
+        if self._grasped:
+            return True
+        pc = self.scenario.plant
+        dist, ang = self.grasp_error()
+        if dist > pc.grasp_tolerance_m or ang > pc.grasp_tolerance_rad:
+            return False
+        d, m, e = self.data, self.model, self._grasp_eq
+        x1, x2 = d.xpos[self._gripper], d.xpos[self._knob_body]
+        R1 = d.xmat[self._gripper].reshape(3, 3)
+        relpos = R1.T @ (x2 - x1)
+        q1inv = np.zeros(4)
+        mujoco.mju_negQuat(q1inv, d.xquat[self._gripper])
+        relquat = np.zeros(4)
+        mujoco.mju_mulQuat(relquat, q1inv, d.xquat[self._knob_body])
+        m.eq_data[e, 0:3] = 0.0                    # anchor: the knob's origin (its grasp point)
+        m.eq_data[e, 3:6] = relpos
+        m.eq_data[e, 6:10] = relquat
+        self._weld_ref = (relpos.copy(), relquat.copy())
+        self._roll = self._roll_target = 0.0
+        d.eq_active[e] = 1
+        self._grasped = True
+        mujoco.mj_forward(m, d)          # the weld's rows exist now: calibrate its compliance
+        self._calibrate_grasp()
+        return True
+
+    def _calibrate_grasp(self) -> None:
+        """Set the weld's solref so that it acts as a pad of grasp_stiffness N/m and grasp_damping N s/m.
+
+        MuJoCo's soft constraint with direct solref (-k, -b) and constant impedance d
+        gives, at rest, a force k d^2 r / ((1 - d) A) for a violation r and
+        b d v / ((1 - d) A) for a violation speed v, A being the row's diagonal of
+        the inverse inertia (efc_diagA).  Solving for k, b with the current A of the
+        translational rows makes the grasp a spring-damper of the scenario's physical
+        stiffness, whatever the arm's configuration.  Re-done at every plant step.
+        """
+        d, m = self.data, self.model
+        nefc = d.nefc
+        rows = np.nonzero((d.efc_type[:nefc] == _EQUALITY)
+                          & (d.efc_id[:nefc] == self._grasp_eq))[0]
+        if rows.size < 3:
+            return
+        a = float(np.mean(d.efc_diagA[rows[:3]]))
+        imp = S.GRASP_IMPEDANCE
+        pc = self.scenario.plant
+        m.eq_solref[self._grasp_eq, 0] = -pc.grasp_stiffness * (1 - imp) * a / imp**2
+        m.eq_solref[self._grasp_eq, 1] = -pc.grasp_damping * (1 - imp) * a / imp
+
+    def release(self) -> None:
+        """Open the gripper."""
+        self.data.eq_active[self._grasp_eq] = 0
+        self._grasped = False
+        self._roll = self._roll_target = 0.0
+
+    def turn_knob(self, angle: float | None = None) -> None:
+        """Roll the gripper (and a grasped knob) to `angle` rad, default the robot's knob_turn_angle.
+
+        The roll is ramped at scenario.plant.knob_turn_rate; the latch withdraws
+        once |knob angle| passes the door's latch threshold.  Without a grasp the
+        fingers roll in the air and nothing happens to the door.
+        """
+        a = self.robot.gripper.knob_turn_angle if angle is None else float(angle)
+        self._roll_target = a
+
+    def release_knob(self) -> None:
+        """Roll back to 0: the knob's return spring follows (the latch re-engages only in a closed door)."""
+        self._roll_target = 0.0
+
+    @property
+    def knob_turned(self) -> bool:
+        return self._grasped and abs(self._roll_target) > 0 and abs(self._roll - self._roll_target) < 1e-9
+
+    # -- vision ---------------------------------------------------------------------------
+    def observe_knob(self) -> np.ndarray:
+        """The 'vision system': the knob's grasp point in O (current base pose), with scenario noise."""
+        p = self.truth.knob_in_O()
+        std = self.scenario.sensors.vision_noise_std_m
+        if std > 0:
+            p = p + self._rng_vision.normal(0.0, std, 3)
+        return p
+
+    # -- export -----------------------------------------------------------------------------
+    def mjcf(self) -> str:
+        """The scene's XML (the true, perturbed robot; keyframe 'start' = the start state)."""
+        return self._xml
