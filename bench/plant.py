@@ -6,6 +6,7 @@ Columns (runners), each on the same MuJoCo model and the same simulated span:
   mujoco  bare mj_step on the plant's model (no joint physics, no Python per substep)
   plant   Plant.step(period) with all five joints commanded and read every period
   plant_sub  the same, but one substep per Plant.step() call (as sim/emulator.py drives it)
+  firmware  the emulated module firmware in the loop: frames over python-can's virtual bus
 Add a runner to RUNNERS (name -> function(plant_factory, seconds, period) -> substeps)
 to put another column beside these (e.g. the emulated firmware in the loop).
 """
@@ -75,10 +76,56 @@ def run_plant_substep(factory: Callable[[], Plant], seconds: float, period: floa
     return n
 
 
+def run_firmware(factory: Callable[[], Plant], seconds: float, period: float) -> int:
+    """The emulated firmware in the loop: every period 5 COMMAND frames + SYNC over python-can's
+    virtual bus, decoded by the module firmware, which drives the plant substep by substep
+    and answers with 5 FEEDBACK frames that the host decodes (one thread, lockstep)."""
+    import can
+
+    from firmware_interface.bus import BusOwner
+    from firmware_interface.codec import Codec
+    from firmware_interface.types import JointCommand, Mode
+    from sim.emulator import Clock, Emulator
+
+    p = factory()
+    codec = Codec()
+    sim_bus = can.Bus(interface="virtual", channel="bench-plant-fw")
+    host_bus = can.Bus(interface="virtual", channel="bench-plant-fw")
+    try:
+        emu = Emulator(sim_bus, codec, p.robot, p, Clock.LOCKSTEP)
+        host = BusOwner(host_bus, codec, clock=lambda: p.time)
+
+        def pump() -> None:
+            while (m := sim_bus.recv(timeout=0)) is not None:
+                emu.handle(m)
+            host.poll()
+
+        for j in host.joints:
+            j.send_mode(Mode.ACTIVE)
+        pump()
+        q_hold = p.arm_configuration()
+        periods = round(seconds / period)
+        for k in range(periods):
+            frames = []
+            for i, j in enumerate(host.joints):
+                fb = j.feedback
+                q, qd = (q_hold[i], 0.0) if fb is None else (fb.position, fb.velocity)
+                tau = max(-100.0, min(100.0, 300.0 * (q_hold[i] - q) - 10.0 * qd))
+                frames.append(j.command_frame(JointCommand(Mode.ACTIVE, tau)))
+            frames.append(codec.sync(k, period))
+            host.send_cycle(frames)
+            pump()
+        return emu.stats.steps
+    finally:
+        sim_bus.shutdown()
+        host_bus.shutdown()
+
+
 RUNNERS: dict[str, Callable[[Callable[[], Plant], float, float], int]] = {
     "mujoco": run_mujoco,
     "plant": run_plant,
     "plant_sub": run_plant_substep,
+    "firmware": run_firmware,
 }
 
 

@@ -193,6 +193,7 @@ class JointFirmware(_Node):
         self._homing_started = 0.0
         self._last_position = 0.0
         self._reaction_damped = False
+        self._feedback_layout = codec.protocol.joint["FEEDBACK"]
 
     # Frames in ---------------------------------------------------------------
     def receive(self, d: Decoded, now: float) -> list[can.Message]:
@@ -369,10 +370,19 @@ class JointFirmware(_Node):
         """Feedback after a SYNC (every feedback_divider-th)."""
         if self.state is ModuleState.BOOT or not self._sync_due(counter):
             return []
-        fb = JointFeedback(s.position - self.position_offset, s.velocity, s.torque, s.limit_lower, s.limit_upper,
-                           s.home_switch, self.feedback_seq)
+        # A real sensor saturates at its range; so does the frame.
+        fb = JointFeedback(self._saturate("position", s.position - self.position_offset),
+                           self._saturate("velocity", s.velocity), self._saturate("torque", s.torque),
+                           s.limit_lower, s.limit_upper, s.home_switch, self.feedback_seq)
         self.feedback_seq = (self.feedback_seq + 1) % 32
         return [self.codec.feedback(self.node, fb)]
+
+    def _saturate(self, signal: str, value: float) -> float:
+        sig = self._feedback_layout.by_name[signal]
+        if value != value:          # NaN from a broken sensor: report the fault, send a neutral value
+            self._trip(Fault.ENCODER)
+            return 0.0
+        return min(max(value, sig.minimum), sig.maximum)
 
     def status(self) -> JointStatus:
         return JointStatus(self.state, self.mode, self.faults, self.brake, self.homed, self.heartbeat_counter,

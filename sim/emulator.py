@@ -99,6 +99,7 @@ class Emulator:
         self._thread: threading.Thread | None = None
         self._listen = {0, *self._by_node}
         self.kernel_filters = install_node_filters(bus, self._listen)
+        self._heartbeats()    # the nodes boot and announce themselves
 
     @property
     def now(self) -> float:

@@ -1,0 +1,123 @@
+"""The emulated robot on the bus: firmware in front of the MuJoCo plant."""
+import time
+
+import can
+import numpy as np
+import pytest
+
+from firmware_interface.bus import BusOwner
+from firmware_interface.codec import Codec
+from firmware_interface.types import Fault, JointCommand, Mode, ModuleState
+from mrr_hil.robot_description import load_robot
+from sim.emulator import Clock, Emulator
+from sim.plant import Plant
+from sim.scenario import load_scenario
+
+PERIOD = 0.002
+
+
+def _rig(channel, clock=Clock.LOCKSTEP):
+    robot, scenario = load_robot(), load_scenario()
+    plant = Plant(robot, scenario)
+    codec = Codec()
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    emu = Emulator(sim_bus, codec, robot, plant, clock)
+    host = BusOwner(host_bus, codec, clock=lambda: plant.time)
+    return plant, codec, emu, host, (sim_bus, host_bus)
+
+
+def _pump(emu, host):
+    while (m := emu.bus.recv(timeout=0)) is not None:
+        emu.handle(m)
+    host.poll()
+
+
+def _run(channel, torques, cycles=150):
+    """Lockstep: J1 active with the given torque profile; returns every frame the robot sent."""
+    plant, codec, emu, host, buses = _rig(channel)
+    spy = can.Bus(interface="virtual", channel=channel)
+    try:
+        host.joints[0].send_mode(Mode.ACTIVE)
+        _pump(emu, host)
+        for k in range(cycles):
+            host.send_cycle([codec.command(1, JointCommand(Mode.ACTIVE, torques(k))), codec.sync(k, PERIOD)])
+            _pump(emu, host)
+        frames = []
+        while (m := spy.recv(timeout=0)) is not None:
+            if m.arbitration_id >> 5 != 0 and m.arbitration_id & 31 in (2, 3, 5):
+                frames.append((m.arbitration_id, bytes(m.data)))
+        return frames, plant, host
+    finally:
+        spy.shutdown()
+        for b in buses:
+            b.shutdown()
+
+
+def test_lockstep_is_deterministic(virtual_channel):
+    a, plant_a, _ = _run(virtual_channel + "a", lambda k: 20.0 * np.sin(k * 0.05))
+    b, plant_b, _ = _run(virtual_channel + "b", lambda k: 20.0 * np.sin(k * 0.05))
+    assert len(a) > 150 and a == b
+    c, _, _ = _run(virtual_channel + "c", lambda k: 20.0 * np.sin(k * 0.05) + 1.0)
+    assert c != a
+
+
+def test_torque_through_the_firmware_turns_j1_the_way_the_model_says(virtual_channel):
+    frames, plant, host = _run(virtual_channel, lambda k: 5.0, cycles=100)
+    fb = host.joints[0].feedback
+    assert fb.position > 0.01 and fb.velocity > 0.0   # +z torque: J1 turns counter-clockwise
+    assert plant.arm_configuration()[0] == pytest.approx(fb.position, abs=1e-4)
+
+
+def test_watchdog_brakes_the_plant_joint(virtual_channel):
+    plant, codec, emu, host, buses = _rig(virtual_channel)
+    try:
+        host.joints[1].send_mode(Mode.POST_ACTIVE)
+        _pump(emu, host)
+        hold = plant.arm_configuration()[1]
+        # The gravity torque (what the sensor reads at rest) fed forward for a while, then nothing: the module must brake.
+        for k in range(30):
+            host.send_cycle([codec.command(2, JointCommand(Mode.POST_ACTIVE, 15.9)), codec.sync(k, PERIOD)])
+            _pump(emu, host)
+        assert emu.joints[1].state is ModuleState.READY
+        for k in range(30, 130):
+            host.send(codec.sync(k, PERIOD))
+            _pump(emu, host)
+        assert Fault.WATCHDOG in emu.joints[1].faults and emu.joints[1].mode is Mode.BRAKED
+        assert plant.brake_engaged(1)
+        q_braked = plant.arm_configuration()[1]
+        for k in range(130, 630):   # one more second: the brake holds the arm against gravity
+            host.send(codec.sync(k, PERIOD))
+            _pump(emu, host)
+        assert abs(plant.arm_configuration()[1] - q_braked) < 1e-3
+        assert abs(q_braked - hold) < 0.05
+    finally:
+        for b in buses:
+            b.shutdown()
+
+
+def test_idle_lockstep_runs_faster_than_real_time(virtual_channel):
+    plant, codec, emu, host, buses = _rig(virtual_channel)
+    try:
+        stats = emu.run_idle(1.0, PERIOD)
+        assert stats.sim_time_s == pytest.approx(1.0)
+        assert stats.steps == round(1.0 / plant.timestep)
+        assert stats.real_time_factor > 1.0
+    finally:
+        for b in buses:
+            b.shutdown()
+
+
+def test_realtime_clock_keeps_real_time(virtual_channel):
+    """The realtime plant paces itself by the wall clock: real-time factor 1.00 +- 0.02 over 10 s."""
+    plant, codec, emu, host, buses = _rig(virtual_channel, Clock.REALTIME)
+    try:
+        emu.start()
+        time.sleep(10.0)
+        emu.stop()
+        s = emu.stats
+        assert s.wall_time_s == pytest.approx(10.0, abs=0.5)
+        assert s.real_time_factor == pytest.approx(1.0, abs=0.02)
+    finally:
+        for b in buses:
+            b.shutdown()
