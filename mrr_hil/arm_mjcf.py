@@ -92,6 +92,6 @@ def arm_bodies(robot: RobotDescription, prefix: str = "", armature: np.ndarray |
 def fixed_base_arm_xml(robot: RobotDescription, timestep: float = 0.002) -> str:
     """A model of the arm alone on a fixed base at O: the host's dynamics engine."""
     return (
-        f'<mujoco model="{robot.name}-nominal">'
+        f'<mujoco model="{robot.name}-nominal"><compiler angle="radian"/>'
         f'<option timestep="{timestep}" gravity="0 0 -9.81" integrator="implicitfast"/>'
         f'<worldbody>{arm_bodies(robot)}</worldbody></mujoco>')

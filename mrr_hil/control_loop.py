@@ -1,0 +1,662 @@
+"""The fixed-rate control loop: read -> modes -> laws -> one batched write, every period.
+
+Each cycle:
+  1. wait for the absolute deadline (mrr_hil.pacing), take queued requests;
+  2. `hardware.read()`: feedback + heartbeat per joint, base odometry;
+  3. fold heartbeats into the per-joint modes (acknowledgements, timeouts,
+     faults); bumpless entry actions (POST_ACTIVE holds the angle it has,
+     ACTIVE starts its trajectory from where the joint is);
+  4. staleness: a joint (or the base) without a new feedback frame (seq) for
+     more than `stale_feedback_cycles` trips a safe stop;
+  5. each joint's torque by the law of its *acknowledged* mode;
+  6. `hardware.write()` once, for all joints and the base (this also feeds
+     every module's watchdog: commands go out every cycle, safe-stopped or not);
+  7. publish an immutable snapshot; record lateness / compute / CPU time.
+
+Exceptions inside a cycle are counted, recorded (type, message, cycle) and
+visible in snapshots; the cycle's commands fall back to the previous ones;
+`max_consecutive_errors` in a row trip a safe stop.  Safe stop: every joint
+is asked for `safe_stop_mode` (BRAKED by default), held by PD at its angle at
+the trip (with the brake requested) until the module acknowledges, the base
+is commanded to zero velocity; the reason is recorded and latched until
+`clear_safe_stop()` with fresh feedback.
+
+Thread model: the loop runs on its own thread and event loop (`start()`);
+other threads talk to it only through `submit()` (a lock-free deque drained
+at the start of each cycle; results through concurrent.futures.Future) and
+read `snapshot()` / `timing()` (immutable objects, published by reference).
+"""
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import math
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from firmware_interface.types import BaseCommand, BaseOdometry, JointCommand, Mode
+from mrr_hil.config import ControlConfig
+from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law
+from mrr_hil.dynamics import ArmDynamics
+from mrr_hil.friction import FrictionParams
+from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState
+from mrr_hil.joint_modes import HostMode, JointModeManager, ModeEvent, ModeTransitionError, PreparedSwitch
+from mrr_hil.pacing import CycleStats, LoopThread, LoopTiming, make_pacer
+from mrr_hil.robot_description import RobotDescription, load_robot
+from mrr_hil.trajectory import min_jerk
+
+
+# ------------------------------------------------------------------ requests
+@dataclass(frozen=True, slots=True)
+class SwitchModes:
+    """Perform a prepared switch; the future resolves when every module acknowledged."""
+
+    switch: PreparedSwitch
+
+
+@dataclass(frozen=True, slots=True)
+class MoveJoints:
+    """New goals for ACTIVE joints, planned from their current reference (bumpless)."""
+
+    goals: Mapping[int, float]
+    duration: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SetBaseVelocity:
+    speed: float
+    yaw_rate: float
+
+
+@dataclass(frozen=True, slots=True)
+class SetConstraintTorque:
+    """J_c^T lambda_d of eq. 39 for the active joints (None: unconstrained)."""
+
+    torque: tuple[float, ...] | None
+
+
+@dataclass(frozen=True, slots=True)
+class SafeStop:
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class ClearSafeStop:
+    pass
+
+
+# ------------------------------------------------------------------ snapshot
+@dataclass(frozen=True, slots=True)
+class LoopError:
+    cycle: int
+    where: str
+    error: str
+    traceback: str
+
+
+@dataclass(frozen=True, slots=True)
+class LoopSnapshot:
+    """The loop's state after a cycle (plain, immutable; safe to hand to any thread)."""
+
+    cycle: int
+    time: float                         # loop clock, s (cycle * period)
+    running: bool
+    q: tuple[float, ...]
+    qd: tuple[float, ...]
+    tau_measured: tuple[float, ...]
+    tau_command: tuple[float, ...]
+    q_reference: tuple[float, ...]      # ACTIVE: trajectory; POST_ACTIVE: hold; else q
+    modes: tuple[HostMode, ...]         # acknowledged
+    pending: tuple[tuple[int, str, int], ...]   # (joint, target, cycles left)
+    feedback_age: tuple[int, ...]       # cycles since the last new feedback frame
+    base: BaseOdometry | None
+    base_command: BaseCommand
+    safe_stopped: bool
+    safe_stop_reason: str | None
+    errors: int
+    last_error: LoopError | None
+    trajectory_end: tuple[float | None, ...]
+    friction_estimate: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+
+class ControlLoop:
+    """The host's control loop over one HardwareInterface."""
+
+    def __init__(self, hardware: HardwareInterface, robot: RobotDescription | None = None,
+                 config: ControlConfig | None = None, dynamics: ArmDynamics | None = None):
+        self.hw = hardware
+        self.robot = robot or load_robot()
+        self.cfg = config or ControlConfig()
+        self.cfg.check_against_robot(self.robot)
+        n = self.n = self.robot.n
+        if hardware.n_joints != n:
+            raise ValueError(f"hardware has {hardware.n_joints} joints, the robot {n}")
+        lc = self.cfg.loop
+        self.period = lc.period
+        self.dyn = dynamics or ArmDynamics(self.robot)
+        self.friction = FrictionParams.from_robot(self.robot)
+        self.max_torque = self.robot.array("max_torque") * self.cfg.torque_limit_scale
+        self.vmax = self.robot.array("max_velocity") * self.cfg.trajectory.velocity_scale
+        self.amax = np.asarray(self.cfg.trajectory.max_acceleration, float)
+        self.active_law = ActiveAdaptiveLaw(self.friction, self.cfg.active, self.max_torque,
+                                            self.robot.array("gear_ratio"))
+        self.kp = np.asarray(self.cfg.post_active.kp, float)
+        self.kd = np.asarray(self.cfg.post_active.kd, float)
+        self.modes = JointModeManager(n, max(1, math.ceil(lc.mode_ack_timeout_s / self.period)))
+        self.pacer = make_pacer(lc.pacing, self.period, lc.spin_us)
+        self.stats = CycleStats(lc.stats_window, lc.rate_hz)
+
+        self.q = np.zeros(n)
+        self.qd = np.zeros(n)
+        self.tau_meas = np.zeros(n)
+        self.tau_cmd = np.zeros(n)
+        self.q_hold = np.zeros(n)
+        self.q_ref = np.zeros(n)
+        self.qd_ref = np.zeros(n)
+        self.qdd_ref = np.zeros(n)
+        self._traj: list[tuple[Any, int] | None] = [None] * n
+        self._seq: list[int | None] = [None] * n
+        self._age = [0] * n
+        self._have_fb = [False] * n
+        self._base_seq: int | None = None
+        self._base_age = 0
+        self._have_base = False
+        self.base: BaseOdometry | None = None
+        self.base_cmd = BaseCommand(0.0, 0.0, True)
+        self.constraint_torque: np.ndarray | None = None
+
+        self.safe_stop_reason: str | None = None
+        self._q_safe = np.zeros(n)
+        self._safe_retry_cycle = 0
+        self.errors = 0
+        self._consecutive = 0
+        self.last_error: LoopError | None = None
+        self._errors_log: collections.deque[LoopError] = collections.deque(maxlen=lc.events_kept)
+        self._events: collections.deque[ModeEvent] = collections.deque(maxlen=lc.events_kept)
+        self._event_count = 0
+        self._requests: collections.deque = collections.deque()
+        self._switches: dict[int, tuple[concurrent.futures.Future, set[int], PreparedSwitch]] = {}
+        self._to_settle: list = []
+        self._fest: dict | None = None
+        self._fest_cycle = 0
+        self._last_commands: HardwareCommands | None = None
+        self._wrote = False
+        self._stop = False
+        self._running = False
+        self._thread: LoopThread | None = None
+        self._snapshot = self._make_snapshot(0, 0.0)
+
+    # =============================================================== thread-safe API
+    def submit(self, request) -> concurrent.futures.Future:
+        """Queue a request for the loop (any thread, never blocks); resolved by the loop."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self._requests.append((request, fut))
+        return fut
+
+    def prepare_switch(self, targets: Mapping[int, Mode], goals: Mapping[int, float] | None = None,
+                       duration: float | None = None) -> PreparedSwitch:
+        """Validate a mode switch against the latest acknowledged modes; raises ModeTransitionError."""
+        snap = self._snapshot
+        pending = {j: Mode[t] for j, t, _ in snap.pending}
+        return JointModeManager.prepare(targets, snap.modes, pending, goals, duration)
+
+    def switch_modes(self, targets: Mapping[int, Mode], goals: Mapping[int, float] | None = None,
+                     duration: float | None = None) -> concurrent.futures.Future:
+        """prepare_switch + submit.  The future's result is {joint: HostMode} once acknowledged."""
+        return self.submit(SwitchModes(self.prepare_switch(targets, goals, duration)))
+
+    def move_joints(self, goals: Mapping[int, float], duration: float | None = None) -> concurrent.futures.Future:
+        return self.submit(MoveJoints(dict(goals), duration))
+
+    def set_base_velocity(self, speed: float, yaw_rate: float) -> concurrent.futures.Future:
+        return self.submit(SetBaseVelocity(float(speed), float(yaw_rate)))
+
+    def set_constraint_torque(self, torque) -> concurrent.futures.Future:
+        return self.submit(SetConstraintTorque(None if torque is None else tuple(float(x) for x in torque)))
+
+    def safe_stop(self, reason: str) -> concurrent.futures.Future:
+        return self.submit(SafeStop(reason))
+
+    def clear_safe_stop(self) -> concurrent.futures.Future:
+        return self.submit(ClearSafeStop())
+
+    def snapshot(self) -> LoopSnapshot:
+        return self._snapshot
+
+    def timing(self) -> LoopTiming:
+        return self.stats.timing()
+
+    def events(self) -> list[ModeEvent]:
+        return list(self._events)
+
+    def errors_log(self) -> list[LoopError]:
+        return list(self._errors_log)
+
+    def request_stop(self) -> None:
+        self._stop = True
+
+    def start(self) -> LoopThread:
+        """Run the loop on a dedicated thread with its own precise event loop."""
+        lc = self.cfg.loop
+        self._thread = LoopThread("mrr-control", precise=True, timer_slack_ns=lc.timer_slack_ns,
+                                  realtime_priority=lc.realtime_priority)
+        self._thread.run(self.run)
+        return self._thread
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the loop thread (the last cycle brakes every joint and stops the base)."""
+        self._stop = True
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.alive:
+                self._thread.stop(timeout)
+
+    # =============================================================== the loop
+    async def run(self, cycles: int | None = None, safe_on_exit: bool = True) -> None:
+        """Run cycles on the current event loop until stopped (or `cycles` done)."""
+        self._stop = False
+        self._running = True
+        self.pacer.start(self.pacer.k)
+        done = 0
+        perf, cpu_clock = time.perf_counter, time.thread_time
+        try:
+            while not self._stop and (cycles is None or done < cycles):
+                lateness = await self.pacer.wait()
+                t_wake, c0 = perf(), cpu_clock()
+                await self._cycle_guarded()
+                self.stats.record(lateness, perf() - t_wake, cpu_clock() - c0)
+                over = self.pacer.end_cycle()
+                if over is not None:
+                    self.stats.record_overrun(*over)
+                done += 1
+        finally:
+            self._running = False
+            if safe_on_exit:
+                await self._exit_safely()
+            self._snapshot = self._make_snapshot(self.pacer.k, self.pacer.time)
+            self._flush_settled()
+
+    async def _cycle_guarded(self) -> None:
+        self._wrote = False
+        try:
+            await self._cycle()
+            self._consecutive = 0
+        except Exception as exc:   # counted, recorded and reacted to; never silent
+            self._record_error("cycle", exc)
+            if self._consecutive >= self.cfg.loop.max_consecutive_errors:
+                self._trip(f"{self._consecutive} consecutive loop errors, last: {type(exc).__name__}: {exc}")
+            if not self._wrote:
+                try:
+                    cmds = self._commands() if self.safe_stop_reason else self._last_commands
+                    if cmds is not None:
+                        await self.hw.write(cmds)
+                except Exception as exc2:
+                    self._record_error("fallback write", exc2, consecutive=False)
+                    try:   # last resort, computes nothing: brake everything, stop the base
+                        await self.hw.write(self._emergency_commands())
+                    except Exception as exc3:
+                        self._record_error("emergency write", exc3, consecutive=False)
+            self._snapshot = self._make_snapshot(self.pacer.k, self.pacer.time)
+            self._flush_settled()
+
+    def _emergency_commands(self) -> HardwareCommands:
+        cmds = []
+        for m in self.modes.modes:
+            mode = m.module_mode if m.module_mode is not None else Mode.DISABLED
+            cmds.append(JointCommand(mode, 0.0, 0.0, 0.0, True))
+        return HardwareCommands(cmds, BaseCommand(0.0, 0.0, True))
+
+    def _settle(self, fut: concurrent.futures.Future, result=None, exc: BaseException | None = None) -> None:
+        """Resolve a request's future after this cycle's snapshot is published (so a caller woken
+        by it sees a snapshot at least as new as the result)."""
+        self._to_settle.append((fut, result, exc))
+
+    def _flush_settled(self) -> None:
+        while self._to_settle:
+            fut, result, exc = self._to_settle.pop(0)
+            if fut.done():
+                continue
+            if exc is not None:
+                fut.set_exception(exc)
+            else:
+                fut.set_result(result)
+
+    def _record_error(self, where: str, exc: BaseException, consecutive: bool = True) -> None:
+        self.errors += 1
+        if consecutive:
+            self._consecutive += 1
+        err = LoopError(self.pacer.k, where, f"{type(exc).__name__}: {exc}",
+                        "".join(traceback.format_exception(exc, limit=6)))
+        self.last_error = err
+        self._errors_log.append(err)
+
+    async def _cycle(self) -> None:
+        cycle, t = self.pacer.k, self.pacer.time
+        await self._drain_requests(cycle, t)
+        state = await self.hw.read()
+        self._ingest(state)
+        self._handle_events(self.modes.update([r.status for r in state.joints], cycle), t)
+        self._check_staleness()
+        if self.safe_stop_reason is not None:
+            await self._keep_safe_requests(cycle)
+        cmds = self._commands(t)
+        await self.hw.write(cmds)
+        self._wrote = True
+        self._last_commands = cmds
+        self._snapshot = self._make_snapshot(cycle, t)
+        self._flush_settled()
+
+    # ----------------------------------------------------------- requests
+    async def _drain_requests(self, cycle: int, t: float) -> None:
+        while self._requests:
+            req, fut = self._requests.popleft()
+            try:
+                result = await self._apply(req, fut, cycle, t)
+            except Exception as exc:
+                self._settle(fut, exc=exc)
+                if not isinstance(exc, (ModeTransitionError, ValueError)):
+                    self._record_error(f"request {type(req).__name__}", exc, consecutive=False)
+                continue
+            if result is not _DEFERRED:
+                self._settle(fut, result)
+
+    async def _apply(self, req, fut, cycle: int, t: float):
+        if isinstance(req, SwitchModes):
+            if self.safe_stop_reason is not None:
+                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason}): clear it first")
+            issue = self.modes.perform(req.switch, cycle)
+            for j, m in issue:
+                await self.hw.request_mode(j, m)
+            self._log(ModeEvent(cycle, -1, "issued", HostMode.DISABLED,
+                                f"switch {req.switch.id}: " + ", ".join(f"J{j + 1}->{m.name}" for j, m in issue),
+                                req.switch.id))
+            waiting = {j for j, _ in issue}
+            # Goals for joints already ACTIVE (no switch needed) are planned now.
+            already = {j: g for j, g in req.switch.goals.items() if j not in waiting}
+            if already:
+                self._plan_from_reference(already, req.switch.duration, t)
+            if not waiting:
+                return {j: self.modes.modes[j] for j in req.switch.targets}
+            self._switches[req.switch.id] = (fut, waiting, req.switch)
+            return _DEFERRED
+        if isinstance(req, MoveJoints):
+            if self.safe_stop_reason is not None:
+                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
+            for j in req.goals:
+                if not 0 <= j < self.n or self.modes.modes[j] != HostMode.ACTIVE or j in self.modes.pending:
+                    state = self.modes.modes[j].name if 0 <= j < self.n else "?"
+                    raise ModeTransitionError(j, f"J{j + 1}: MoveJoints needs an ACTIVE joint (is {state})")
+            traj = self._plan_from_reference(req.goals, req.duration, t)
+            return traj.duration
+        if isinstance(req, SetBaseVelocity):
+            b = self.robot.base
+            if self.safe_stop_reason is not None:
+                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
+            self.base_cmd = BaseCommand(float(np.clip(req.speed, -b.max_speed, b.max_speed)),
+                                        float(np.clip(req.yaw_rate, -b.max_yaw_rate, b.max_yaw_rate)), True)
+            return (self.base_cmd.speed, self.base_cmd.yaw_rate)
+        if isinstance(req, SetConstraintTorque):
+            if req.torque is not None and len(req.torque) != self.n:
+                raise ValueError(f"constraint torque needs {self.n} values, got {len(req.torque)}")
+            self.constraint_torque = None if req.torque is None else np.asarray(req.torque, float)
+            return None
+        if isinstance(req, SafeStop):
+            self._trip(req.reason)
+            return self.safe_stop_reason
+        if isinstance(req, ClearSafeStop):
+            if self.safe_stop_reason is None:
+                return None
+            stale = self._stale_reason()
+            if stale:
+                raise ModeTransitionError(None, f"cannot clear the safe stop: {stale}")
+            self.safe_stop_reason = None
+            self.base_cmd = BaseCommand(0.0, 0.0, True)
+            for j in range(self.n):   # bumpless: every held joint keeps the angle it has
+                self.q_hold[j] = self.q[j]
+                self._traj[j] = None
+            return None
+        raise ValueError(f"unknown request {req!r}")
+
+    def _plan_from_reference(self, goals: Mapping[int, float], duration, t: float):
+        joints = sorted(goals)
+        idx = np.array(joints)
+        lo, hi = self.robot.lower[idx], self.robot.upper[idx]
+        q1 = np.array([goals[j] for j in joints], float)
+        if np.any(q1 < lo) or np.any(q1 > hi):
+            raise ValueError(f"goal {q1.tolist()} outside the joint limits for "
+                             f"{[f'J{j + 1}' for j in joints]}")
+        traj = min_jerk(self.q_ref[idx], q1, self.vmax[idx], self.amax[idx], v0=self.qd_ref[idx],
+                        a0=self.qdd_ref[idx], t0=t, min_duration=self.cfg.trajectory.min_duration,
+                        duration=duration)
+        for col, j in enumerate(joints):
+            self._traj[j] = (traj, col)
+        return traj
+
+    def _plan_from_measured(self, joints, goals: Mapping[int, float], duration, t: float) -> None:
+        joints = sorted(joints)
+        idx = np.array(joints)
+        q1 = np.array([goals.get(j, self.q[j]) for j in joints], float)
+        q1 = np.clip(q1, self.robot.lower[idx], self.robot.upper[idx])
+        traj = min_jerk(self.q[idx], q1, self.vmax[idx], self.amax[idx], v0=self.qd[idx], t0=t,
+                        min_duration=self.cfg.trajectory.min_duration, duration=duration)
+        for col, j in enumerate(joints):
+            self._traj[j] = (traj, col)
+        self.q_ref[idx], self.qd_ref[idx], self.qdd_ref[idx] = traj.sample(t)
+
+    # ----------------------------------------------------------- state
+    def _ingest(self, state: HardwareState) -> None:
+        for i, r in enumerate(state.joints):
+            fb = r.feedback
+            if fb is not None and (not self._have_fb[i] or fb.seq != self._seq[i]):
+                self._seq[i] = fb.seq
+                self._have_fb[i] = True
+                self._age[i] = 0
+                self.q[i] = fb.position
+                self.qd[i] = fb.velocity
+                self.tau_meas[i] = fb.torque
+            else:
+                self._age[i] += 1
+        b = state.base
+        if b is not None and (not self._have_base or b.seq != self._base_seq):
+            self._base_seq = b.seq
+            self._have_base = True
+            self._base_age = 0
+            self.base = b
+        else:
+            self._base_age += 1
+
+    def _stale_reason(self) -> str | None:
+        lc = self.cfg.loop
+        for i in range(self.n):
+            limit = lc.stale_feedback_cycles if self._have_fb[i] else lc.startup_grace_cycles
+            if self._age[i] > limit:
+                what = "no new feedback frame" if self._have_fb[i] else "no feedback ever received"
+                return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})"
+        if lc.require_base:
+            limit = lc.stale_base_cycles if self._have_base else lc.startup_grace_cycles
+            if self._base_age > limit:
+                return f"base odometry stale: no new frame for {self._base_age} cycles (limit {limit})"
+        return None
+
+    def _check_staleness(self) -> None:
+        if self.safe_stop_reason is None:
+            reason = self._stale_reason()
+            if reason:
+                self._trip(reason)
+
+    def _handle_events(self, events: list[ModeEvent], t: float) -> None:
+        entering_active: dict[int | None, tuple[PreparedSwitch | None, list[int]]] = {}
+        for ev in events:
+            self._log(ev)
+            j = ev.joint
+            entry = self._switches.get(ev.switch_id) if ev.switch_id is not None else None
+            if ev.kind == "entered":
+                if ev.mode == HostMode.POST_ACTIVE:
+                    self.q_hold[j] = self.q[j]
+                elif ev.mode == HostMode.ACTIVE:
+                    sw = entry[2] if entry is not None else None
+                    entering_active.setdefault(ev.switch_id, (sw, []))[1].append(j)
+                if ev.mode != HostMode.ACTIVE:
+                    self._traj[j] = None
+            if entry is not None:
+                fut, waiting, sw = entry
+                if ev.kind == "entered":
+                    waiting.discard(j)
+                    if not waiting:
+                        del self._switches[ev.switch_id]
+                        self._settle(fut, {k: self.modes.modes[k] for k in sw.targets})
+                elif ev.kind in ("timeout", "refused"):
+                    del self._switches[ev.switch_id]
+                    self._settle(fut, exc=ModeTransitionError(j, ev.message))
+            if ev.kind == "fault" and self.safe_stop_reason is None:
+                self._trip(ev.message)
+        for sw, joints in entering_active.values():
+            goals = dict(sw.goals) if sw is not None else {}
+            self._plan_from_measured(joints, goals, sw.duration if sw is not None else None, t)
+
+    def _log(self, ev: ModeEvent) -> None:
+        self._events.append(ev)
+        self._event_count += 1
+
+    # ----------------------------------------------------------- safe stop
+    def _trip(self, reason: str) -> None:
+        if self.safe_stop_reason is not None:
+            return
+        self.safe_stop_reason = reason
+        self._q_safe[:] = self.q
+        self.base_cmd = BaseCommand(0.0, 0.0, True)
+        self._safe_retry_cycle = -1
+        self._log(ModeEvent(self.pacer.k, -1, "safe_stop", HostMode.BRAKED, f"safe stop: {reason}"))
+        for sid, (fut, _, _) in list(self._switches.items()):
+            self._settle(fut, exc=ModeTransitionError(None, f"safe stop: {reason}"))
+        self._switches.clear()
+
+    async def _keep_safe_requests(self, cycle: int) -> None:
+        """(Re-)request the safe mode of every joint not in it, once per ack timeout."""
+        if cycle < self._safe_retry_cycle:
+            return
+        self._safe_retry_cycle = cycle + self.modes.ack_timeout_cycles
+        target = self.cfg.loop.safe_mode
+        for j in range(self.n):
+            cur = self.modes.modes[j]
+            if cur in (HostMode.of(target), HostMode.FAULT, HostMode.ESTOPPED):
+                continue
+            if target == Mode.POST_ACTIVE and cur in (HostMode.DISABLED, HostMode.BRAKED):
+                continue   # already not moving; holding them is not needed
+            p = self.modes.pending.get(j)
+            if p is not None and p.target == target:
+                continue
+            self.modes.perform(PreparedSwitch({j: target}), cycle, force=True)
+            await self.hw.request_mode(j, target)
+
+    async def _exit_safely(self) -> None:
+        if not self._have_fb[0] and self._last_commands is None:
+            return
+        try:
+            self._trip("control loop stopped")
+            await self._keep_safe_requests(self.pacer.k)
+            await self.hw.write(self._commands(self.pacer.time))
+        except Exception as exc:
+            self._record_error("exit", exc, consecutive=False)
+
+    # ----------------------------------------------------------- laws
+    def _commands(self, t: float | None = None) -> HardwareCommands:
+        t = self.pacer.time if t is None else t
+        n = self.n
+        q, qd = self.q, self.qd
+        modes = self.modes.modes
+        g = self.dyn.gravity(q)
+        tau = np.zeros(n)
+        cmds: list[JointCommand] = [None] * n  # type: ignore[list-item]
+        safe = self.safe_stop_reason is not None
+        active = np.array([m == HostMode.ACTIVE for m in modes]) & (not safe)
+        self.q_ref[:] = np.where(active, self.q_ref, q)
+        self.qd_ref[:] = np.where(active, self.qd_ref, qd)
+        self.qdd_ref[:] = np.where(active, self.qdd_ref, 0.0)
+        # References of active joints.
+        if active.any():
+            sampled: dict[int, tuple] = {}
+            for j in np.nonzero(active)[0]:
+                tr = self._traj[j]
+                if tr is None:
+                    self._plan_from_measured([j], {}, None, t)
+                    tr = self._traj[j]
+                traj, col = tr
+                key = id(traj)
+                if key not in sampled:
+                    sampled[key] = traj.sample(t)
+                p, v, a = sampled[key]
+                self.q_ref[j], self.qd_ref[j], self.qdd_ref[j] = p[col], v[col], a[col]
+            M = self.dyn.mass_matrix(q)
+            terms = self.active_law.compute(
+                q, qd, self.q_ref, self.qd_ref, self.qdd_ref, M,
+                lambda u: self.dyn.coriolis_times(q, qd, u), g, self.period, active=active,
+                tau_s=self.tau_meas, constraint_torque=self.constraint_torque)
+            tau = np.where(active, terms.tau, tau)
+        hold = passive = tau
+        if safe or HostMode.POST_ACTIVE in modes:
+            hold = post_active_law(q, qd, self._q_safe if safe else self.q_hold, self.kp, self.kd,
+                                   self.max_torque, g if self.cfg.post_active.gravity_ff or safe else None)
+        if HostMode.PASSIVE in modes:
+            passive = passive_law(qd, self.friction, self.cfg.passive, self.max_torque)
+            if self.cfg.passive.gravity_ff:
+                passive = np.clip(passive + g, -self.max_torque, self.max_torque)
+        brake_hold = self.cfg.post_active.brake
+        ql, qdl = q.tolist(), qd.tolist()
+        ref, vref = self.q_ref.tolist(), self.qd_ref.tolist()
+        taul, holdl, passl = tau.tolist(), hold.tolist(), passive.tolist()
+        qsafe, qhold = self._q_safe.tolist(), self.q_hold.tolist()
+        out = [0.0] * n
+        for j in range(n):
+            m = modes[j]
+            if m is HostMode.ACTIVE and not safe:
+                out[j] = taul[j]
+                cmds[j] = JointCommand(Mode.ACTIVE, taul[j], ref[j], vref[j])
+            elif safe and m in _HOLDABLE:
+                out[j] = holdl[j]
+                cmds[j] = JointCommand(m.module_mode, holdl[j], qsafe[j], 0.0, True)
+            elif m is HostMode.POST_ACTIVE:
+                out[j] = holdl[j]
+                cmds[j] = JointCommand(Mode.POST_ACTIVE, holdl[j], qhold[j], 0.0, brake_hold)
+                self.q_ref[j] = qhold[j]
+            elif m is HostMode.PASSIVE:
+                out[j] = passl[j]
+                cmds[j] = JointCommand(Mode.PASSIVE, passl[j], ql[j], qdl[j])
+            elif m is HostMode.BRAKED:
+                cmds[j] = JointCommand(Mode.BRAKED, 0.0, ql[j], 0.0, True)
+            elif m is HostMode.DISABLED:
+                cmds[j] = JointCommand(Mode.DISABLED, 0.0, ql[j], 0.0, safe)
+            else:   # FAULT / ESTOPPED: nothing to drive; keep the module's watchdog fed, brake asked
+                cmds[j] = JointCommand(Mode.DISABLED, 0.0, ql[j], 0.0, True)
+        tau = np.array(out)
+        self.tau_cmd = tau
+        base = BaseCommand(0.0, 0.0, True) if safe else self.base_cmd
+        return HardwareCommands(cmds, base)
+
+    # ----------------------------------------------------------- snapshot
+    def _friction_estimate(self, cycle: int) -> dict[str, tuple[float, ...]]:
+        # Refreshed every 50 cycles: it changes slowly and costs as much as the rest of the snapshot.
+        if self._fest is None or cycle - self._fest_cycle >= 50 or cycle < self._fest_cycle:
+            est = self.active_law.estimates
+            self._fest = {"viscous": tuple(est.viscous.tolist()), "f_c": tuple(est.f_c.tolist()),
+                          "f_s": tuple(est.f_s.tolist()), "f_tau": tuple(est.f_tau.tolist())}
+            self._fest_cycle = cycle
+        return self._fest
+
+    def _make_snapshot(self, cycle: int, t: float) -> LoopSnapshot:
+        pend = tuple((j, p.target.name, max(0, p.deadline_cycle - cycle)) for j, p in self.modes.pending.items())
+        ends = tuple(None if tr is None else float(tr[0].t_end) for tr in self._traj)
+        return LoopSnapshot(
+            cycle, t, self._running, tuple(self.q.tolist()), tuple(self.qd.tolist()),
+            tuple(self.tau_meas.tolist()), tuple(self.tau_cmd.tolist()), tuple(self.q_ref.tolist()),
+            tuple(self.modes.modes), pend, tuple(self._age), self.base, self.base_cmd,
+            self.safe_stop_reason is not None, self.safe_stop_reason, self.errors, self.last_error, ends,
+            self._friction_estimate(cycle))
+
+
+_DEFERRED = object()
+_HOLDABLE = (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)

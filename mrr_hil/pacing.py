@@ -1,0 +1,322 @@
+"""Pacing of the control loop: absolute deadlines, precise wake-ups, timing statistics.
+
+Why not plain `asyncio.sleep`: the default Linux event loop waits in
+epoll_wait, whose timeout is whole milliseconds (CPython rounds up), and the
+kernel adds its 50 us timer slack, so a 1 kHz loop paced by asyncio.sleep
+wakes 0.5-1 ms late at the median.  `RealtimePacer` instead
+
+1. runs on an event loop built on `selectors.SelectSelector` (select(2) takes
+   a timeval: microsecond timeouts), in a thread whose timer slack is set to
+   ~1 us with prctl(PR_SET_TIMERSLACK) (Python 3.11 has no os.timerfd_*);
+2. sleeps with `asyncio.sleep` (so the loop keeps serving callbacks, e.g. CAN
+   frames delivered by call_soon_threadsafe) until `spin` before the deadline;
+3. busy-waits on time.perf_counter for the last `spin` (default 250 us).
+
+Deadlines are absolute, t0 + k * period: lateness never accumulates.  A
+cycle that ends after the next deadline is an overrun (counted, the longest
+kept); deadlines already passed are skipped (counted as missed) and the loop
+resumes at the most recent one.
+
+`FreeRunningPacer` has no wall clock: the next cycle starts as soon as the
+previous one is done (the hardware's read() may await fresh plant feedback),
+for lockstep simulation faster than real time.  Both expose the loop's
+logical time k * period, so the controller is the same in both.
+"""
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import ctypes.util
+import os
+import selectors
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+PR_SET_TIMERSLACK = 29
+
+
+def set_thread_timer_slack(ns: int) -> bool:
+    """Set the calling thread's timer slack (Linux); False if unavailable."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(int(ns)), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def set_thread_realtime(priority: int) -> bool:
+    """SCHED_FIFO for the calling thread if permitted; False otherwise."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
+
+
+def precise_event_loop() -> asyncio.AbstractEventLoop:
+    """An event loop whose timers have microsecond resolution (select(2) based)."""
+    return asyncio.SelectorEventLoop(selectors.SelectSelector())
+
+
+# ------------------------------------------------------------------ stats
+def summarize(samples) -> dict[str, float]:
+    """p50 / p99 / max / mean of a sample array (same units); zeros if empty."""
+    a = np.asarray(samples, float)
+    if a.size == 0:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0, "mean": 0.0, "n": 0}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean()),
+            "n": int(a.size)}
+
+
+@dataclass(frozen=True, slots=True)
+class LoopTiming:
+    """Plain timing figures of the loop (microseconds; percentiles over the kept window)."""
+
+    cycles: int
+    rate_hz: float
+    lateness_us: dict[str, float]
+    compute_us: dict[str, float]        # wall time from wake-up to commands written
+    cpu_us: dict[str, float]            # time.thread_time per cycle
+    overruns: int
+    longest_overrun_us: float
+    missed_deadlines: int
+    max_lateness_us: float              # over the whole run, not just the window
+
+
+class CycleStats:
+    """Ring buffers of lateness / compute / CPU time per cycle, filled by the loop thread.
+
+    `timing()` may be called from any thread: it copies the buffers (a
+    sample being written concurrently is at worst one cycle stale).
+    """
+
+    def __init__(self, window: int = 65536, rate_hz: float = 0.0):
+        self.window = int(window)
+        self.rate_hz = rate_hz
+        self._late = np.zeros(self.window)
+        self._comp = np.zeros(self.window)
+        self._cpu = np.zeros(self.window)
+        self.cycles = 0
+        self.overruns = 0
+        self.longest_overrun = 0.0
+        self.missed = 0
+        self.max_lateness = 0.0
+
+    def record(self, lateness: float, compute: float, cpu: float) -> None:
+        i = self.cycles % self.window
+        self._late[i] = lateness
+        self._comp[i] = compute
+        self._cpu[i] = cpu
+        self.cycles += 1
+        if lateness > self.max_lateness:
+            self.max_lateness = lateness
+
+    def record_overrun(self, length: float, missed: int) -> None:
+        self.overruns += 1
+        self.missed += missed
+        if length > self.longest_overrun:
+            self.longest_overrun = length
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = min(self.cycles, self.window)
+        return self._late[:k].copy(), self._comp[:k].copy(), self._cpu[:k].copy()
+
+    def timing(self) -> LoopTiming:
+        late, comp, cpu = self.samples()
+        us = 1e6
+        return LoopTiming(self.cycles, self.rate_hz, summarize(late * us), summarize(comp * us),
+                          summarize(cpu * us), self.overruns, self.longest_overrun * us, self.missed,
+                          self.max_lateness * us)
+
+
+# ----------------------------------------------------------------- pacers
+class Pacer:
+    """Decides when the next cycle starts.  `time` is the loop's logical clock k * period."""
+
+    period: float
+    k: int = 0
+
+    @property
+    def time(self) -> float:
+        return self.k * self.period
+
+    def start(self, k0: int = 0) -> None:
+        """Begin pacing at cycle k0 (a restarted loop continues its logical clock)."""
+        raise NotImplementedError
+
+    async def wait(self) -> float:
+        """Wait for the current deadline; return the wake-up lateness (s)."""
+        raise NotImplementedError
+
+    def end_cycle(self) -> tuple[float, int] | None:
+        """Advance to the next deadline; (overrun length s, deadlines missed) if overran."""
+        raise NotImplementedError
+
+
+class RealtimePacer(Pacer):
+    def __init__(self, period: float, spin: float = 250e-6, clock: Callable[[], float] = time.perf_counter,
+                 sleep=asyncio.sleep):
+        self.period = float(period)
+        self.spin = float(spin)
+        self.clock = clock
+        self.sleep = sleep
+        self.t0 = 0.0
+        self.k = 0
+
+    def deadline(self, k: int | None = None) -> float:
+        return self.t0 + (self.k if k is None else k) * self.period
+
+    def start(self, k0: int = 0) -> None:
+        self.k = int(k0)
+        self.t0 = self.clock() + self.period - self.k * self.period
+
+    async def wait(self) -> float:
+        deadline = self.deadline()
+        remaining = deadline - self.clock()
+        if remaining > self.spin:
+            await self.sleep(remaining - self.spin)
+        else:
+            await self.sleep(0)          # always give the event loop its turn
+        while self.clock() < deadline:
+            pass
+        return self.clock() - deadline
+
+    def end_cycle(self) -> tuple[float, int] | None:
+        now = self.clock()
+        self.k += 1
+        nxt = self.deadline()
+        if now <= nxt:
+            return None
+        late = now - nxt
+        missed = int(late // self.period)
+        self.k += missed          # resume at the latest passed deadline: less than a period late
+        return late, missed
+
+
+class PlainAsyncioPacer(RealtimePacer):
+    """The baseline: absolute deadlines but plain asyncio.sleep all the way (no spin)."""
+
+    def __init__(self, period: float, clock: Callable[[], float] = time.perf_counter):
+        super().__init__(period, spin=0.0, clock=clock)
+
+    async def wait(self) -> float:
+        deadline = self.deadline()
+        remaining = deadline - self.clock()
+        await asyncio.sleep(max(remaining, 0.0))
+        return max(self.clock() - deadline, 0.0)
+
+
+class FreeRunningPacer(Pacer):
+    """No wall clock: each cycle starts when the previous has finished."""
+
+    def __init__(self, period: float):
+        self.period = float(period)
+        self.k = 0
+
+    def start(self, k0: int = 0) -> None:
+        self.k = int(k0)
+
+    async def wait(self) -> float:
+        await asyncio.sleep(0)
+        return 0.0
+
+    def end_cycle(self) -> None:
+        self.k += 1
+        return None
+
+
+def make_pacer(pacing: str, period: float, spin_us: float = 250.0) -> Pacer:
+    if pacing == "realtime":
+        return RealtimePacer(period, spin_us * 1e-6)
+    if pacing == "free":
+        return FreeRunningPacer(period)
+    if pacing == "plain":
+        return PlainAsyncioPacer(period)
+    raise ValueError(f"unknown pacing {pacing!r} (realtime | free | plain)")
+
+
+# ------------------------------------------------------------ the thread
+class LoopThread:
+    """A dedicated thread running its own (precise) event loop.
+
+    `run(coro_factory)` starts the thread and schedules coro_factory() on it;
+    `call_soon(fn, *args)` and `submit(coro)` are thread-safe; `stop()` cancels
+    the main task and joins.
+    """
+
+    def __init__(self, name: str = "mrr-control", precise: bool = True, timer_slack_ns: int | None = 1000,
+                 realtime_priority: int | None = None):
+        self.name = name
+        self.precise = precise
+        self.timer_slack_ns = timer_slack_ns
+        self.realtime_priority = realtime_priority
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._task: asyncio.Task | None = None
+        self._ready = threading.Event()
+        self.error: BaseException | None = None
+        self.timer_slack_set = False
+        self.realtime_set = False
+
+    def run(self, coro_factory) -> None:
+        if self._thread is not None:
+            raise RuntimeError(f"{self.name}: already started")
+
+        def main():
+            if self.timer_slack_ns:
+                self.timer_slack_set = set_thread_timer_slack(self.timer_slack_ns)
+            if self.realtime_priority:
+                self.realtime_set = set_thread_realtime(self.realtime_priority)
+            loop = precise_event_loop() if self.precise else asyncio.new_event_loop()
+            asyncio.set_event_loop(loop)
+            self.loop = loop
+            self._task = loop.create_task(coro_factory())
+            self._ready.set()
+            try:
+                loop.run_until_complete(self._task)
+            except asyncio.CancelledError:
+                pass
+            except BaseException as exc:   # recorded for the owner; the loop itself counts its own
+                self.error = exc
+            finally:
+                try:
+                    loop.run_until_complete(loop.shutdown_asyncgens())
+                finally:
+                    loop.close()
+
+        self._thread = threading.Thread(target=main, name=self.name, daemon=True)
+        self._thread.start()
+        self._ready.wait(5.0)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def call_soon(self, fn, *args) -> None:
+        if self.loop is None:
+            raise RuntimeError(f"{self.name}: not running")
+        self.loop.call_soon_threadsafe(fn, *args)
+
+    def submit(self, coro):
+        """Run a coroutine on the loop thread; returns a concurrent.futures.Future."""
+        if self.loop is None:
+            raise RuntimeError(f"{self.name}: not running")
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.loop is not None and self._task is not None and not self.loop.is_closed():
+            try:
+                self.loop.call_soon_threadsafe(self._task.cancel)
+            except RuntimeError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)

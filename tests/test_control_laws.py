@@ -1,0 +1,251 @@
+"""Control laws: closed-form cases, active tracking on the MuJoCo arm with eq. 2 friction,
+passive friction cancellation."""
+import mujoco
+import numpy as np
+import pytest
+
+from mrr_hil.arm_mjcf import fixed_base_arm_xml
+from mrr_hil.config import ActiveGains, ControlConfig, PassiveConfig
+from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law, regressor
+from mrr_hil.dynamics import ArmDynamics
+from mrr_hil.friction import FrictionParams, friction_torque
+from mrr_hil.robot_description import load_robot
+from mrr_hil.trajectory import min_jerk
+
+ROBOT = load_robot()
+DYN = ArmDynamics(ROBOT)
+NOM = FrictionParams.from_robot(ROBOT)
+MAXT = ROBOT.array("max_torque")
+GAMMA = ROBOT.array("gear_ratio")
+
+
+def make_law(**gains):
+    return ActiveAdaptiveLaw(NOM, ActiveGains(**gains), MAXT, GAMMA)
+
+
+# ---------------------------------------------------------------- closed form
+def test_active_at_rest_without_error_is_gravity():
+    q = np.array([0.2, 0.6, -0.6, 0.1, 0.3])
+    z = np.zeros(5)
+    law = make_law()
+    out = law.compute(q, z, q, z, z, DYN.mass_matrix(q), lambda u: DYN.coriolis_times(q, z, u),
+                      DYN.gravity(q), 0.002)
+    assert np.allclose(out.tau, DYN.gravity(q), atol=1e-12)
+    assert np.allclose(law.u_p, 0)
+
+
+def test_active_feedback_term_is_minus_kr_r():
+    q = np.array([0.2, 0.6, -0.6, 0.1, 0.3])
+    z = np.zeros(5)
+    law = make_law(adapt=False)
+    e = np.array([0.01, -0.02, 0.0, 0.03, 0.0])
+    out = law.compute(q + e, z, q, z, z, DYN.mass_matrix(q + e), lambda u: DYN.coriolis_times(q + e, z, u),
+                      DYN.gravity(q + e), 0.002)
+    lam = np.asarray(law.gains.lambda_)
+    M = DYN.mass_matrix(q + e)
+    expected = DYN.gravity(q + e) + M @ (-lam * 0) - law.k_r * lam * e
+    # u = -Lambda e (a velocity), udot = 0 at rest, C(q, 0) u = 0:
+    assert np.allclose(out.tau, expected, atol=1e-9)
+    assert np.allclose(out.r, lam * e)
+
+
+def test_active_constraint_and_sensor_terms():
+    q = np.zeros(5)
+    z = np.zeros(5)
+    law = make_law(use_torque_sensor=True)
+    g = DYN.gravity(q)
+    lam_term = np.array([1.0, 2.0, 0.0, 0.0, 0.5])
+    tau_s = np.array([10.0, 20.0, 0, 0, 0])
+    out = law.compute(q, z, q, z, z, DYN.mass_matrix(q), lambda u: 0 * u, g, 0.002,
+                      tau_s=tau_s, constraint_torque=lam_term)
+    assert np.allclose(out.tau, g + tau_s / GAMMA - lam_term)
+
+
+def test_active_inactive_joints_get_zero_and_clipping():
+    q = np.zeros(5)
+    z = np.zeros(5)
+    law = make_law(adapt=False)
+    active = np.array([True, False, True, False, False])
+    out = law.compute(q + 1.0, z, q, z, z, DYN.mass_matrix(q), lambda u: 0 * u, DYN.gravity(q), 0.002,
+                      active=active)
+    assert np.all(out.tau[~active] == 0)
+    assert np.all(np.abs(out.tau) <= MAXT)
+    assert out.saturated[0]
+
+
+def test_post_active_pd_closed_form():
+    q = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    qd = np.array([0.5, 0, -0.5, 0, 1.0])
+    hold = np.zeros(5)
+    kp, kd = np.full(5, 100.0), np.full(5, 10.0)
+    tau = post_active_law(q, qd, hold, kp, kd, np.full(5, 1e3))
+    assert np.allclose(tau, -kp * q - kd * qd)
+    assert np.all(np.abs(post_active_law(q, qd, hold, kp, kd, MAXT)) <= MAXT)
+    g = DYN.gravity(hold)
+    assert np.allclose(post_active_law(hold, np.zeros(5), hold, kp, kd, MAXT, gravity=g), g)
+    # the paper's printed sign (tau = +kp e) would push away from the hold: ours restores
+    assert np.all(post_active_law(hold + 0.01, np.zeros(5), hold, kp, kd, MAXT) < 0)
+
+
+def test_passive_returns_eq32_part():
+    cfg = PassiveConfig(kappa_c=0.0, kappa_s=0.5, kappa_b=0.9, v_eps=1e-6)
+    qd = np.array([0.3, -0.3, 0.0, 1.0, -1.0])
+    tau = passive_law(qd, NOM, cfg, MAXT)
+    expected = 0.5 * NOM.f_s * np.exp(-NOM.f_tau * qd**2) * np.sign(qd) + 0.9 * NOM.viscous * qd
+    assert np.allclose(tau, expected, atol=1e-6)
+
+
+def test_regressor_rows():
+    qd = np.array([0.1, -0.2, 0.0, 0.5, -1.0])
+    D = regressor(qd, NOM, 1e-9)
+    assert D.shape == (5, 4)
+    assert np.allclose(D[:, 0], qd)
+    rho = np.exp(-NOM.f_tau * qd**2)
+    assert np.allclose(D[:, 2], rho * np.sign(qd))
+    assert np.allclose(D[:, 3], -NOM.f_s * qd**2 * rho * np.sign(qd))
+
+
+# ---------------------------------------------------------------- plant
+class ArmPlant:
+    """The nominal MuJoCo arm + eq. 2 friction of a perturbed 'true' robot (test double)."""
+
+    def __init__(self, true: FrictionParams, dt=0.002, substeps=2):
+        self.m = mujoco.MjModel.from_xml_string(fixed_base_arm_xml(ROBOT, timestep=dt / substeps))
+        self.d = mujoco.MjData(self.m)
+        self.true = true
+        self.substeps = substeps
+        # Coulomb by MuJoCo's dry friction (handles sticking), viscous by implicit damping,
+        # the Stribeck excess as a smooth applied force.
+        # arm_mjcf emits the joint ranges without <compiler angle="radian"/>: MuJoCo reads them as
+        # degrees.  Restore the real limits for this plant.
+        self.m.jnt_range[:] = np.column_stack([ROBOT.lower, ROBOT.upper])
+        self.m.dof_frictionloss[:] = true.f_c
+        self.m.dof_damping[:] = true.viscous
+
+    def set(self, q, qd=None):
+        self.d.qpos[:] = q
+        self.d.qvel[:] = 0 if qd is None else qd
+        mujoco.mj_forward(self.m, self.d)
+
+    def step(self, tau, external=None):
+        for _ in range(self.substeps):
+            v = self.d.qvel
+            strib = self.true.f_s * np.exp(-self.true.f_tau * v**2) * np.tanh(v / 0.01)
+            self.d.qfrc_applied[:] = tau - strib + (0 if external is None else external)
+            mujoco.mj_step(self.m, self.d)
+
+    @property
+    def q(self):
+        return self.d.qpos.copy()
+
+    @property
+    def qd(self):
+        return self.d.qvel.copy()
+
+
+def run_tracking(law, plant, traj, seconds, dt=0.002):
+    errs = []
+    t = 0.0
+    while t < seconds:
+        q, qd = plant.q, plant.qd
+        qr, vr, ar = traj.sample(t)
+        out = law.compute(q, qd, qr, vr, ar, DYN.mass_matrix(q), lambda u: DYN.coriolis_times(q, qd, u),
+                          DYN.gravity(q), dt)
+        plant.step(out.tau)
+        errs.append(np.abs(q - qr))
+        t += dt
+    return np.array(errs)
+
+
+def test_active_tracks_trajectory_with_shrinking_error():
+    true = NOM.scaled(viscous=1.5, f_c=1.4, f_s=1.3)     # the plant is worse than the model
+    plant = ArmPlant(true)
+    q0 = np.array([0.0, 0.3, -0.3, 0.0, 0.0])
+    q1 = np.array([0.8, 0.7, -1.0, 0.4, -0.6])
+    plant.set(q0)
+    vmax = 0.5 * ROBOT.array("max_velocity")
+    # Out and back twice: the adaptation learns the friction on the first pass.
+    legs = [min_jerk(a, b, vmax, 2.0) for a, b in [(q0, q1), (q1, q0), (q0, q1), (q1, q0)]]
+    t0 = 0.0
+    segs = []
+    for leg in legs:
+        segs.append((t0, leg))
+        t0 += leg.duration + 0.3
+
+    class Seq:
+        def sample(self, t):
+            for start, leg in reversed(segs):
+                if t >= start:
+                    return leg.sample(t - start)
+            return segs[0][1].sample(0)
+
+    law = make_law()
+    errs = run_tracking(law, plant, Seq(), t0)
+    n = len(errs)
+    first = errs[: n // 4].max(axis=0)
+    last = errs[3 * n // 4:].max(axis=0)
+    assert np.all(errs.max(axis=0) < 0.05)          # bounded
+    assert np.all(last[:3] < first[:3])             # shrinking as the friction is learnt
+    assert errs[-50:].max() < 5e-3                   # settled at the end
+    est = law.estimates
+    assert np.all(est.f_c[:3] > NOM.f_c[:3])          # learnt that friction is higher
+
+
+def test_active_without_adaptation_tracks_worse():
+    true = NOM.scaled(viscous=1.5, f_c=1.4, f_s=1.3)
+    q0 = np.array([0.0, 0.3, -0.3, 0.0, 0.0])
+    q1 = np.array([0.8, 0.7, -1.0, 0.4, -0.6])
+    traj = min_jerk(q0, q1, 0.5 * ROBOT.array("max_velocity"), 2.0)
+    res = {}
+    for adapt in (False, True):
+        plant = ArmPlant(true)
+        plant.set(q0)
+        law = make_law(adapt=adapt, adapt_gain=(5.0, 60.0, 60.0, 0.0))
+        res[adapt] = run_tracking(law, plant, traj, traj.duration + 0.5)
+    assert res[True][-100:].mean() < res[False][-100:].mean()
+
+
+def test_passive_joint_friction_is_cancelled():
+    """J1 (vertical axis) pushed by a small external torque: compensated vs plain."""
+    cfg = ControlConfig().passive
+    push = np.array([2.3, 0, 0, 0, 0])       # just above J1's breakaway (f_c + f_s = 2.0 N m)
+    hold_q = np.array([0.0, 0.3, -0.3, 0.0, 0.0])
+    kp, kd = np.array(ControlConfig().post_active.kp), np.array(ControlConfig().post_active.kd)
+    travel, resistance = {}, {}
+    for compensate in (False, True):
+        plant = ArmPlant(NOM)
+        plant.set(hold_q)
+        res = []
+        for _ in range(500):                # 1 s
+            q, qd = plant.q, plant.qd
+            tau = post_active_law(q, qd, hold_q, kp, kd, MAXT, DYN.gravity(q))   # others held
+            tau[0] = passive_law(qd, NOM, cfg, MAXT)[0] if compensate else 0.0
+            plant.step(tau, external=push)
+            # resistance felt by the pusher: true friction minus the compensation
+            res.append(friction_torque(qd, NOM)[0] - tau[0])
+        travel[compensate] = plant.q[0] - hold_q[0]
+        resistance[compensate] = np.mean(np.abs(res[100:]))
+    assert travel[True] > 2 * travel[False] > 0
+    assert resistance[True] < 0.45 * resistance[False]
+
+
+# ---------------------------------------------------------------- trajectories
+def test_min_jerk_respects_limits_and_boundaries():
+    from mrr_hil.trajectory import Quintic
+    q0, q1 = np.array([0.0, 0.3, -0.3]), np.array([1.0, -0.2, 0.4])
+    vmax, amax = np.array([0.5, 0.6, 0.7]), np.array([1.0, 2.0, 2.0])
+    tr = min_jerk(q0, q1, vmax, amax, t0=2.0)
+    vp, ap = tr.peaks(401)
+    assert np.all(vp <= vmax * 1.01) and np.all(ap <= amax * 1.01)
+    assert np.isclose(vp[0], vmax[0], rtol=0.02)          # J1 (the longest move) hits its limit
+    p, v, a = tr.sample(2.0)
+    assert np.allclose(p, q0) and np.allclose(v, 0) and np.allclose(a, 0)
+    p, v, a = tr.sample(tr.t_end + 1)
+    assert np.allclose(p, q1) and np.allclose(v, 0)
+    # from a moving start (bumpless entry): initial velocity honoured, limits kept
+    tr = min_jerk(q0, q1, vmax, amax, v0=np.array([0.3, -0.2, 0.0]))
+    assert np.allclose(tr.sample(0.0)[1], [0.3, -0.2, 0.0])
+    vp, ap = tr.peaks(401)
+    assert np.all(vp <= vmax * 1.01) and np.all(ap <= amax * 1.01)
+    with pytest.raises(ValueError):
+        Quintic.between(q0, q1, 0.0)

@@ -1,0 +1,318 @@
+"""The control loop against an in-memory fake hardware (MuJoCo arm, lockstep)."""
+import asyncio
+import time
+
+import mujoco
+import numpy as np
+import pytest
+
+from firmware_interface.types import (BaseOdometry, Fault, JointFeedback, JointStatus, Mode, ModuleState)
+from mrr_hil.arm_mjcf import fixed_base_arm_xml
+from mrr_hil.config import ControlConfig, LoopConfig
+from mrr_hil.control_loop import ControlLoop
+from mrr_hil.dynamics import ArmDynamics
+from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
+from mrr_hil.joint_modes import HostMode, ModeTransitionError
+from mrr_hil.robot_description import load_robot
+
+ROBOT = load_robot()
+DYN = ArmDynamics(ROBOT)
+START = np.array([0.0, 0.4, -0.4, 0.0, 0.0])
+
+
+class FakeArm:
+    """Test double of the bus: a MuJoCo arm stepped once per write (lockstep), modules that
+    acknowledge mode requests after `ack_delay` cycles, brakes, seq counters, fault injection."""
+
+    def __init__(self, dt=0.002, ack_delay=2, q0=START):
+        self.m = mujoco.MjModel.from_xml_string(fixed_base_arm_xml(ROBOT, timestep=dt))
+        self.m.jnt_range[:] = np.column_stack([ROBOT.lower, ROBOT.upper])   # degrees bug in arm_mjcf
+        self.m.dof_damping[:] = ROBOT.viscous
+        self.d = mujoco.MjData(self.m)
+        self.d.qpos[:] = q0
+        mujoco.mj_forward(self.m, self.d)
+        self.modes = [Mode.DISABLED] * 5
+        self.ack_delay = ack_delay
+        self.scheduled: dict[int, tuple[int, Mode]] = {}
+        self.ignore: set[int] = set()
+        self.frozen: set[int] = set()
+        self.seq = [0] * 5
+        self.base_seq = 0
+        self.cycle = 0
+        self.writes: list[HardwareCommands] = []
+        self.refused = 0
+        self.requests: list[tuple[int, Mode]] = []
+        self.fail_reads = 0
+        self.brake_at = self.d.qpos.copy()
+        self.fault: dict[int, Fault] = {}
+
+    @property
+    def n_joints(self):
+        return 5
+
+    async def read(self):
+        if self.fail_reads:
+            self.fail_reads -= 1
+            raise RuntimeError("injected read failure")
+        joints = []
+        for i in range(5):
+            fb = JointFeedback(float(self.d.qpos[i]), float(self.d.qvel[i]), 0.0, seq=self.seq[i])
+            state = ModuleState.FAULT if i in self.fault else ModuleState.READY
+            joints.append(JointReading(fb, JointStatus(state, self.modes[i], self.fault.get(i, Fault.NONE))))
+        return HardwareState(joints, BaseOdometry(0.0, 0.0, 0.0, seq=self.base_seq))
+
+    async def write(self, commands: HardwareCommands):
+        self.writes.append(commands)
+        tau = np.zeros(5)
+        for i, c in enumerate(commands.joints):
+            if c.mode != self.modes[i]:
+                self.refused += 1
+                continue
+            if self.modes[i] in (Mode.BRAKED, Mode.DISABLED):
+                tau[i] = DYN.gravity(self.d.qpos)[i] - 5000 * (self.d.qpos[i] - self.brake_at[i]) \
+                    - 100 * self.d.qvel[i]
+            else:
+                tau[i] = c.torque
+        self.d.qfrc_applied[:] = tau
+        mujoco.mj_step(self.m, self.d)
+        self.cycle += 1
+        for j, (due, mode) in list(self.scheduled.items()):
+            if self.cycle >= due:
+                if mode in (Mode.BRAKED, Mode.DISABLED):
+                    self.brake_at[j] = self.d.qpos[j]
+                self.modes[j] = mode
+                del self.scheduled[j]
+        for i in range(5):
+            if i not in self.frozen:
+                self.seq[i] += 1
+        self.base_seq += 1
+
+    async def request_mode(self, joint, mode):
+        self.requests.append((joint, mode))
+        if joint not in self.ignore:
+            self.scheduled[joint] = (self.cycle + self.ack_delay, mode)
+
+
+def make_loop(fake, **loop_kw):
+    cfg = ControlConfig(loop=LoopConfig(pacing="free", **loop_kw))
+    return ControlLoop(fake, ROBOT, cfg, DYN)
+
+
+async def cycles(loop, n):
+    await loop.run(cycles=n, safe_on_exit=False)
+
+
+async def enable(loop):
+    fut = loop.switch_modes({j: Mode.POST_ACTIVE for j in range(5)})
+    await cycles(loop, 10)
+    assert fut.done() and fut.result() == {j: HostMode.POST_ACTIVE for j in range(5)}
+    return fut
+
+
+def test_fake_is_a_hardware_interface():
+    assert isinstance(FakeArm(), HardwareInterface)
+
+
+def test_enable_hold_then_active_move_bumpless():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    async def scenario():
+        await cycles(loop, 2)
+        assert loop.snapshot().modes == (HostMode.DISABLED,) * 5
+        await enable(loop)
+        q_entry = np.array(loop.snapshot().q)
+        await cycles(loop, 200)
+        snap = loop.snapshot()
+        assert np.allclose(snap.q, q_entry, atol=0.01)      # held where it was at the switch
+        goal = {0: 0.5, 1: 0.7}
+        fut = loop.switch_modes({0: Mode.ACTIVE, 1: Mode.ACTIVE}, goals=goal)
+        await cycles(loop, 1)
+        assert loop.snapshot().modes[0] == HostMode.POST_ACTIVE     # not acknowledged yet
+        await cycles(loop, 3)
+        assert fut.done(), fut
+        snap = loop.snapshot()
+        assert snap.modes[:2] == (HostMode.ACTIVE, HostMode.ACTIVE)
+        # bumpless: the reference starts where the joints are
+        assert np.allclose(snap.q_reference[:2], snap.q[:2], atol=2e-3)
+        await cycles(loop, 1500)
+        snap = loop.snapshot()
+        assert abs(snap.q[0] - 0.5) < 5e-3 and abs(snap.q[1] - 0.7) < 5e-3
+        fut = loop.move_joints({0: -0.2})
+        await cycles(loop, 1)
+        assert fut.result() > 0
+        await cycles(loop, 1500)
+        assert abs(loop.snapshot().q[0] + 0.2) < 5e-3
+        # POST_ACTIVE holds the angle at the switch
+        fut = loop.switch_modes({0: Mode.POST_ACTIVE})
+        await cycles(loop, 5)
+        assert loop.snapshot().q_reference[0] == pytest.approx(loop.snapshot().q[0], abs=2e-3)
+        assert loop.errors == 0 and not loop.snapshot().safe_stopped
+
+    asyncio.run(scenario())
+    assert fake.refused <= 6      # only the cycle or two around each acknowledgement
+
+
+def test_illegal_switch_refused_with_reason():
+    fake = FakeArm()
+    loop = make_loop(fake)
+    asyncio.run(cycles(loop, 2))
+    with pytest.raises(ModeTransitionError, match="DISABLED -> ACTIVE is not allowed"):
+        loop.prepare_switch({2: Mode.ACTIVE})
+    with pytest.raises(ModeTransitionError, match="needs an ACTIVE joint"):
+        fut = loop.move_joints({1: 0.3})
+        asyncio.run(cycles(loop, 1))
+        fut.result(0)
+
+
+def test_mode_request_times_out():
+    fake = FakeArm()
+    fake.ignore = {3}
+    loop = make_loop(fake, mode_ack_timeout_s=0.02)   # 10 cycles
+    fut = loop.switch_modes({j: Mode.POST_ACTIVE for j in range(5)})
+    asyncio.run(cycles(loop, 15))
+    with pytest.raises(ModeTransitionError, match="J4: switch to POST_ACTIVE not acknowledged"):
+        fut.result(0)
+    snap = loop.snapshot()
+    assert snap.modes[3] == HostMode.DISABLED and snap.modes[0] == HostMode.POST_ACTIVE
+    assert any(e.kind == "timeout" for e in loop.events())
+
+
+def test_stale_feedback_trips_safe_stop():
+    fake = FakeArm()
+    loop = make_loop(fake, stale_feedback_cycles=5)
+
+    async def scenario():
+        await enable(loop)
+        await cycles(loop, 20)
+        loop.set_base_velocity(0.2, 0.0)
+        loop.switch_modes({0: Mode.PASSIVE})
+        await cycles(loop, 5)
+        assert fake.writes[-1].base.speed == pytest.approx(0.2)
+        fake.frozen.add(2)
+        await cycles(loop, 6)
+        assert not loop.snapshot().safe_stopped          # 5 stale cycles are tolerated
+        await cycles(loop, 1)
+        snap = loop.snapshot()
+        assert snap.safe_stopped and "J3 feedback stale" in snap.safe_stop_reason
+        n_writes = len(fake.writes)
+        await cycles(loop, 10)
+        assert len(fake.writes) == n_writes + 10                      # watchdogs stay fed
+        last = fake.writes[-1]
+        assert last.base.speed == 0.0 and last.base.yaw_rate == 0.0   # base stopped
+        assert all(c.brake for c in last.joints)
+        assert {(j, Mode.BRAKED) for j in range(5)} <= set(fake.requests)
+        assert loop.snapshot().modes == (HostMode.BRAKED,) * 5
+        # requests are refused while safe-stopped; clearing needs fresh feedback
+        with pytest.raises(ModeTransitionError):
+            f = loop.set_base_velocity(0.1, 0)
+            await cycles(loop, 1)
+            f.result(0)
+        f = loop.clear_safe_stop()
+        await cycles(loop, 1)
+        with pytest.raises(ModeTransitionError, match="stale"):
+            f.result(0)
+        fake.frozen.clear()
+        await cycles(loop, 2)
+        f = loop.clear_safe_stop()
+        await cycles(loop, 2)
+        assert f.result(0) is None and not loop.snapshot().safe_stopped
+
+    asyncio.run(scenario())
+
+
+def test_module_fault_trips_safe_stop():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    async def scenario():
+        await enable(loop)
+        fake.fault[1] = Fault.OVER_TORQUE
+        await cycles(loop, 2)
+        snap = loop.snapshot()
+        assert snap.safe_stopped and "J2" in snap.safe_stop_reason and "OVER_TORQUE" in snap.safe_stop_reason
+        assert snap.modes[1] == HostMode.FAULT
+
+    asyncio.run(scenario())
+
+
+def test_exceptions_are_counted_not_swallowed():
+    fake = FakeArm()
+    loop = make_loop(fake, max_consecutive_errors=3)
+
+    async def scenario():
+        await enable(loop)
+        n = len(fake.writes)
+        fake.fail_reads = 1
+        await cycles(loop, 3)
+        assert loop.errors == 1 and "injected read failure" in loop.snapshot().last_error.error
+        assert len(fake.writes) == n + 3          # the failed cycle still wrote (previous commands)
+        assert not loop.snapshot().safe_stopped
+        fake.fail_reads = 3
+        await cycles(loop, 4)
+        snap = loop.snapshot()
+        assert loop.errors == 4 and snap.safe_stopped and "3 consecutive loop errors" in snap.safe_stop_reason
+        assert "RuntimeError" in loop.errors_log()[-1].traceback
+
+    asyncio.run(scenario())
+
+
+def test_failing_laws_still_feed_the_watchdog():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    async def scenario():
+        await enable(loop)
+        loop.safe_stop("operator")
+        await cycles(loop, 2)
+        broken = loop.dyn.gravity
+        loop.dyn.gravity = lambda q: (_ for _ in ()).throw(FloatingPointError("boom"))
+        n = len(fake.writes)
+        await cycles(loop, 3)
+        loop.dyn.gravity = broken
+        assert len(fake.writes) == n + 3                      # emergency commands went out
+        assert all(c.brake for c in fake.writes[-1].joints) and fake.writes[-1].base.speed == 0.0
+        kinds = [e.where for e in loop.errors_log()]
+        assert "cycle" in kinds and "fallback write" in kinds
+
+    asyncio.run(scenario())
+
+
+def test_passive_joint_gets_friction_feedforward():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    async def scenario():
+        await enable(loop)
+        loop.switch_modes({0: Mode.PASSIVE})
+        await cycles(loop, 5)
+        assert loop.snapshot().modes[0] == HostMode.PASSIVE
+        fake.d.qvel[0] = 0.3          # somebody pushes J1
+        await cycles(loop, 1)
+        cmd = fake.writes[-1].joints[0]
+        assert cmd.mode == Mode.PASSIVE and cmd.torque > 0.5
+
+    asyncio.run(scenario())
+
+
+def test_threaded_realtime_loop_api():
+    fake = FakeArm()
+    cfg = ControlConfig(loop=LoopConfig(rate_hz=500, pacing="realtime"))
+    loop = ControlLoop(fake, ROBOT, cfg, DYN)
+    thread = loop.start()
+    try:
+        fut = loop.switch_modes({j: Mode.POST_ACTIVE for j in range(5)})
+        assert fut.result(timeout=2.0) == {j: HostMode.POST_ACTIVE for j in range(5)}
+        fut = loop.switch_modes({4: Mode.ACTIVE}, goals={4: 0.3})
+        fut.result(timeout=2.0)
+        time.sleep(0.3)
+        snap = loop.snapshot()
+        assert snap.running and snap.cycle > 100 and snap.modes[4] == HostMode.ACTIVE
+        t = loop.timing()
+        assert t.cycles > 100 and t.lateness_us["n"] > 0 and t.cpu_us["mean"] > 0
+    finally:
+        loop.stop()
+    assert not thread.alive
+    snap = loop.snapshot()
+    assert not snap.running and snap.safe_stop_reason == "control loop stopped"
+    assert fake.writes[-1].base.speed == 0.0
