@@ -34,7 +34,7 @@ import math
 import time
 import traceback
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
@@ -77,6 +77,63 @@ class SetConstraintTorque:
     """J_c^T lambda_d of eq. 39 for the active joints (None: unconstrained)."""
 
     torque: tuple[float, ...] | None
+
+
+@dataclass(frozen=True, slots=True)
+class RunController:
+    """Install a per-cycle controller; the future resolves with what it finishes with."""
+
+    controller: "CycleController"
+
+
+@dataclass(frozen=True, slots=True)
+class CancelController:
+    reason: str = "cancelled"
+
+
+class ControllerCancelled(Exception):
+    """A per-cycle controller was removed before it finished."""
+
+
+class CycleController(Protocol):
+    """Code that must run every cycle, on the loop's thread, in the loop's time.
+
+    `update(loop, t)` runs after the feedback is read and before the laws;
+    it may call `loop.command_base()` and `loop.stream_reference()`, and reads
+    `loop.q`, `loop.qd`, `loop.base`, `loop.modes.modes`. It returns None to go
+    on, anything else to finish with that result; an exception fails it.
+    It must be quick: it shares the cycle's time budget.
+    """
+
+    def update(self, loop: "ControlLoop", t: float) -> Any: ...
+
+
+class _WaitUntil:
+    """Finish when predicate(loop) holds; fail after timeout_s of loop time."""
+
+    def __init__(self, predicate: Callable[["ControlLoop"], bool], timeout_s: float, what: str):
+        self.predicate, self.timeout_s, self.what = predicate, timeout_s, what
+        self.t0: float | None = None
+
+    def update(self, loop: "ControlLoop", t: float) -> Any:
+        if self.t0 is None:
+            self.t0 = t
+        if self.predicate(loop):
+            return t - self.t0
+        if t - self.t0 > self.timeout_s:
+            raise TimeoutError(f"{self.what}: not reached within {self.timeout_s:g} s")
+        return None
+
+
+class _Streamed:
+    """A reference set every cycle by a controller (sample() returns the latest)."""
+
+    def __init__(self, n: int, t: float):
+        self.p, self.v, self.a = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.t_end = t
+
+    def sample(self, t: float):
+        return self.p, self.v, self.a
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,6 +225,8 @@ class ControlLoop:
         self.base: BaseOdometry | None = None
         self.base_cmd = BaseCommand(0.0, 0.0, True)
         self.constraint_torque: np.ndarray | None = None
+        self._controller: tuple[CycleController, concurrent.futures.Future] | None = None
+        self._stream: _Streamed | None = None
 
         self.safe_stop_reason: str | None = None
         self._q_safe = np.zeros(n)
@@ -217,6 +276,38 @@ class ControlLoop:
 
     def set_constraint_torque(self, torque) -> concurrent.futures.Future:
         return self.submit(SetConstraintTorque(None if torque is None else tuple(float(x) for x in torque)))
+
+    def run_controller(self, controller: CycleController) -> concurrent.futures.Future:
+        """Run `controller` every cycle until it finishes (see CycleController)."""
+        return self.submit(RunController(controller))
+
+    def cancel_controller(self, reason: str = "cancelled") -> concurrent.futures.Future:
+        return self.submit(CancelController(reason))
+
+    def wait_until(self, predicate: Callable[["ControlLoop"], bool], timeout_s: float,
+                   what: str = "condition") -> concurrent.futures.Future:
+        """Resolve (with the loop time it took) once predicate(loop) holds on the loop's thread;
+        TimeoutError after timeout_s of loop time (simulated time in lockstep)."""
+        return self.run_controller(_WaitUntil(predicate, timeout_s, what))
+
+    # Loop-thread only: for CycleControllers.
+    def command_base(self, speed: float, yaw_rate: float) -> None:
+        b = self.robot.base
+        self.base_cmd = BaseCommand(float(np.clip(speed, -b.max_speed, b.max_speed)),
+                                    float(np.clip(yaw_rate, -b.max_yaw_rate, b.max_yaw_rate)), True)
+
+    def stream_reference(self, joint: int, q: float, qd: float = 0.0, qdd: float = 0.0) -> None:
+        """Set an ACTIVE joint's reference for this cycle (replaces its trajectory)."""
+        if self.modes.modes[joint] != HostMode.ACTIVE:
+            raise ModeTransitionError(joint, f"J{joint + 1}: a streamed reference needs an ACTIVE joint")
+        if not self.robot.lower[joint] <= q <= self.robot.upper[joint]:
+            raise ValueError(f"J{joint + 1}: reference {q:.4f} rad outside the joint limits")
+        if self._stream is None:
+            self._stream = _Streamed(self.n, self.pacer.time)
+        st = self._stream
+        st.p[joint], st.v[joint], st.a[joint] = q, qd, qdd
+        st.t_end = self.pacer.time
+        self._traj[joint] = (st, joint)
 
     def safe_stop(self, reason: str) -> concurrent.futures.Future:
         return self.submit(SafeStop(reason))
@@ -342,13 +433,39 @@ class ControlLoop:
         self._handle_events(self.modes.update([r.status for r in state.joints], cycle), t)
         self._check_staleness()
         if self.safe_stop_reason is not None:
+            self._end_controller(exc=ModeTransitionError(None, f"safe-stopped: {self.safe_stop_reason}"))
             await self._keep_safe_requests(cycle)
+        elif self._controller is not None:
+            self._run_controller(t)
         cmds = self._commands(t)
         await self.hw.write(cmds)
         self._wrote = True
         self._last_commands = cmds
         self._snapshot = self._make_snapshot(cycle, t)
         self._flush_settled()
+
+    def _run_controller(self, t: float) -> None:
+        ctrl, fut = self._controller
+        try:
+            result = ctrl.update(self, t)
+        except Exception as exc:    # the controller's failure is its future's, and the base stops
+            self._end_controller(exc=exc)
+            return
+        if result is not None:
+            self._end_controller(result=result)
+
+    def _end_controller(self, result=None, exc: BaseException | None = None) -> None:
+        if self._controller is None:
+            return
+        ctrl, fut = self._controller
+        self._controller = None
+        if exc is not None:
+            self.base_cmd = BaseCommand(0.0, 0.0, True)
+        if self._stream is not None:
+            # Streamed joints hold the last reference, at rest.
+            self._stream.v[:] = 0.0
+            self._stream.a[:] = 0.0
+        self._settle(fut, result, exc)
 
     # ----------------------------------------------------------- requests
     async def _drain_requests(self, cycle: int, t: float) -> None:
@@ -403,6 +520,16 @@ class ControlLoop:
             if req.torque is not None and len(req.torque) != self.n:
                 raise ValueError(f"constraint torque needs {self.n} values, got {len(req.torque)}")
             self.constraint_torque = None if req.torque is None else np.asarray(req.torque, float)
+            return None
+        if isinstance(req, RunController):
+            if self.safe_stop_reason is not None:
+                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
+            if self._controller is not None:
+                raise ValueError(f"a controller is already running: {type(self._controller[0]).__name__}")
+            self._controller = (req.controller, fut)
+            return _DEFERRED
+        if isinstance(req, CancelController):
+            self._end_controller(exc=ControllerCancelled(req.reason))
             return None
         if isinstance(req, SafeStop):
             self._trip(req.reason)

@@ -316,3 +316,77 @@ def test_threaded_realtime_loop_api():
     snap = loop.snapshot()
     assert not snap.running and snap.safe_stop_reason == "control loop stopped"
     assert fake.writes[-1].base.speed == 0.0
+
+
+class _Ramp:
+    """Streams J1 along a ramp and drives the base; finishes after `n` cycles."""
+
+    def __init__(self, n):
+        self.n, self.k, self.t0 = n, 0, None
+
+    def update(self, loop, t):
+        if self.t0 is None:
+            self.t0 = t
+        self.k += 1
+        loop.stream_reference(0, 0.2 * (t - self.t0), 0.2)
+        loop.command_base(0.1, 0.0)
+        return {"cycles": self.k} if self.k >= self.n else None
+
+
+def test_cycle_controller_streams_references_and_finishes():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    async def scenario():
+        await cycles(loop, 2)
+        await enable(loop)
+        fut = loop.switch_modes({0: Mode.ACTIVE})
+        await cycles(loop, 5)
+        assert fut.done()
+        run = loop.run_controller(_Ramp(500))
+        await cycles(loop, 200)
+        assert not run.done()
+        assert loop.snapshot().base_command.speed == pytest.approx(0.1)
+        q_ref = loop.snapshot().q_reference[0]
+        await cycles(loop, 400)
+        assert run.result() == {"cycles": 500}
+        assert loop.snapshot().q_reference[0] > q_ref
+        # A second controller can run once the first is done; waiting is a controller too.
+        wait = loop.wait_until(lambda lp: lp.q[0] > 0.1, timeout_s=5.0, what="J1 past 0.1 rad")
+        await cycles(loop, 50)
+        assert wait.done() and wait.result() >= 0.0
+
+    asyncio.run(scenario())
+
+
+def test_cycle_controller_failures_stop_the_base_and_are_reported():
+    fake = FakeArm()
+    loop = make_loop(fake)
+
+    class Boom:
+        def update(self, loop, t):
+            loop.command_base(0.2, 0.0)
+            raise RuntimeError("planner blew up")
+
+    async def scenario():
+        await cycles(loop, 2)
+        fut = loop.run_controller(Boom())
+        await cycles(loop, 3)
+        with pytest.raises(RuntimeError, match="planner blew up"):
+            fut.result()
+        assert loop.snapshot().base_command.speed == 0.0
+        timeout = loop.wait_until(lambda lp: False, timeout_s=0.1, what="never")
+        await cycles(loop, 100)
+        with pytest.raises(TimeoutError, match="never"):
+            timeout.result()
+        busy = loop.wait_until(lambda lp: False, timeout_s=100.0, what="never")
+        second = loop.run_controller(_Ramp(1))
+        await cycles(loop, 2)
+        with pytest.raises(ValueError, match="already running"):
+            second.result()
+        loop.safe_stop("operator")
+        await cycles(loop, 2)
+        with pytest.raises(ModeTransitionError, match="safe-stopped"):
+            busy.result()
+
+    asyncio.run(scenario())
