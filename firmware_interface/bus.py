@@ -299,6 +299,9 @@ class BusOwner:
         self.counters = BusCounters()
         self.last_error: str | None = None
         self.kernel_filters = False
+        # Called with every frame received (is_rx True) or sent, on the bus thread: keep them cheap
+        # (a CAN log tap hands frames to a writer thread).
+        self.taps: list[Callable[[can.Message], None]] = []
         if use_kernel_filters:
             self.apply_filters()
 
@@ -312,6 +315,8 @@ class BusOwner:
         stamp = self.clock() if stamp is None else stamp
         c = self.counters
         c.frames_in += 1
+        for tap in self.taps:
+            tap(msg)
         if msg.is_error_frame:
             c.error_frames += 1
             return
@@ -392,6 +397,11 @@ class BusOwner:
             self.last_error = f"send 0x{msg.arbitration_id:03x} failed: {exc}"
             return False
         self.counters.frames_out += 1
+        if self.taps:
+            msg.timestamp = time.time()
+            msg.is_rx = False
+            for tap in self.taps:
+                tap(msg)
         client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
         if client is not None:
             client.counters.frames_out += 1

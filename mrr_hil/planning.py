@@ -32,7 +32,12 @@ from scipy.optimize import brentq, minimize_scalar
 
 from mrr_hil.robot_description import RobotDescription
 
-PLANNERS = ("ellipse", "shortest")
+PLANNERS = ("arc", "shortest", "ellipse")
+# The base can drive the door only while the rod (J1 to J5) has a component along J5's
+# motion: |cos| of the angle between them is the transmission quality, 0 at a toggle
+# position, where the door stops following the base and may swing to the other branch.
+MIN_TRANSMISSION = 0.35
+ARC_BLEND = np.radians(20.0)      # the arc planner squares the arm to the leaf over this much opening
 
 #: How far the leaf extends beyond the grasp point (m): the knob sits a few
 #: centimetres from the free edge; this also serves as a collision margin.
@@ -606,7 +611,7 @@ def _check_plan_inputs(start_base_xy: np.ndarray, start_yaw: float, start_angle:
 
 
 def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw: float,
-                 target_angle: float = np.pi / 2, planner: str = "shortest",
+                 target_angle: float = np.pi / 2, planner: str = "arc",
                  start_angle: float = 0.0, n_steps: int | None = None,
                  joint_limits: tuple[float, float] = (2.6, 2.0),
                  turn_weight: float = 0.4) -> OpeningPlan:
@@ -632,7 +637,9 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
     J5 = j5_position(geometry, phi)
     j1_0 = _on_circle(J5[0], start, geometry.d15)
     ellipse = None
-    if planner == "shortest":
+    if planner == "arc":
+        J1 = _arc_path(geometry, phi, j1_0)
+    elif planner == "shortest":
         J1 = _shortest(geometry, phi, j1_0, start_yaw, joint_limits, turn_weight)
     else:
         ellipse = paper_ellipse(geometry, j1_0)
@@ -654,6 +661,37 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
         total_turning=float(abs(initial_turn) + np.sum(np.abs(np.diff(yaw)))),
         ellipse=ellipse,
     )
+
+
+def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray) -> np.ndarray:
+    """J1 keeps the rod along the leaf's normal: the arm pulls square to the door.
+
+    Then J1 runs on a circle about the hinge (radius sqrt(r^2 + (l_g + d15)^2)),
+    the transmission is r / dw ~ 1 all the way and q5 ~ 0. The rod's initial
+    direction (the start pose is what it is) is blended into the normal over the
+    first ARC_BLEND of opening.
+    """
+    J5 = j5_position(geometry, phi)
+    _, n = door_directions(geometry, phi)
+    rod0 = _angle(j1_0 - J5[0])
+    delta0 = float(_wrap(rod0 - _angle(n[0])))
+    w = np.clip(1.0 - (phi - phi[0]) / ARC_BLEND, 0.0, 1.0)
+    w = w * w * (3 - 2 * w)                       # smoothstep: no kink where the blend ends
+    ang = _angle(n) + delta0 * w
+    return J5 + geometry.d15 * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+def transmission(geometry: OpeningGeometry, phi: np.ndarray, base_xy: np.ndarray) -> np.ndarray:
+    """cos of the angle between the rod (J5 to J1) and J5's direction of motion as the door opens.
+
+    Positive: the base pulls the door open through the rod in tension. Near 0:
+    a toggle position (see MIN_TRANSMISSION).
+    """
+    phi = np.asarray(phi, dtype=float)
+    h = 1e-6
+    tangent = (j5_position(geometry, phi + h) - j5_position(geometry, phi - h)) / (2 * h)
+    rod = np.asarray(base_xy, dtype=float) - j5_position(geometry, phi)
+    return np.sum(_unit(tangent) * _unit(rod), axis=-1)
 
 
 # ----------------------------------------------------------------------------
@@ -735,6 +773,12 @@ def check_plan(plan: OpeningPlan, robot: RobotDescription, margin: float = JOINT
             raise PlanError(f"base collides with the door leaf at door angle {deg:.1f} deg: "
                             f"{-plan.clearance[k]:.3f} m of overlap", what="leaf",
                             phi=float(phi), excess=float(-plan.clearance[k]))
+        tr = float(transmission(g, phi, plan.base_xy[k]))
+        if abs(tr) < MIN_TRANSMISSION:
+            raise PlanError(f"the base path nears a toggle position at door angle {deg:.1f} deg: "
+                            f"the rod is {np.degrees(np.arccos(min(1.0, abs(tr)))):.0f} deg off the door's "
+                            f"motion (transmission {tr:+.2f}, needs |.| >= {MIN_TRANSMISSION})",
+                            what="transmission", phi=float(phi), excess=MIN_TRANSMISSION - abs(tr))
         if _rod_crosses_leaf(g, phi, plan.base_xy[k], plan.j5_xy[k]):
             raise PlanError(f"the arm passes through the door leaf at door angle {deg:.1f} deg",
                             what="arm", phi=float(phi), excess=0.0)

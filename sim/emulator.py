@@ -18,7 +18,7 @@ import enum
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol as TypingProtocol
+from typing import Any, Callable, Protocol as TypingProtocol
 
 import can
 
@@ -94,6 +94,8 @@ class Emulator:
         self._by_node = {fw.node: fw for fw in self.joints}
         self._by_node[self.base.node] = self.base
         self.stats = EmulatorStats()
+        # Ground-truth probes: called with the plant after every SYNC, on the emulator's thread.
+        self.probes: list[Callable[[Any], None]] = []
         self.last_error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -182,6 +184,8 @@ class Emulator:
         if self.clock is Clock.LOCKSTEP:
             self.advance(sync.period)
         self._emit_cycle(sync.counter)
+        for probe in self.probes:
+            probe(self.plant)
 
     def _emit_cycle(self, counter: int) -> None:
         # The base answers first: a host that has all five joints' feedback has the base's too.

@@ -6,9 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrr_hil.planning import (OpeningGeometry, PlanError, check_plan, check_workable_area,
+from mrr_hil.planning import (
+    OpeningGeometry, PlanError, check_plan, check_workable_area,
                               ellipse_constraint_violation, j5_position, knob_position,
-                              paper_ellipse, path_constraint_errors, plan_opening)
+                              paper_ellipse, path_constraint_errors, plan_opening, transmission)
 from mrr_hil.robot_description import load_robot
 
 ROBOT = load_robot()
@@ -27,7 +28,7 @@ def start_for(g: OpeningGeometry, alpha: float = 0.0) -> np.ndarray:
 def plans():
     g = geometry()
     start = start_for(g)
-    return {p: plan_opening(g, start, 0.0, np.pi / 2, p) for p in ("ellipse", "shortest")}
+    return {p: plan_opening(g, start, 0.0, np.pi / 2, p) for p in ("ellipse", "shortest", "arc")}
 
 
 def test_opening_configuration_numbers():
@@ -86,18 +87,37 @@ def test_heading_is_tangent_to_the_path(plans):
     assert np.any(p.direction < 0)                 # it backs away from the door
 
 
-def test_shortest_is_valid_and_shorter_than_ellipse(plans):
-    check_plan(plans["shortest"], ROBOT)
+def test_shortest_is_shorter_than_ellipse_but_meets_a_toggle(plans):
     e, s = plans["ellipse"], plans["shortest"]
     assert s.path_length < e.path_length
     assert s.total_turning < e.total_turning
     assert np.all(s.clearance >= 0)
+    # Its straight reverse line brings the rod across J5's motion near the end: a toggle
+    # position where the door stops following the base (seen in simulation: it swings back).
+    tr = transmission(s.geometry, s.phi, s.base_xy)
+    assert tr.min() < 0 < tr.max()
+    with pytest.raises(PlanError) as info:
+        check_plan(s, ROBOT)
+    assert info.value.what == "transmission" and "toggle" in str(info.value)
+
+
+def test_arc_keeps_the_arm_square_to_the_leaf_and_passes_every_check(plans):
+    a = plans["arc"]
+    check_plan(a, ROBOT)
+    g = a.geometry
+    assert transmission(g, a.phi, a.base_xy).min() > 0.95
+    # Rod length held (eq. 28), J5 on its circle (eq. 27), start where the base is.
+    err = path_constraint_errors(g, a.phi, a.base_xy, start_for(g))
+    assert err["rod_length"] < 1e-9 and err["j5_circle"] < 1e-9 and err["start"] < 1e-9
+    assert np.all(np.abs(a.q[:, 4]) < 0.1)          # q5 ~ 0: the gripper in line with the arm
+    radius = np.linalg.norm(a.base_xy, axis=1)
+    assert np.ptp(radius) < 1e-6                    # a circle about the hinge
 
 
 def test_paper_ellipse_plan_is_refused_naming_the_joint(plans):
     with pytest.raises(PlanError) as info:
         check_plan(plans["ellipse"], ROBOT)
-    assert info.value.what in ("J1", "J5", "leaf")
+    assert info.value.what in ("J1", "J5", "leaf", "transmission")
     assert info.value.what in str(info.value)
     assert "deg" in str(info.value) and info.value.excess > 0
 
@@ -168,7 +188,7 @@ def test_plan_from_a_partly_open_door():
     g = geometry()
     phi0 = np.radians(10)
     start = j5_position(g, phi0) - g.d15 * np.array([1.0, 0.0])
-    plan = plan_opening(g, start, 0.0, np.pi / 2, "shortest", start_angle=phi0)
+    plan = plan_opening(g, start, 0.0, np.pi / 2, "arc", start_angle=phi0)
     assert plan.phi[0] == pytest.approx(phi0)
     assert np.allclose(plan.base_xy[0], start)
     check_plan(plan, ROBOT)
@@ -206,16 +226,16 @@ def test_from_estimate_to_a_checked_plan():
         check_workable_area(g, np.array(est.base_xy), ROBOT, phi_now)
     j5 = j5_position(g, phi_now)
     start = j5 + g.d15 * (np.array(est.base_xy) - j5) / np.linalg.norm(np.array(est.base_xy) - j5)
-    plan = plan_opening(g, start, 0.0, np.pi / 2, "shortest", start_angle=phi_now)
+    plan = plan_opening(g, start, 0.0, np.pi / 2, "arc", start_angle=phi_now)
     check_plan(plan, ROBOT)
 
 
 @settings(max_examples=8, deadline=None, database=None)
 @given(r=st.floats(0.70, 0.95), h=st.floats(0.85, 1.10), side=st.sampled_from(["left", "right"]),
        alpha=st.floats(-0.2, 0.3), yaw0=st.floats(-0.3, 0.3))
-def test_shortest_plans_hold_the_constraint_and_pass_the_checks(r, h, side, alpha, yaw0):
+def test_arc_plans_hold_the_constraint_and_pass_the_checks(r, h, side, alpha, yaw0):
     g = geometry(side, r, h)
-    plan = plan_opening(g, start_for(g, alpha), yaw0, np.pi / 2, "shortest")
+    plan = plan_opening(g, start_for(g, alpha), yaw0, np.pi / 2, "arc")
     assert np.allclose(np.linalg.norm(plan.base_xy - plan.j5_xy, axis=1), g.d15, atol=1e-9, rtol=0)
     assert np.allclose(plan.base_xy[0], start_for(g, alpha), atol=1e-12)
     check_plan(plan, ROBOT)

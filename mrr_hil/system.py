@@ -1,0 +1,136 @@
+"""The whole host on one bus: bus owner, hardware interface, control loop, and
+(optionally) the emulated robot in the same process.
+
+    sim="realtime": python-can's virtual bus (or vcan) with the emulated robot
+                    pacing itself by the wall clock; the loop paced in real time.
+    sim="lockstep": the emulated robot advances one period per SYNC; the loop
+                    runs free, as fast as the plant answers (tests, sweeps).
+    sim="none":     whatever is on the bus: `mrr-hil sim` elsewhere, or the robot.
+"""
+from __future__ import annotations
+
+import enum
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from firmware_interface.bus import BusConfig, BusOwner, make_bus, robot_cycle_load
+from firmware_interface.codec import Codec
+from firmware_interface.types import Fault
+from mrr_hil.can_hardware import CanHardware
+from mrr_hil.config import ControlConfig, LoopConfig
+from mrr_hil.control_loop import ControlLoop
+from mrr_hil.robot_description import RobotDescription, load_robot
+
+BASE_DIVIDER = 10   # the base is commanded and reports every 10th cycle
+
+
+class SimMode(str, enum.Enum):
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+    NONE = "none"
+
+
+class SystemSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    bus: BusConfig = Field(default_factory=BusConfig)
+    sim: SimMode = SimMode.REALTIME
+    scenario: Path | None = Field(None, description="scenario TOML for the emulated robot")
+    robot: Path | None = Field(None, description="robot description TOML (default: the packaged one)")
+    rate_hz: float = Field(500.0, ge=10, le=4000, description="control rate")
+    watchdog_s: float = Field(0.05, gt=0, le=10, description="the modules' command watchdog")
+    liveness_timeout_s: float = Field(0.5, gt=0, le=60, description="heartbeat age after which a node is dead")
+
+
+class System:
+    """Everything the service drives, built from settings; start() and stop() it."""
+
+    def __init__(self, settings: SystemSettings | None = None, robot: RobotDescription | None = None,
+                 scenario: Any = None):
+        self.settings = s = settings or SystemSettings()
+        self.robot = robot or load_robot(s.robot)
+        # Refused here, before anything opens, if the bus cannot carry the cycle.
+        self.bus_load = robot_cycle_load(s.bus, s.rate_hz, self.robot.n, BASE_DIVIDER)
+        self.codec = Codec(joint_nodes=self.robot.protocol_node_ids, base_node=self.robot.base_node_id, fd=s.bus.fd)
+        self.plant = None
+        self.emulator = None
+        self.scenario = None
+        self._buses = []
+        lockstep = s.sim is SimMode.LOCKSTEP
+        if s.sim is not SimMode.NONE:
+            self._build_sim(scenario)
+        host_bus = make_bus(s.bus)
+        self._buses.append(host_bus)
+        self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
+        period = 1.0 / s.rate_hz
+        self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=BASE_DIVIDER)
+        cfg = ControlConfig(loop=LoopConfig(rate_hz=s.rate_hz, pacing="free" if lockstep else "realtime"))
+        self.loop = ControlLoop(self.hardware, self.robot, cfg)
+        self.estop_latched = False
+        self.estop_reason: str | None = None
+        self._estop_lock = threading.Lock()
+        self.started_at: float | None = None
+        self.phase = "idle"     # the running task's phase, for probes and telemetry
+
+    def _build_sim(self, scenario) -> None:
+        from sim.emulator import Clock, Emulator
+        from sim.plant import Plant
+        from sim.scenario import load_scenario
+        s = self.settings
+        self.scenario = scenario if scenario is not None else load_scenario(s.scenario)
+        self.plant = Plant(self.robot, self.scenario)
+        sim_bus = make_bus(s.bus)
+        self._buses.append(sim_bus)
+        clock = Clock.LOCKSTEP if s.sim is SimMode.LOCKSTEP else Clock.REALTIME
+        self.emulator = Emulator(sim_bus, self.codec, self.robot, self.plant, clock,
+                                 watchdog_timeout=s.watchdog_s, base_feedback_divider=BASE_DIVIDER)
+
+    @property
+    def lockstep(self) -> bool:
+        return self.settings.sim is SimMode.LOCKSTEP
+
+    def start(self) -> "System":
+        if self.emulator is not None:
+            self.emulator.start()
+        self.loop.start()
+        self.started_at = time.time()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop (its last cycle brakes every joint and stops the base), then the robot."""
+        self.loop.stop()
+        if self.emulator is not None:
+            self.emulator.stop()
+        for b in self._buses:
+            try:
+                b.shutdown()
+            except Exception:   # shutting down; the bus may already be gone
+                pass
+        self._buses.clear()
+
+    # E-stop: straight onto the bus from the caller's thread, then the loop's own latch.
+    def estop(self, reason: str = "operator") -> None:
+        with self._estop_lock:
+            self.owner.estop(0)
+            self.estop_latched = True
+            self.estop_reason = reason
+        self.loop.safe_stop(f"e-stop: {reason}")
+
+    def estop_reset(self) -> None:
+        with self._estop_lock:
+            self.owner.estop_clear()
+            for j in self.owner.joints:
+                j.clear_faults(Fault(0xFFFF))
+            self.owner.base.clear_faults(Fault(0xFFFF))
+            self.estop_latched = False
+            self.estop_reason = None
+
+    def __enter__(self) -> "System":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
