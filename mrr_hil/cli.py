@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -16,6 +17,12 @@ def _parser() -> argparse.ArgumentParser:
                        description="Run the emulated robot: one CAN node per joint module and one for the base.")
     sim_command.add_arguments(s)
     s.set_defaults(func=sim_command.main)
+    from mrr_hil import open_door_command
+    o = sub.add_parser("open-door", help="open the door in lockstep simulation through the bus",
+                       description="Run the open-door task on the emulated robot (lockstep, through the CAN "
+                                   "protocol on python-can's virtual bus) and report what the plant measured.")
+    open_door_command.add_arguments(o)
+    o.set_defaults(func=open_door_command.main)
     b = sub.add_parser("bus-load", help="worst-case bus load of the control cycle at a rate",
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
     b.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
@@ -24,7 +31,97 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--data-bitrate", type=int, default=5_000_000, help="FD data bitrate, bit/s")
     b.add_argument("--max-load", type=float, default=0.70, help="the highest load accepted (fraction)")
     b.set_defaults(func=_bus_load)
+    for name, help_, desc in (
+            ("serve", "run the HTTP service (API + control loop + emulated robot by default)",
+             "Run the service: the HTTP API on HOST:PORT, the control loop, and (unless --sim none) the emulated "
+             "robot in the same process.  Every option can also come from the environment (MRR_HIL_BUS, "
+             "MRR_HIL_PORT, ...) or a TOML config file (--config / MRR_HIL_CONFIG); the command line wins, then "
+             "the environment, then the file.  Default: python-can's virtual bus, the emulated robot in real "
+             "time, 127.0.0.1:8000."),
+            ("run", "serve with the defaults (what `make run` starts); takes the same options",
+             "Alias of `serve`: the service on its embedded default (virtual bus, emulated robot in real time, "
+             "127.0.0.1:8000); the same options as `serve`.")):
+        sv = sub.add_parser(name, help=help_, description=desc)
+        _serve_arguments(sv)
+        sv.set_defaults(func=_serve)
     return p
+
+
+def _serve_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus and robot")
+    g.add_argument("--bus", metavar="INTERFACE", help="python-can interface: virtual (in-process, the default), "
+                   "socketcan (vcan0/can0), or any other python-can interface  [MRR_HIL_BUS]")
+    g.add_argument("--channel", help="CAN channel: vcan0, can0, or the virtual bus' name (default mrr-hil)  "
+                   "[MRR_HIL_CHANNEL]")
+    g.add_argument("--fd", action="store_const", const=True, default=None, help="CAN FD frames  [MRR_HIL_FD]")
+    g.add_argument("--bitrate", type=int, help="nominal bitrate for the load model, bit/s (default 1000000)  "
+                   "[MRR_HIL_BITRATE]")
+    g.add_argument("--sim", choices=["realtime", "lockstep", "none"],
+                   help="the emulated robot: realtime (paced by the wall clock, the default), lockstep (one period "
+                   "per cycle, faster than real time: tests), none (a real robot, or `mrr-hil sim` elsewhere on "
+                   "the bus)  [MRR_HIL_SIM]")
+    g.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML of the emulated robot (door, "
+                   "hinge, knob; default: the packaged one)  [MRR_HIL_SCENARIO]")
+    g.add_argument("--robot", type=Path, metavar="FILE", help="robot description TOML (default: the packaged one)"
+                   "  [MRR_HIL_ROBOT]")
+    g.add_argument("--rate", dest="rate_hz", type=float, metavar="HZ", help="control rate, Hz (default 500)  "
+                   "[MRR_HIL_RATE_HZ]")
+    h = p.add_argument_group("HTTP and records")
+    h.add_argument("--host", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes the robot to your "
+                   "network: set a token you trust first)  [MRR_HIL_HOST]")
+    h.add_argument("--port", type=int, help="TCP port (default 8000)  [MRR_HIL_PORT]")
+    h.add_argument("--data-dir", type=Path, metavar="DIR", help="task records (SQLite), CAN logs, telemetry and "
+                   "the generated API token (default ~/.local/share/mrr-hil)  [MRR_HIL_DATA_DIR]")
+    h.add_argument("--config", type=Path, metavar="FILE", help="TOML config file with the same settings "
+                   "(lower-case names, e.g. port = 8080)  [MRR_HIL_CONFIG]")
+    h.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
+                   help="server log level (default info)")
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+
+    import uvicorn
+    from pydantic import ValidationError
+
+    from api.app import create_app
+    from mrr_hil.service import Service
+    from mrr_hil.settings import ServiceSettings
+
+    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "host", "port", "data_dir")
+    try:
+        settings = ServiceSettings.load(args.config, **{k: getattr(args, k) for k in keys})
+    except (ValidationError, FileNotFoundError, ValueError) as exc:
+        print(f"mrr-hil {args.command}: bad settings: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        service = Service(settings)
+    except Exception as exc:
+        print(f"mrr-hil {args.command}: cannot start: {exc}", file=sys.stderr)
+        return 1
+    tok = service.token
+    if tok.generated:
+        print(f"Generated the API token (stored in {tok.path}, mode 0600; shown only this once):\n\n"
+              f"    {tok.value}\n\n    export TOKEN={tok.value}\n", file=sys.stderr, flush=True)
+    else:
+        print(f"API token: from {tok.source}", file=sys.stderr, flush=True)
+    print(f"mrr-hil: bus {settings.bus}:{settings.channel}, sim {settings.sim.value}, records in {settings.data_dir}; "
+          f"API on http://{settings.host}:{settings.port} (docs: /docs)", file=sys.stderr, flush=True)
+    try:
+        service.build()            # the bus and the robot, before anything listens
+    except Exception as exc:
+        print(f"mrr-hil {args.command}: cannot start: {exc}", file=sys.stderr)
+        return 1
+    app = create_app(service)
+    server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                                           lifespan="on", timeout_graceful_shutdown=15))
+    try:
+        server.run()
+    except Exception as exc:   # e.g. the bus cannot be opened: said once, plainly
+        print(f"mrr-hil {args.command}: {exc}", file=sys.stderr)
+        return 1
+    return 0 if server.started else 1
 
 
 def _bus_load(args: argparse.Namespace) -> int:

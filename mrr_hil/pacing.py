@@ -27,8 +27,10 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
+import gc
 import os
 import selectors
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -60,6 +62,60 @@ def set_thread_realtime(priority: int) -> bool:
 def precise_event_loop() -> asyncio.AbstractEventLoop:
     """An event loop whose timers have microsecond resolution (select(2) based)."""
     return asyncio.SelectorEventLoop(selectors.SelectSelector())
+
+
+def set_thread_affinity(cpus) -> bool:
+    """Pin the calling thread to `cpus` (an int or a set of ints); False if unavailable."""
+    try:
+        os.sched_setaffinity(0, {cpus} if isinstance(cpus, int) else set(cpus))
+        return True
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
+GC_MODES = ("default", "freeze", "idle")
+
+
+class IdleCollector:
+    """Python's cyclic GC moved out of the cycles (gc_mode "idle").
+
+    With the collector disabled (gc.disable() is process-wide), the pacer calls
+    `step()` when the loop has time to spare before its next deadline; it runs
+    the collection CPython would have run by now (the oldest generation whose
+    count is over its threshold), at most one per call.  Objects alive after
+    start-up are frozen (gc.freeze()), so even a full collection only scans
+    what was allocated since: measured 24-39 ms for a full collection of the
+    service with the emulated robot (~90k objects), ~10 us after the freeze.
+    """
+
+    def __init__(self):
+        self.collections = [0, 0, 0]
+        self.longest = 0.0                 # s, the longest collection step() ran
+
+    def due(self) -> int | None:
+        counts, thresholds = gc.get_count(), gc.get_threshold()
+        for g in (2, 1, 0):
+            if thresholds[g] and counts[g] >= thresholds[g]:
+                return g
+        return None
+
+    def step(self) -> int | None:
+        g = self.due()
+        if g is None:
+            return None
+        t = time.perf_counter()
+        gc.collect(g)
+        self.longest = max(self.longest, time.perf_counter() - t)
+        self.collections[g] += 1
+        return g
+
+
+_thread_state = threading.local()
+
+
+def thread_idle_hook() -> Callable[[], object] | None:
+    """The idle-time work of the LoopThread the caller runs on (None elsewhere)."""
+    return getattr(_thread_state, "idle", None)
 
 
 # ------------------------------------------------------------------ stats
@@ -159,12 +215,19 @@ class Pacer:
 
 
 class RealtimePacer(Pacer):
+    """Sleep until `spin` before the deadline, then busy-wait.  Idle-time work (`idle`, or the
+    LoopThread's hook, e.g. its IdleCollector) runs first when at least `spin + idle_margin`
+    remain before the deadline, so it never delays a wake-up it has room for."""
+
     def __init__(self, period: float, spin: float = 250e-6, clock: Callable[[], float] = time.perf_counter,
-                 sleep=asyncio.sleep):
+                 sleep=asyncio.sleep, idle: Callable[[], object] | None = None, idle_margin: float = 300e-6):
         self.period = float(period)
         self.spin = float(spin)
         self.clock = clock
         self.sleep = sleep
+        self.idle = idle
+        self.idle_margin = float(idle_margin)
+        self.idle_runs = 0
         self.t0 = 0.0
         self.k = 0
 
@@ -178,6 +241,12 @@ class RealtimePacer(Pacer):
     async def wait(self) -> float:
         deadline = self.deadline()
         remaining = deadline - self.clock()
+        if remaining > self.spin + self.idle_margin:
+            idle = self.idle or thread_idle_hook()
+            if idle is not None:
+                idle()
+                self.idle_runs += 1
+                remaining = deadline - self.clock()
         if remaining > self.spin:
             await self.sleep(remaining - self.spin)
         else:
@@ -247,14 +316,36 @@ class LoopThread:
     `run(coro_factory)` starts the thread and schedules coro_factory() on it;
     `call_soon(fn, *args)` and `submit(coro)` are thread-safe; `stop()` cancels
     the main task and joins.
+
+    What the thread sets up for itself before the loop starts (each one's
+    measured effect is in docs/control.md, "Timing"):
+
+    - `timer_slack_ns`: prctl(PR_SET_TIMERSLACK) for this thread;
+    - `realtime_priority`: SCHED_FIFO for this thread, if permitted;
+    - `cpu`: pin this thread to that CPU (os.sched_setaffinity);
+    - `gc_mode`: "default" leaves Python's collector alone; "freeze" collects
+      once and freezes everything alive after start-up (gc.freeze()), so later
+      full collections are ~10 us instead of 24-39 ms; "idle" also disables
+      the automatic collector and runs the due collection in the loop's idle
+      time (IdleCollector via the pacer's idle hook).  Undone at exit;
+    - `switch_interval`: sys.setswitchinterval while the loop runs (process
+      wide; restored at exit).  Python's default 5 ms is how long this thread,
+      woken for its deadline, may wait for the GIL held by another Python
+      thread (e.g. the emulated robot's) before CPython forces a hand-over.
     """
 
     def __init__(self, name: str = "mrr-control", precise: bool = True, timer_slack_ns: int | None = 1000,
-                 realtime_priority: int | None = None):
+                 realtime_priority: int | None = None, cpu: int | None = None, gc_mode: str = "idle",
+                 switch_interval: float | None = 200e-6):
+        if gc_mode not in GC_MODES:
+            raise ValueError(f"unknown gc_mode {gc_mode!r} ({' | '.join(GC_MODES)})")
         self.name = name
         self.precise = precise
         self.timer_slack_ns = timer_slack_ns
         self.realtime_priority = realtime_priority
+        self.cpu = cpu
+        self.gc_mode = gc_mode
+        self.switch_interval = switch_interval
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._task: asyncio.Task | None = None
@@ -262,16 +353,47 @@ class LoopThread:
         self.error: BaseException | None = None
         self.timer_slack_set = False
         self.realtime_set = False
+        self.affinity_set = False
+        self.collector: IdleCollector | None = None
+        self.native_id: int | None = None
+
+    def _setup(self) -> Callable[[], None]:
+        """Per-thread and process-wide settings; returns what undoes the process-wide ones."""
+        undo: list[Callable[[], None]] = []
+        if self.timer_slack_ns:
+            self.timer_slack_set = set_thread_timer_slack(self.timer_slack_ns)
+        if self.realtime_priority:
+            self.realtime_set = set_thread_realtime(self.realtime_priority)
+        if self.cpu is not None:
+            self.affinity_set = set_thread_affinity(self.cpu)
+        if self.switch_interval:
+            old = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval)
+            undo.append(lambda: sys.setswitchinterval(old))
+        if self.gc_mode in ("freeze", "idle"):
+            gc.collect()
+            gc.freeze()
+            undo.append(gc.unfreeze)
+        if self.gc_mode == "idle":
+            was_enabled = gc.isenabled()
+            gc.disable()
+            self.collector = IdleCollector()
+            _thread_state.idle = self.collector.step
+            undo.append(lambda: gc.enable() if was_enabled else None)
+
+        def restore():
+            _thread_state.idle = None
+            for fn in reversed(undo):
+                fn()
+        return restore
 
     def run(self, coro_factory) -> None:
         if self._thread is not None:
             raise RuntimeError(f"{self.name}: already started")
 
         def main():
-            if self.timer_slack_ns:
-                self.timer_slack_set = set_thread_timer_slack(self.timer_slack_ns)
-            if self.realtime_priority:
-                self.realtime_set = set_thread_realtime(self.realtime_priority)
+            self.native_id = threading.get_native_id()
+            restore = self._setup()
             loop = precise_event_loop() if self.precise else asyncio.new_event_loop()
             asyncio.set_event_loop(loop)
             self.loop = loop
@@ -288,6 +410,7 @@ class LoopThread:
                     loop.run_until_complete(loop.shutdown_asyncgens())
                 finally:
                     loop.close()
+                    restore()
 
         self._thread = threading.Thread(target=main, name=self.name, daemon=True)
         self._thread.start()

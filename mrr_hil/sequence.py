@@ -21,6 +21,7 @@ base stopped and every joint holding (braked if holding fails).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -192,13 +193,12 @@ class OpenDoor:
             raise SequenceError(self.phase, f"{what}: {exc}") from exc
         return await self._await(fut, what)
 
-    async def _move(self, goals: dict[int, float], what: str, tol: float = 0.01, timeout_s: float = 20.0):
-        fut = self.loop.move_joints(goals, None)
-        await self._await(fut, what)
-        idx = list(goals)
-        target = np.array([goals[j] for j in idx])
-        await self._wait(lambda lp: float(np.max(np.abs(lp.q[idx] - target))) < tol and
-                         float(np.max(np.abs(lp.qd[idx]))) < 0.05, timeout_s, what)
+    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float = 0.003, timeout_s: float = 20.0):
+        """Move ACTIVE joints to `goals` and wait until the TCP is within `tol` m of where they put it."""
+        await self._await(self.loop.move_joints(goals, None), what)
+        target = self.kin.tcp_position(np.array([goals[j] for j in sorted(goals)]))
+        await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - target)) < tol and
+                         float(np.max(np.abs(lp.qd))) < 0.05, timeout_s, what)
 
     # ------------------------------------------------------------------ the task
     async def run(self) -> OpenDoorResult:
@@ -309,10 +309,11 @@ class OpenDoor:
             raise SequenceError("approach", f"no arm configuration reaches the knob: {exc}") from exc
         self._report(0.4, "arm to the pre-grasp pose")
         await self._switch({j: Mode.ACTIVE for j in ALL}, goals=dict(enumerate(q_pre)), what="arm active")
-        await self._wait(lambda lp: float(np.max(np.abs(lp.q - q_pre))) < 0.01 and
+        p_pre = self.kin.tcp_position(q_pre)
+        await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - p_pre)) < 0.01 and
                          float(np.max(np.abs(lp.qd))) < 0.05, 20.0, "reach the pre-grasp pose")
         self._report(0.8, "arm to the knob")
-        await self._move(dict(enumerate(q_grasp)), "reach the knob", tol=0.003)
+        await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob")
 
     async def _grasp(self) -> None:
         self._enter("grasp")
@@ -360,19 +361,31 @@ class OpenDoor:
                          abs(lp.qd[1]) < 0.02, 10.0, "J2 to the estimated knob height")
         await self._switch({1: Mode.POST_ACTIVE, 2: Mode.POST_ACTIVE}, what="hold J2, J3")
 
-    def _believed_hinge(self) -> np.ndarray:
-        """The estimate's hinge, offset by hinge_error_mm along G's x axis (into the door) for tests."""
-        hinge = np.array(self.estimate.hinge_xy, float)
-        return hinge + np.array([self.req.hinge_error_mm / 1000.0, 0.0])
+    def _believed_estimate(self) -> DoorEstimate:
+        """The estimate, or with hinge_error_mm: the hinge believed that far off along G's x axis
+        (into the door). The host still knows where the knob it holds is, so the believed radius
+        and closed bearing are re-derived from the tool samples about the believed hinge."""
+        est = self.estimate
+        if not self.req.hinge_error_mm:
+            return est
+        hinge = np.array(est.hinge_xy, float) + np.array([self.req.hinge_error_mm / 1000.0, 0.0])
+        pts, _ = self.samples.arrays()
+        rel = pts[:, :2] - hinge
+        radius = float(np.mean(np.linalg.norm(rel, axis=1)))
+        bearing = float(math.atan2(rel[0, 1], rel[0, 0]))
+        return dataclasses.replace(est, hinge_xy=(float(hinge[0]), float(hinge[1])),
+                                   base_xy=(float(-hinge[0]), float(-hinge[1])), radius=radius,
+                                   closed_bearing=bearing)
 
     async def _plan(self) -> Pull:
         self._enter("plan")
-        est = self.estimate
-        hinge = self._believed_hinge()
+        est = self._believed_estimate()
+        hinge = np.array(est.hinge_xy, float)
         g = OpeningGeometry.from_estimate(self.robot, est, side=self.req.side)
         pose = base_pose(self.loop)
         start_g = pose[:2] - hinge
-        phi0 = abs(float(self.door.angle(tool_pose(self.kin, self.loop.q, pose)[0])))
+        phi0 = abs(float(DoorTracker(hinge, est.closed_bearing, self.door.sign).angle(
+            tool_pose(self.kin, self.loop.q, pose)[0])))
         target = math.radians(self.req.target_angle_deg)
         try:
             plan = plan_opening(g, start_g, float(pose[2]), target, planner=self.req.planner, start_angle=phi0)
@@ -385,7 +398,7 @@ class OpenDoor:
                           "start_angle_deg": math.degrees(phi0), "base_xy_g": plan.base_xy.tolist(),
                           "base_yaw_g": plan.base_yaw.tolist(), "phi_deg": np.degrees(plan.phi).tolist(),
                           "q_plan": plan.q.tolist(), "hinge_t": hinge.tolist()}
-        door = DoorTracker(hinge, self.door.closed_bearing, self.door.sign)
+        door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
         all_active = None
         if self.req.strategy == "all-active":
             all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)

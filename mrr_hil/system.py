@@ -44,6 +44,7 @@ class SystemSettings(BaseModel):
     rate_hz: float = Field(500.0, ge=10, le=4000, description="control rate")
     watchdog_s: float = Field(0.05, gt=0, le=10, description="the modules' command watchdog")
     liveness_timeout_s: float = Field(0.5, gt=0, le=60, description="heartbeat age after which a node is dead")
+    control: ControlConfig | None = Field(None, description="gains and limits (default: mrr_hil.config defaults)")
 
 
 class System:
@@ -68,7 +69,9 @@ class System:
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
         period = 1.0 / s.rate_hz
         self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=BASE_DIVIDER)
-        cfg = ControlConfig(loop=LoopConfig(rate_hz=s.rate_hz, pacing="free" if lockstep else "realtime"))
+        base_cfg = s.control or ControlConfig()
+        loop_cfg = base_cfg.loop.model_copy(update={"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"})
+        cfg = base_cfg.model_copy(update={"loop": loop_cfg})
         self.loop = ControlLoop(self.hardware, self.robot, cfg)
         self.estop_latched = False
         self.estop_reason: str | None = None

@@ -1,0 +1,170 @@
+"""`mrr-hil open-door`: the task in lockstep simulation through the bus, with figures.
+
+The host runs exactly as it would on the robot (bus owner, control loop,
+sequence); the emulated robot answers on python-can's virtual bus. Ground
+truth (grasp wrench, true door angle) comes from probes the host never sees.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mrr_hil.sequence import OpenDoorRequest, Progress, SequenceError, open_door
+
+PROBE_EVERY = 10     # record the plant every 10th SYNC (50 Hz at 500 Hz)
+
+
+@dataclass
+class Recording:
+    """Ground-truth samples from the plant, labelled with the host's phase."""
+
+    rows: list[tuple] = field(default_factory=list)
+    arm: list[np.ndarray] = field(default_factory=list)
+    k: int = 0
+
+    def probe(self, system):
+        plant = system.plant
+        bodies = [plant.model.body(f"J{i + 1}_link").id for i in range(5)]
+        tcp = plant.model.site("tcp").id
+
+        def sample(_plant) -> None:
+            self.k += 1
+            if self.k % PROBE_EVERY:
+                return
+            t = plant.truth
+            w = t.grasp_wrench()
+            x, y, yaw = t.base_pose_in_G()
+            self.rows.append((plant.time, system.phase, t.door_angle, w.radial, w.vertical, w.tangential,
+                              x, y, yaw, *plant.arm_configuration()))
+            d = plant.data
+            self.arm.append(np.vstack([d.xpos[bodies], d.site_xpos[tcp][None, :]]))
+        return sample
+
+    def phase(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        idx = [i for i, r in enumerate(self.rows) if r[1] == name]
+        if not idx:
+            return np.zeros((0, 14)), np.zeros((0, 6, 3))
+        num = np.array([[r[0], *r[2:]] for r in (self.rows[i] for i in idx)], float)
+        return num, np.array([self.arm[i] for i in idx])
+
+
+def grasp_forces(rec: Recording) -> dict[str, float]:
+    pull, _ = rec.phase("pull")
+    if len(pull) == 0:
+        return {"radial_peak": math.nan, "radial_rms": math.nan, "vertical_peak": math.nan,
+                "tangential_peak": math.nan}
+    radial, vertical, tangential = pull[:, 2], pull[:, 3], pull[:, 4]
+    return {"radial_peak": float(np.max(np.abs(radial))), "radial_rms": float(np.sqrt(np.mean(radial ** 2))),
+            "vertical_peak": float(np.max(np.abs(vertical))), "tangential_peak": float(np.max(np.abs(tangential)))}
+
+
+def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float = 500.0) -> dict[str, Any]:
+    """One lockstep run; returns the JSON-able result (success False with the reason on failure)."""
+    from mrr_hil.system import System, SystemSettings, SimMode
+    from firmware_interface.bus import BusConfig
+    channel = f"open-door-{id(request)}-{time.monotonic_ns()}"
+    system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=channel), rate_hz=rate_hz),
+                    scenario=scenario)
+    rec = Recording()
+    system.emulator.probes.append(rec.probe(system))
+    wall0 = time.perf_counter()
+    out: dict[str, Any] = {}
+    system.start()
+    try:
+        result = asyncio.run(open_door(system, request, progress))
+        out.update(success=result.success, final_door_angle_deg=result.final_door_angle_deg,
+                   message=result.message, plan={k: v for k, v in result.plan.items()
+                                                 if not isinstance(v, list)},
+                   phases=[{"name": p.name, "start_s": p.started_loop_s, "end_s": p.ended_loop_s}
+                           for p in result.phases])
+        est = result.estimate
+    except SequenceError as exc:
+        out.update(success=False, final_door_angle_deg=None, message=str(exc), failed_phase=exc.phase)
+        est = None
+    finally:
+        truth = system.plant.truth
+        true_angle = math.degrees(truth.door_angle)
+        sim_time = system.plant.time
+        system.stop()
+    t = system.plant.truth
+    # (x1, y1) as the paper defines it: O's origin at the start in a frame parallel to O at the hinge.
+    start = -np.asarray(t.hinge_in_O_at_start, float)
+    out["estimate"] = None if est is None else {k: est[k] for k in ("radius_m", "base_x_m", "base_y_m",
+                                                                      "knob_height_m", "radius_std_m", "method")}
+    out["truth"] = {"radius_m": t.radius, "base_x_m": float(start[0]), "base_y_m": float(start[1]),
+                    "knob_height_m": t.knob_height}
+    out["true_door_angle_deg"] = true_angle
+    out["grasp_force_n"] = grasp_forces(rec)
+    out["sim_time_s"] = sim_time
+    out["wall_time_s"] = time.perf_counter() - wall0
+    out["strategy"] = request.strategy
+    out["hinge_error_mm"] = request.hinge_error_mm
+    out["_recording"] = rec
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", type=Path, help="scenario TOML (default: the packaged default)")
+    p.add_argument("--strategy", choices=["passive", "all-active"], default="passive",
+                   help="passive: the paper's method (J1, J4, J5 passive); all-active: every joint "
+                        "position-controlled along the path (the baseline)")
+    p.add_argument("--planner", choices=["arc", "shortest", "ellipse"], default="arc", help="base path planner")
+    p.add_argument("--hinge-error-mm", type=float, default=0.0,
+                   help="offset the host's belief of the hinge position by this much (on top of the estimate)")
+    p.add_argument("--target-angle", type=float, default=90.0, help="door angle to open to, degrees")
+    p.add_argument("--side", choices=["left", "right"], help="opening side (default: the scenario's)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed (sensor noise)")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures (paper Fig. 5, Fig. 6, grasp forces)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(args: argparse.Namespace) -> int:
+    from sim.scenario import load_scenario
+    try:
+        scenario = load_scenario(args.scenario)
+    except ValueError as exc:
+        print(f"mrr-hil open-door: {exc}", file=sys.stderr)
+        return 2
+    if args.seed is not None:
+        scenario = scenario.model_copy(update={"seed": args.seed})
+    request = OpenDoorRequest(side=args.side or scenario.door.side, target_angle_deg=args.target_angle,
+                              strategy=args.strategy, planner=args.planner, hinge_error_mm=args.hinge_error_mm)
+    last = [None]
+
+    def progress(p: Progress) -> None:
+        if p.phase != last[0] and not args.json:
+            last[0] = p.phase
+            angle = "" if p.door_angle_deg is None else f" door {p.door_angle_deg:5.1f} deg"
+            print(f"  {p.progress * 100:5.1f}%  {p.phase:<9}{angle}  {p.message}", file=sys.stderr, flush=True)
+
+    out = run_once(scenario, request, progress)
+    rec = out.pop("_recording")
+    if args.plot:
+        from mrr_hil.figures import write_figures
+        out["figures"] = [str(f) for f in write_figures(rec, out, args.plot, request.side)]
+    if args.json:
+        print(json.dumps(out))
+    else:
+        f = out["grasp_force_n"]
+        print(f"{'success' if out['success'] else 'FAILED'}: {out['message']}")
+        print(f"  door: host {out['final_door_angle_deg'] or float('nan'):.1f} deg, true "
+              f"{out['true_door_angle_deg']:.1f} deg; sim {out['sim_time_s']:.1f} s in {out['wall_time_s']:.1f} s wall")
+        if out["estimate"]:
+            e, t = out["estimate"], out["truth"]
+            print(f"  estimate: r {e['radius_m']:.4f} m (true {t['radius_m']:.4f}), base ({e['base_x_m']:.4f}, "
+                  f"{e['base_y_m']:.4f}) m (true ({t['base_x_m']:.4f}, {t['base_y_m']:.4f})), h "
+                  f"{e['knob_height_m']:.4f} m (true {t['knob_height_m']:.4f})")
+        print(f"  grasp force while pulling: radial peak {f['radial_peak']:.2f} N (rms {f['radial_rms']:.2f}), "
+              f"vertical peak {f['vertical_peak']:.2f} N, tangential peak {f['tangential_peak']:.2f} N")
+        for fig in out.get("figures", []):
+            print(f"  wrote {fig}")
+    return 0 if out["success"] else 1

@@ -1,0 +1,289 @@
+"""Task records: one SQLite database (WAL) plus, per task, a CAN log and a telemetry file.
+
+    <data_dir>/records.sqlite3           every task: request, status, phases, result, estimate, errors
+    <data_dir>/tasks/<id>/can.asc        every frame sent or received during the task (python-can ASC or BLF;
+                                         replay with `python -m can.player <file>`)
+    <data_dir>/tasks/<id>/telemetry.jsonl  joint states and task progress, sampled at a modest rate
+
+Durability: each write is its own transaction (a commit per phase change), in WAL mode with
+synchronous=FULL, so whatever was committed survives kill -9 (and a power cut).  The CAN log and the
+telemetry are written by a thread of their own and flushed every 0.5 s: a kill loses at most that.
+Nothing here runs on the control loop's thread except the CAN tap, which only appends to a queue.
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import can
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS tasks (
+    id              TEXT PRIMARY KEY,
+    kind            TEXT NOT NULL,
+    status          TEXT NOT NULL,
+    phase           TEXT,
+    progress        REAL NOT NULL DEFAULT 0,
+    door_angle_deg  REAL,
+    message         TEXT,
+    request         TEXT NOT NULL,          -- JSON
+    estimate        TEXT,                   -- JSON
+    result          TEXT,                   -- JSON
+    errors          TEXT NOT NULL DEFAULT '[]',   -- JSON list of {"phase", "error", "detail", "at"}
+    phases          TEXT NOT NULL DEFAULT '[]',   -- JSON list of {"phase", "started_at", "ended_at", "message"}
+    idempotency_key TEXT UNIQUE,
+    request_hash    TEXT,
+    can_log         TEXT,
+    telemetry_file  TEXT,
+    created_at      REAL NOT NULL,
+    started_at      REAL,
+    finished_at     REAL,
+    updated_at      REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS tasks_created ON tasks(created_at);
+"""
+
+JSON_FIELDS = ("request", "estimate", "result", "errors", "phases")
+FIELDS = ("id", "kind", "status", "phase", "progress", "door_angle_deg", "message", "request", "estimate", "result",
+          "errors", "phases", "idempotency_key", "request_hash", "can_log", "telemetry_file", "created_at",
+          "started_at", "finished_at", "updated_at")
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if hasattr(o, "value"):
+        return o.value
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def _clean(o: Any) -> Any:
+    """JSON-safe: NaN/inf become None (json.dumps would write NaN, which JSON does not have)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if hasattr(o, "tolist"):
+        return _clean(o.tolist())
+    return o
+
+
+def dumps(o: Any) -> str:
+    return json.dumps(_clean(o), default=_json_default, separators=(",", ":"))
+
+
+class RecordStore:
+    """The SQLite store of task records; thread-safe (one connection behind a lock)."""
+
+    def __init__(self, data_dir: Path | str):
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.tasks_dir = self.data_dir / "tasks"
+        self.tasks_dir.mkdir(exist_ok=True)
+        self.path = self.data_dir / "records.sqlite3"
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=5.0)
+        self._db.row_factory = sqlite3.Row
+        mode = self._db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if mode.lower() != "wal":
+            raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode}); is the data dir on a "
+                               "network file system?")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def task_dir(self, task_id: str) -> Path:
+        d = self.tasks_dir / task_id
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    # Writing (each call one transaction) -----------------------------------------
+    def insert(self, rec: dict[str, Any]) -> None:
+        row = self._encode(rec)
+        row.setdefault("updated_at", time.time())
+        cols = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        with self._lock:
+            self._db.execute(f"INSERT INTO tasks ({cols}) VALUES ({marks})", tuple(row.values()))
+
+    def update(self, task_id: str, **fields: Any) -> None:
+        row = self._encode(fields)
+        row["updated_at"] = time.time()
+        sets = ", ".join(f"{k} = ?" for k in row)
+        with self._lock:
+            self._db.execute(f"UPDATE tasks SET {sets} WHERE id = ?", (*row.values(), task_id))
+
+    def mark_interrupted(self, reason: str) -> list[str]:
+        """Tasks left queued or running by a service that died: status `interrupted`, with the reason."""
+        now = time.time()
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, phase, errors FROM tasks WHERE status IN ('queued', 'running')").fetchall()
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for r in rows:
+                    errors = json.loads(r["errors"] or "[]")
+                    errors.append({"phase": r["phase"], "error": "interrupted", "detail": reason, "at": now})
+                    self._db.execute("UPDATE tasks SET status = 'interrupted', errors = ?, finished_at = ?, "
+                                     "updated_at = ? WHERE id = ?", (dumps(errors), now, now, r["id"]))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return [r["id"] for r in rows]
+
+    # Reading ---------------------------------------------------------------------
+    def get(self, task_id: str) -> dict[str, Any] | None:
+        with self._lock:
+            r = self._db.execute("SELECT * FROM tasks WHERE id = ?", (task_id,)).fetchone()
+        return self._decode(r) if r else None
+
+    def by_idempotency_key(self, key: str) -> dict[str, Any] | None:
+        with self._lock:
+            r = self._db.execute("SELECT * FROM tasks WHERE idempotency_key = ?", (key,)).fetchone()
+        return self._decode(r) if r else None
+
+    def list(self, limit: int = 50, status: str | None = None) -> list[dict[str, Any]]:
+        q = "SELECT * FROM tasks"
+        args: tuple = ()
+        if status:
+            q += " WHERE status = ?"
+            args = (status,)
+        q += " ORDER BY created_at DESC, rowid DESC LIMIT ?"
+        with self._lock:
+            rows = self._db.execute(q, (*args, int(limit))).fetchall()
+        return [self._decode(r) for r in rows]
+
+    def count_by_status(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT status, COUNT(*) FROM tasks GROUP BY status").fetchall()
+        return {r[0]: r[1] for r in rows}
+
+    @staticmethod
+    def _encode(rec: dict[str, Any]) -> dict[str, Any]:
+        out = {}
+        for k, v in rec.items():
+            if k not in FIELDS:
+                raise KeyError(f"no such task record field {k!r}")
+            out[k] = dumps(v) if k in JSON_FIELDS and v is not None else v
+        return out
+
+    @staticmethod
+    def _decode(r: sqlite3.Row) -> dict[str, Any]:
+        d = dict(r)
+        for k in JSON_FIELDS:
+            if d.get(k) is not None:
+                d[k] = json.loads(d[k])
+        return d
+
+
+class TaskRecorder:
+    """A task's CAN log and telemetry file, written by one thread of its own.
+
+    `attach(taps)` adds a tap to the bus owner's list (called on the loop thread with every frame:
+    it only puts the frame on a queue); the thread drains the queue into a python-can writer,
+    samples `sample()` at `telemetry_hz` into JSONL, and flushes both every `flush_s`.
+    """
+
+    def __init__(self, directory: Path, sample: Callable[[], dict[str, Any]], fmt: str = "asc",
+                 telemetry_hz: float = 20.0, flush_s: float = 0.5):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.can_path = self.dir / f"can.{fmt}"
+        self.telemetry_path = self.dir / "telemetry.jsonl"
+        self._sample = sample
+        self._period = 1.0 / telemetry_hz
+        self._flush_s = flush_s
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._writer = can.ASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path)
+        self._tele = open(self.telemetry_path, "a", buffering=1 << 16, encoding="utf-8")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mrr-task-recorder", daemon=True)
+        self.frames = 0
+        self.samples = 0
+        self.error: str | None = None
+        self._owner = None
+
+    def tap(self, msg: can.Message) -> None:     # the loop's thread: never blocks
+        self._q.put(msg)
+
+    def start(self, owner: Any | None = None) -> "TaskRecorder":
+        if owner is not None:
+            self._owner = owner
+            owner.taps = [*owner.taps, self.tap]      # replaced, not mutated: the loop may be iterating it
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        if self._owner is not None:
+            self._owner.taps = [t for t in self._owner.taps if t != self.tap]
+            self._owner = None
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+    def _drain(self) -> None:
+        get = self._q.get_nowait
+        write = self._writer.on_message_received
+        while True:
+            try:
+                msg = get()
+            except queue.Empty:
+                return
+            write(msg)
+            self.frames += 1
+
+    def _run(self) -> None:
+        next_sample = time.monotonic()
+        next_flush = next_sample + self._flush_s
+        try:
+            while True:
+                stopping = self._stop.wait(0.02)
+                self._drain()
+                now = time.monotonic()
+                if now >= next_sample or stopping:
+                    try:
+                        self._tele.write(dumps(self._sample()) + "\n")
+                        self.samples += 1
+                    except Exception as exc:      # a bad sample must not end the CAN log
+                        self.error = f"telemetry sample failed: {exc}"
+                    next_sample = max(next_sample + self._period, now)
+                if now >= next_flush or stopping:
+                    self._flush()
+                    next_flush = now + self._flush_s
+                if stopping:
+                    break
+        except Exception as exc:
+            self.error = f"recorder failed: {exc!r}"
+        finally:
+            self._drain()
+            try:
+                self._writer.stop()
+            finally:
+                self._tele.close()
+
+    def _flush(self) -> None:
+        f = getattr(self._writer, "file", None)
+        if f is not None and isinstance(self._writer, can.ASCWriter):
+            f.flush()
+        self._tele.flush()
+
+
+def read_can_log(path: Path | str) -> Iterable[can.Message]:
+    """The frames of a task's CAN log (for tests and offline analysis)."""
+    return can.LogReader(str(path))

@@ -1,0 +1,397 @@
+"""The long-running service: owns the System (bus, loop, emulated robot), the task manager and the
+records; one motion task at a time; starts and stops cleanly.  The HTTP layer (api/) only calls this.
+
+Threads: the control loop has its own thread; the service's methods run on the HTTP server's event
+loop (uvicorn's), never block it for long (SQLite commits are milliseconds), and read the loop only
+through its immutable snapshots.  The e-stop path touches nothing but the bus and the loop's queue.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import secrets
+import stat
+import time
+from pathlib import Path
+from typing import Any
+
+from firmware_interface.bus_load import frame_time
+from firmware_interface.types import Fault, Mode
+from mrr_hil.joint_modes import ModeTransitionError
+from mrr_hil.records import RecordStore, TaskRecorder, _clean
+from mrr_hil.settings import ServiceSettings
+from mrr_hil.system import System
+from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
+
+log = logging.getLogger("mrr_hil.service")
+
+__version__ = "0.1.0"
+
+
+class ServiceError(TaskError):
+    """A refusal by the service (status code, error, actionable detail)."""
+
+
+class Conflict(ServiceError):
+    status_code = 409
+    error = "conflict"
+
+
+class NotReady(ServiceError):
+    status_code = 503
+    error = "service not ready"
+
+
+class TokenInfo:
+    def __init__(self, value: str, source: str, generated: bool, path: Path | None = None):
+        self.value, self.source, self.generated, self.path = value, source, generated, path
+
+
+def resolve_token(settings: ServiceSettings) -> TokenInfo:
+    """MRR_HIL_API_TOKEN, else api_token_file, else <data_dir>/api_token (generated, 0600, if missing)."""
+    if settings.api_token is not None and settings.api_token.get_secret_value().strip():
+        return TokenInfo(settings.api_token.get_secret_value().strip(), "MRR_HIL_API_TOKEN", False)
+    if settings.api_token_file is not None:
+        p = settings.api_token_file
+        try:
+            v = p.read_text().strip()
+        except OSError as exc:
+            raise RuntimeError(f"cannot read the API token file {p}: {exc}") from exc
+        if not v:
+            raise RuntimeError(f"the API token file {p} is empty")
+        return TokenInfo(v, str(p), False, p)
+    p = Path(settings.data_dir) / "api_token"
+    if p.exists():
+        mode = stat.S_IMODE(p.stat().st_mode)
+        if mode & 0o077:
+            log.warning("%s is readable by others (mode %o); chmod 600 it", p, mode)
+        v = p.read_text().strip()
+        if v:
+            return TokenInfo(v, str(p), False, p)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    v = secrets.token_urlsafe(32)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(v + "\n")
+    os.chmod(p, 0o600)
+    return TokenInfo(v, str(p), True, p)
+
+
+class Service:
+    def __init__(self, settings: ServiceSettings | None = None, system: System | None = None):
+        self.settings = s = settings or ServiceSettings()
+        self.data_dir = Path(s.data_dir)
+        self.store = RecordStore(self.data_dir)
+        self.token = resolve_token(s)
+        self.tasks = TaskManager(self.store, self._make_recorder, timeout_s=s.task_timeout_s)
+        self.system: System | None = system
+        self.interrupted_at_start: list[str] = []
+        self.started_at: float | None = None
+        self._sampler: asyncio.Task | None = None
+        self._manual_ops = 0
+        self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
+        self.estop_count = 0
+
+    # Life cycle ---------------------------------------------------------------------
+    def build(self) -> "Service":
+        """Open the bus and build the robot (raises with a plain message if the bus cannot be opened)."""
+        if self.system is None:
+            self.system = System(self.settings.system_settings())
+        return self
+
+    async def start(self) -> "Service":
+        self.interrupted_at_start = self.tasks.recover()
+        self.build()
+        self.system.start()
+        self.started_at = time.time()
+        self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
+        return self
+
+    async def stop(self) -> None:
+        await self.tasks.shutdown(timeout=10.0)
+        if self._sampler is not None:
+            self._sampler.cancel()
+            self._sampler = None
+        if self.system is not None:
+            await asyncio.to_thread(self.system.stop)
+        self.store.close()
+
+    def _sys(self) -> System:
+        if self.system is None or self.started_at is None:
+            raise NotReady("the service is starting or stopping; retry in a moment")
+        return self.system
+
+    # Tasks ------------------------------------------------------------------------
+    def submit_open_door(self, request: dict[str, Any], idempotency_key: str | None) -> tuple[dict[str, Any], bool]:
+        sys_ = self._sys()
+        # An idempotent retry is answered even while the robot is stopped or busy.
+        if idempotency_key is not None and self.store.by_idempotency_key(idempotency_key) is not None:
+            task, created = self.tasks.submit("open-door", request, self._open_door, idempotency_key)
+            return (task if isinstance(task, dict) else self.tasks.view(task)), created
+        if sys_.estop_latched:
+            raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); make the robot safe, then "
+                           "POST /estop/reset", error="e-stop latched")
+        snap = sys_.loop.snapshot()
+        if snap.safe_stopped:
+            raise Conflict(f"the control loop is safe-stopped: {snap.safe_stop_reason}; POST /estop/reset "
+                           "clears it once the cause is gone", error="safe-stopped")
+        if self._manual_ops:
+            raise TaskBusy("a joint mode change is in progress; retry when it is done")
+        task, created = self.tasks.submit("open-door", request, self._open_door, idempotency_key)
+        return (task if isinstance(task, dict) else self.tasks.view(task)), created
+
+    async def _open_door(self, task: Task, on_progress) -> Any:
+        from mrr_hil.sequence import OpenDoorRequest, open_door
+        req = OpenDoorRequest.model_validate(task.request)
+        return await open_door(self._sys(), req, on_progress)
+
+    def _make_recorder(self, task: Task) -> TaskRecorder:
+        sys_ = self._sys()
+        rec = TaskRecorder(self.store.task_dir(task.id), lambda: self.telemetry_frame(task),
+                           fmt=self.settings.can_log_format, telemetry_hz=self.settings.telemetry_record_hz)
+        return rec.start(sys_.owner)
+
+    # E-stop -------------------------------------------------------------------------
+    def estop(self, reason: str = "operator") -> dict[str, Any]:
+        """Latch the e-stop on the bus (every module) and in the host; fail the running task."""
+        sys_ = self.system
+        if sys_ is None:
+            raise NotReady("the service has no robot yet")
+        sys_.estop(reason)
+        self.estop_count += 1
+        aborted = self.tasks.abort_active(f"e-stop: {reason}")
+        return {"estop": True, "reason": reason, "aborted_task": aborted}
+
+    async def estop_reset(self) -> dict[str, Any]:
+        sys_ = self._sys()
+        if self.tasks.active is not None:
+            # the aborted task is still bringing the robot to rest; give it a moment
+            await self.tasks.wait_idle(5.0)
+            if self.tasks.active is not None:
+                raise Conflict(f"task {self.tasks.active.id} is still stopping; retry in a moment")
+        sys_.estop_reset()
+        fut = sys_.loop.clear_safe_stop()
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(fut), 2.0)
+        except asyncio.TimeoutError:
+            raise Conflict("the control loop did not clear its safe stop within 2 s; check GET /health")
+        except Exception as exc:
+            raise Conflict(f"the safe stop cannot be cleared: {exc}", error="safe stop not cleared")
+        return {"estop": False, "safe_stopped": sys_.loop.snapshot().safe_stopped}
+
+    # Joints -------------------------------------------------------------------------
+    def joint_ids(self) -> list[int]:
+        return list(range(1, self._sys().robot.n + 1))
+
+    def joints(self) -> list[dict[str, Any]]:
+        sys_ = self._sys()
+        snap = sys_.loop.snapshot()
+        now = sys_.owner.clock()
+        return [self._joint(j, snap, now) for j in sys_.owner.joints]
+
+    def joint(self, joint_id: int) -> dict[str, Any]:
+        sys_ = self._sys()
+        return self._joint(sys_.owner.joints[joint_id - 1], sys_.loop.snapshot(), sys_.owner.clock())
+
+    @staticmethod
+    def _joint(jm, snap, now: float) -> dict[str, Any]:
+        """One joint, cheaply (GET /joints is the hot read): the loop's snapshot + the module's last frames."""
+        i = jm.index
+        fb, st = jm.feedback, jm.status
+        lv = jm.liveness(now)
+        fin = _finite
+        return {
+            "id": i + 1, "name": jm.name, "node": jm.node,
+            "mode": snap.modes[i].value,
+            "module_state": None if st is None else st.state.name,
+            "module_mode": None if st is None else st.mode.name,
+            "position_rad": fin(snap.q[i]), "velocity_rad_s": fin(snap.qd[i]), "torque_nm": fin(snap.tau_measured[i]),
+            "torque_command_nm": fin(snap.tau_command[i]), "position_reference_rad": fin(snap.q_reference[i]),
+            "limit_switches": {"lower": None if fb is None else fb.limit_lower,
+                               "upper": None if fb is None else fb.limit_upper,
+                               "home": None if fb is None else fb.home_switch},
+            "brake_engaged": None if st is None else st.brake_engaged, "homed": None if st is None else st.homed,
+            "faults": [] if st is None or not st.faults else [f.name for f in _FAULTS if f in st.faults],
+            "liveness": {"alive": lv.alive, "heartbeat_age_s": fin(lv.heartbeat_age),
+                         "feedback_age_s": fin(lv.feedback_age), "feedback_age_cycles": snap.feedback_age[i],
+                         "version_mismatch": jm.version_mismatch},
+            "pending": next(({"target": t, "cycles_left": c} for j, t, c in snap.pending if j == i), None),
+        }
+
+    async def set_joint_mode(self, joint_id: int, mode: Mode, timeout_s: float = 2.0) -> dict[str, Any]:
+        sys_ = self._sys()
+        a = self.tasks.active
+        if a is not None:
+            raise TaskBusy(f"task {a.id} is {a.status.value}: joint modes belong to it until it ends; cancel it "
+                           f"with POST /tasks/{a.id}/cancel first", task_id=a.id)
+        if sys_.estop_latched:
+            raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); POST /estop/reset first",
+                           error="e-stop latched")
+        self._manual_ops += 1
+        try:
+            try:
+                fut = sys_.loop.switch_modes({joint_id - 1: mode})
+                await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
+            except ModeTransitionError as exc:
+                raise Conflict(exc.reason, error="mode change refused")
+            except asyncio.TimeoutError:
+                raise Conflict(f"J{joint_id} did not acknowledge {mode.name} within {timeout_s:g} s; check its "
+                               "liveness in GET /joints/{id}", error="mode change timed out")
+        finally:
+            self._manual_ops -= 1
+        return self.joint(joint_id)
+
+    # Bus, health, metrics ---------------------------------------------------------------
+    async def _sample_rates(self, period: float = 1.0) -> None:
+        sys_ = self._sys()
+        c = sys_.owner.counters
+        last = (time.monotonic(), c.frames_in, c.frames_out)
+        bits = frame_time(8, 1.0, sys_.settings.bus.fd, sys_.settings.bus.data_bitrate / sys_.settings.bus.bitrate
+                          if sys_.settings.bus.fd else None)   # bit times of one 8-byte frame at 1 bit/s
+        while True:
+            await asyncio.sleep(period)
+            now = (time.monotonic(), c.frames_in, c.frames_out)
+            dt = now[0] - last[0]
+            fin, fout = (now[1] - last[1]) / dt, (now[2] - last[2]) / dt
+            self._rates = {"frames_in_per_s": fin, "frames_out_per_s": fout,
+                           "load": (fin + fout) * bits / sys_.settings.bus.bitrate}
+            last = now
+
+    def bus(self) -> dict[str, Any]:
+        sys_ = self._sys()
+        snap = sys_.owner.snapshot()
+        bl = sys_.bus_load
+        cfg = sys_.settings.bus
+        return _clean({
+            "interface": cfg.interface, "channel": cfg.channel, "fd": cfg.fd, "bitrate": cfg.bitrate,
+            "load": {"measured": self._rates["load"], "frames_in_per_s": self._rates["frames_in_per_s"],
+                     "frames_out_per_s": self._rates["frames_out_per_s"],
+                     "worst_case_cycle": bl.load, "max_accepted": bl.max_load, "max_rate_hz": bl.max_rate_hz,
+                     "note": "measured: frame rate x worst-case 8-byte frame time (an upper bound)"},
+            "counters": snap["counters"], "last_error": snap["last_error"],
+            "nodes": [{k: n[k] for k in ("node", "name", "alive", "heartbeat_age_s", "feedback_age_s",
+                                         "version_mismatch", "counters")} for n in [*snap["joints"], snap["base"]]],
+        })
+
+    def health(self) -> dict[str, Any]:
+        sys_ = self.system
+        if sys_ is None or self.started_at is None:
+            return {"status": "starting", "ok": False}
+        snap = sys_.loop.snapshot()
+        bus = sys_.owner.snapshot()
+        nodes = [*bus["joints"], bus["base"]]
+        dead = [n["name"] for n in nodes if not n["alive"]]
+        th = getattr(sys_.loop, "_thread", None)
+        alive = th is not None and th.alive
+        if not alive:
+            status = "loop stopped"
+        elif sys_.estop_latched:
+            status = "e-stopped"
+        elif snap.safe_stopped:
+            status = "safe-stopped"
+        elif dead:
+            status = "degraded"
+        else:
+            status = "ok"
+        a = self.tasks.active
+        return _clean({
+            "status": status, "ok": status == "ok", "version": __version__,
+            "uptime_s": time.time() - self.started_at, "sim": sys_.settings.sim.value,
+            "bus": f"{sys_.settings.bus.interface}:{sys_.settings.bus.channel}",
+            "loop": {"running": alive, "cycle": snap.cycle, "rate_hz": sys_.settings.rate_hz,
+                     "safe_stopped": snap.safe_stopped, "safe_stop_reason": snap.safe_stop_reason,
+                     "errors": snap.errors},
+            "estop": {"latched": sys_.estop_latched, "reason": sys_.estop_reason},
+            "nodes_dead": dead, "active_task": None if a is None else {"id": a.id, "url": f"/tasks/{a.id}",
+                                                                        "status": a.status.value, "phase": a.phase},
+            "interrupted_at_start": self.interrupted_at_start,
+        })
+
+    def metrics(self) -> str:
+        sys_ = self._sys()
+        t = sys_.loop.timing()
+        snap = sys_.loop.snapshot()
+        bus = sys_.owner.snapshot()
+        out: list[str] = []
+
+        def metric(name: str, kind: str, help_: str, samples: list[tuple[dict[str, str], float]]) -> None:
+            out.append(f"# HELP {name} {help_}")
+            out.append(f"# TYPE {name} {kind}")
+            for labels, v in samples:
+                lab = ",".join(f'{k}="{_esc(str(val))}"' for k, val in labels.items())
+                v = float(v) if v is not None else math.nan
+                out.append(f"{name}{{{lab}}} {_num(v)}" if lab else f"{name} {_num(v)}")
+
+        q = [("0.5", "p50"), ("0.99", "p99"), ("1", "max")]
+        metric("mrr_hil_loop_lateness_seconds", "gauge", "control-loop wake-up lateness over the recent window",
+               [({"quantile": k}, t.lateness_us.get(p, math.nan) * 1e-6) for k, p in q])
+        metric("mrr_hil_loop_compute_seconds", "gauge", "control-loop compute time per cycle over the recent window",
+               [({"quantile": k}, t.compute_us.get(p, math.nan) * 1e-6) for k, p in q])
+        metric("mrr_hil_loop_max_lateness_seconds", "gauge", "largest lateness since start", [({}, t.max_lateness_us * 1e-6)])
+        metric("mrr_hil_loop_cycles_total", "counter", "control cycles run", [({}, t.cycles)])
+        metric("mrr_hil_loop_overruns_total", "counter", "cycles whose work overran the period", [({}, t.overruns)])
+        metric("mrr_hil_loop_missed_deadlines_total", "counter", "cycles that started after their deadline",
+               [({}, t.missed_deadlines)])
+        metric("mrr_hil_loop_errors_total", "counter", "exceptions inside control cycles", [({}, snap.errors)])
+        metric("mrr_hil_loop_rate_hz", "gauge", "configured control rate", [({}, sys_.settings.rate_hz)])
+        metric("mrr_hil_safe_stopped", "gauge", "1 while the loop is safe-stopped", [({}, int(snap.safe_stopped))])
+        metric("mrr_hil_estop_latched", "gauge", "1 while the e-stop is latched", [({}, int(sys_.estop_latched))])
+        metric("mrr_hil_bus_load_ratio", "gauge", "bus load: measured (frame rate x 8-byte frame time) and the "
+               "control cycle's worst case", [({"kind": "measured"}, self._rates["load"]),
+                                              ({"kind": "worst_case_cycle"}, sys_.bus_load.load)])
+        c = bus["counters"]
+        metric("mrr_hil_bus_frames_total", "counter", "CAN frames seen by the host",
+               [({"direction": "in"}, c["frames_in"]), ({"direction": "out"}, c["frames_out"])])
+        metric("mrr_hil_bus_errors_total", "counter", "CAN errors by kind",
+               [({"kind": k}, c[k]) for k in ("tx_errors", "error_frames", "unknown_ids", "malformed")])
+        nodes = [*bus["joints"], bus["base"]]
+        metric("mrr_hil_node_alive", "gauge", "1 if the node's heartbeat is fresh",
+               [({"node": n["name"]}, int(n["alive"])) for n in nodes])
+        metric("mrr_hil_node_dropped_frames_total", "counter", "feedback sequence gaps per node",
+               [({"node": n["name"]}, n["counters"]["dropped"]) for n in nodes])
+        counts = self.store.count_by_status()
+        metric("mrr_hil_tasks", "gauge", "task records by status",
+               [({"status": s}, counts.get(s, 0)) for s in
+                ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")])
+        metric("mrr_hil_estops_total", "counter", "e-stops since start", [({}, self.estop_count)])
+        return "\n".join(out) + "\n"
+
+    # Telemetry ------------------------------------------------------------------------
+    def telemetry_frame(self, task: Task | None = None) -> dict[str, Any]:
+        sys_ = self._sys()
+        snap = sys_.loop.snapshot()
+        a = task if task is not None else self.tasks.active
+        b = snap.base
+        return _clean({
+            "t": time.time(), "cycle": snap.cycle, "loop_time": snap.time,
+            "joints": [{"id": i + 1, "mode": snap.modes[i].value, "q": snap.q[i], "qd": snap.qd[i],
+                        "tau": snap.tau_measured[i], "tau_cmd": snap.tau_command[i]} for i in range(len(snap.q))],
+            "base": None if b is None else {"x": b.x, "y": b.y, "yaw": b.yaw,
+                                            "speed_cmd": snap.base_command.speed,
+                                            "yaw_rate_cmd": snap.base_command.yaw_rate},
+            "safe_stopped": snap.safe_stopped, "estop": sys_.estop_latched,
+            "task": None if a is None else {"id": a.id, "status": a.status.value, "phase": a.phase,
+                                            "progress": a.progress, "door_angle_deg": a.door_angle_deg},
+        })
+
+
+_FAULTS = [f for f in Fault if f]
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _esc(s: str) -> str:
+    return s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+
+
+def _num(v: float) -> str:
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "+Inf" if v > 0 else "-Inf"
+    return repr(float(v)) if not float(v).is_integer() else str(int(v))
