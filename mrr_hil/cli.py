@@ -115,7 +115,7 @@ def _serve(args: argparse.Namespace) -> int:
         return 1
     app = create_app(service)
     server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                                           lifespan="on", timeout_graceful_shutdown=15))
+                                           lifespan="on", timeout_graceful_shutdown=3))
     try:
         server.run()
     except Exception as exc:   # e.g. the bus cannot be opened: said once, plainly

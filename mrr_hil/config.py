@@ -78,6 +78,7 @@ class PassiveConfig(_Cfg):
     v_eps: float = Field(0.02, gt=0)
     deadband: float = Field(0.0, ge=0)
     gravity_ff: bool = True      # also feed g(q) forward: the joint is free *and* weightless
+    torque_trend: bool = True    # at rest, the torque sensor gives the motion trend (friction.passive_trend_torque)
 
 
 class TrajectoryLimits(_Cfg):

@@ -42,7 +42,7 @@ from firmware_interface.types import BaseCommand, BaseOdometry, JointCommand, Mo
 from mrr_hil.config import ControlConfig
 from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law
 from mrr_hil.dynamics import ArmDynamics
-from mrr_hil.friction import FrictionParams
+from mrr_hil.friction import FrictionParams, passive_trend_torque
 from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState
 from mrr_hil.joint_modes import HostMode, JointModeManager, ModeEvent, ModeTransitionError, PreparedSwitch
 from mrr_hil.pacing import CycleStats, LoopThread, LoopTiming, make_pacer
@@ -729,9 +729,15 @@ class ControlLoop:
             hold = post_active_law(q, qd, self._q_safe if safe else self.q_hold, self.kp, self.kd,
                                    self.max_torque, g if self.cfg.post_active.gravity_ff or safe else None)
         if HostMode.PASSIVE in modes:
-            passive = passive_law(qd, self.friction, self.cfg.passive, self.max_torque)
-            if self.cfg.passive.gravity_ff:
-                passive = np.clip(passive + g, -self.max_torque, self.max_torque)
+            pc = self.cfg.passive
+            passive = passive_law(qd, self.friction, pc, self.max_torque)
+            if pc.torque_trend:
+                # The sensor reads the torque the drive transmits; at rest that is g minus what pushes.
+                passive = passive + passive_trend_torque(qd, g - self.tau_meas, self.friction, pc.kappa_c,
+                                                         pc.kappa_s, pc.v_eps)
+            if pc.gravity_ff:
+                passive = passive + g
+            passive = np.clip(passive, -self.max_torque, self.max_torque)
         brake_hold = self.cfg.post_active.brake
         ql, qdl = q.tolist(), qd.tolist()
         ref, vref = self.q_ref.tolist(), self.qd_ref.tolist()

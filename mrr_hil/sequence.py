@@ -357,8 +357,13 @@ class OpenDoor:
         if abs(g.q2d - q[1]) < 1e-3 and abs(-g.q2d - q[2]) < 2e-3:
             return
         await self._switch({1: Mode.ACTIVE, 2: Mode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
-        await self._wait(lambda lp: abs(lp.q[1] - g.q2d) < 2e-3 and abs(lp.q[2] + g.q2d) < 2e-3 and
-                         abs(lp.qd[1]) < 0.02, 10.0, "J2 to the estimated knob height")
+        try:
+            await self._wait(lambda lp: abs(lp.q[1] - g.q2d) < 2e-3 and abs(lp.q[2] + g.q2d) < 2e-3 and
+                             abs(lp.qd[1]) < 0.02, 3.0, "J2 to the estimated knob height")
+        except SequenceError:
+            # The grasp decides the height: hold where J2 got to, and say how far off that is.
+            q = np.array(self.loop.snapshot().q)
+            self.phases[-1].detail = f"J2 held {q[1] - g.q2d:+.4f} rad from eq. 24's angle"
         await self._switch({1: Mode.POST_ACTIVE, 2: Mode.POST_ACTIVE}, what="hold J2, J3")
 
     def _believed_estimate(self) -> DoorEstimate:

@@ -111,6 +111,7 @@ class Service:
 
     async def stop(self) -> None:
         await self.tasks.shutdown(timeout=10.0)
+        self.started_at = None
         if self._sampler is not None:
             self._sampler.cancel()
             self._sampler = None

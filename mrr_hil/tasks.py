@@ -237,9 +237,10 @@ class TaskManager:
         if a is None:
             return None
         a.abort_reason = reason
-        a.cancel_requested = True
-        if self._aio is not None:
-            self._aio.cancel(reason)
+        if not a.cancel_requested:          # cancelling twice could interrupt the task's own clean-up
+            a.cancel_requested = True
+            if self._aio is not None:
+                self._aio.cancel(reason)
         return a.id
 
     async def wait_idle(self, timeout: float) -> bool:
@@ -254,10 +255,11 @@ class TaskManager:
         a = self.active
         if a is None:
             return
-        a.abort_reason = "__shutdown__"
-        a.cancel_requested = True
-        if self._aio is not None:
-            self._aio.cancel("service shutting down")
+        if not a.cancel_requested:                # a cancel or an e-stop already under way keeps its outcome
+            a.abort_reason = "__shutdown__"
+            a.cancel_requested = True
+            if self._aio is not None:
+                self._aio.cancel("service shutting down")
         if not await self.wait_idle(timeout):
             log.error("task %s did not stop within %.0f s of the shutdown", a.id, timeout)
 
@@ -392,7 +394,10 @@ class TaskManager:
             self._transition(task, TaskStatus.FAILED, errors=[*task.errors, err], message=err["detail"])
         finally:
             if recorder is not None:
-                await asyncio.to_thread(recorder.stop)
+                try:
+                    await asyncio.shield(asyncio.to_thread(recorder.stop))
+                except asyncio.CancelledError:      # the task is ending anyway; the thread finishes the files
+                    pass
                 if recorder.error:
                     log.warning("task %s: %s", task.id, recorder.error)
             with self._lock:

@@ -133,3 +133,15 @@ def test_sweep_then_fit_recovers_plant_friction():
     assert np.isclose(fit.viscous, true.viscous[0], rtol=0.1)
     assert np.isclose(fit.f_c, true.f_c[0], rtol=0.1)
     assert np.isclose(fit.f_s, true.f_s[0], rtol=0.2)
+
+
+def test_passive_trend_pushes_with_the_external_torque_only_at_rest():
+    from mrr_hil.friction import passive_trend_torque
+    p = FrictionParams(np.array([0.5]), np.array([1.0]), np.array([0.5]), np.array([40.0]))
+    level = 0.8 * 1.0 + 0.8 * 0.5
+    # At rest, pushed by +0.3 N m: the module adds that push (the motion trend) ...
+    assert passive_trend_torque([0.0], [0.3], p)[0] == pytest.approx(0.3)
+    # ... saturated at the compensated friction level, whichever the direction ...
+    assert passive_trend_torque([0.0], [-5.0], p)[0] == pytest.approx(-level)
+    # ... and nothing once the joint moves (eq. 32's velocity sign is the trend then).
+    assert abs(passive_trend_torque([0.5], [0.3], p)[0]) < 1e-6

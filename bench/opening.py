@@ -1,0 +1,115 @@
+"""The opening task's figures: internal forces against hinge error, and robustness.
+
+    python bench/opening.py forces [--errors 0 5 20 50] [--json]
+    python bench/opening.py robustness [--n 100] [--json]
+
+forces: the default scenario at each believed-hinge error, with the passive
+method and the all-active baseline side by side in one run: peak and RMS
+radial grasp force, vertical peak, final door angle.
+robustness: seeded random scenarios (door radius 0.70-0.95 m, knob height
+0.85-1.10 m, base start error up to 5 cm and 5 deg, joint friction +-30%),
+passive method; the share that opens to 90 +- 2 deg, failures with reasons.
+Each run is a lockstep simulation through the CAN protocol (mrr-hil open-door).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mrr_hil.open_door_command import run_once  # noqa: E402
+from mrr_hil.sequence import OpenDoorRequest  # noqa: E402
+from sim.scenario import load_scenario, random_scenario  # noqa: E402
+
+
+def _run(scenario, **req) -> dict:
+    out = run_once(scenario, OpenDoorRequest(side=scenario.door.side, **req))
+    out.pop("_recording", None)
+    return out
+
+
+def forces(errors: list[float], as_json: bool) -> None:
+    scenario = load_scenario()
+    rows = []
+    for e in errors:
+        for strategy in ("passive", "all-active"):
+            t0 = time.perf_counter()
+            out = _run(scenario, strategy=strategy, hinge_error_mm=e)
+            f = out["grasp_force_n"]
+            rows.append({"hinge_error_mm": e, "strategy": strategy, "success": out["success"],
+                         "final_door_angle_deg": out["final_door_angle_deg"],
+                         "true_door_angle_deg": out["true_door_angle_deg"], **f, "message": out["message"]})
+            print(f"  {e:5.1f} mm {strategy:<10} radial peak {f['radial_peak']:8.2f} N  rms {f['radial_rms']:7.2f} N  "
+                  f"door {out['true_door_angle_deg']:5.1f} deg  ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr, flush=True)
+    if as_json:
+        print(json.dumps(rows))
+        return
+    print("| hinge error (mm) | passive radial peak (N) | all-active radial peak (N) | ratio | passive radial rms (N) "
+          "| all-active radial rms (N) | passive vertical peak (N) | all-active vertical peak (N) | door, passive / all-active (deg) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|:---|")
+    for e in errors:
+        p = next(r for r in rows if r["hinge_error_mm"] == e and r["strategy"] == "passive")
+        a = next(r for r in rows if r["hinge_error_mm"] == e and r["strategy"] == "all-active")
+        ratio = a["radial_peak"] / p["radial_peak"] if p["radial_peak"] > 0 else math.nan
+        print(f"| {e:g} | {p['radial_peak']:.2f} | {a['radial_peak']:.2f} | {ratio:.1f}x | {p['radial_rms']:.2f} | "
+              f"{a['radial_rms']:.2f} | {p['vertical_peak']:.2f} | {a['vertical_peak']:.2f} | "
+              f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
+
+
+def robustness(n: int, as_json: bool, first_seed: int = 0) -> None:
+    rows = []
+    ok = 0
+    t_start = time.perf_counter()
+    for k in range(n):
+        seed = first_seed + k
+        sc = random_scenario(seed)
+        out = _run(sc)
+        angle = out["true_door_angle_deg"]
+        good = out["success"] and abs(angle - 90.0) <= 2.0
+        ok += good
+        rows.append({"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
+                     "side": sc.door.side, "success": good, "true_door_angle_deg": angle,
+                     "radial_peak_n": out["grasp_force_n"]["radial_peak"], "message": out["message"]})
+        el = time.perf_counter() - t_start
+        print(f"  [{k + 1:3d}/{n}] seed {seed:3d} r {sc.door.radius_m:.3f} h {sc.door.knob_height_m:.3f} "
+              f"{sc.door.side:<5} -> {'ok  ' if good else 'FAIL'} {angle:5.1f} deg  "
+              f"({ok}/{k + 1} ok, {el / (k + 1):.0f} s/run, ~{el / (k + 1) * (n - k - 1) / 60:.0f} min left)"
+              + ("" if good else f"  {out['message']}"), file=sys.stderr, flush=True)
+    if as_json:
+        print(json.dumps({"n": n, "succeeded": ok, "rows": rows}))
+        return
+    print(f"\n{ok}/{n} scenarios opened to 90 +- 2 deg ({100.0 * ok / n:.0f}%).")
+    fails = [r for r in rows if not r["success"]]
+    if fails:
+        print("\n| seed | radius (m) | knob height (m) | side | door (deg) | reason |")
+        print("|---:|---:|---:|:---|---:|:---|")
+        for r in fails:
+            print(f"| {r['seed']} | {r['radius_m']:.3f} | {r['knob_height_m']:.3f} | {r['side']} | "
+                  f"{r['true_door_angle_deg']:.1f} | {r['message']} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    f = sub.add_parser("forces")
+    f.add_argument("--errors", type=float, nargs="+", default=[0.0, 5.0, 20.0, 50.0])
+    f.add_argument("--json", action="store_true")
+    r = sub.add_parser("robustness")
+    r.add_argument("--n", type=int, default=100)
+    r.add_argument("--first-seed", type=int, default=0)
+    r.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    if a.what == "forces":
+        forces(a.errors, a.json)
+    else:
+        robustness(a.n, a.json, a.first_seed)
+
+
+if __name__ == "__main__":
+    main()

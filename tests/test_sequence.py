@@ -1,0 +1,96 @@
+"""The open-door task end to end: host, CAN protocol on the virtual bus, emulated robot in lockstep."""
+import asyncio
+import math
+
+import numpy as np
+import pytest
+
+from firmware_interface.bus import BusConfig
+from mrr_hil.joint_modes import HostMode
+from mrr_hil.open_door_command import run_once
+from mrr_hil.sequence import OpenDoorRequest, SequenceError, open_door
+from mrr_hil.system import SimMode, System, SystemSettings
+from sim.scenario import load_scenario
+
+
+def _system(channel: str) -> System:
+    return System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=channel)))
+
+
+def test_default_scenario_opens_to_90_with_small_internal_forces():
+    out = run_once(load_scenario(), OpenDoorRequest())
+    assert out["success"], out["message"]
+    assert out["true_door_angle_deg"] == pytest.approx(90.0, abs=2.0)
+    assert out["final_door_angle_deg"] == pytest.approx(out["true_door_angle_deg"], abs=2.0)
+    est, truth = out["estimate"], out["truth"]
+    assert est["radius_m"] == pytest.approx(truth["radius_m"], abs=0.015)
+    assert est["base_x_m"] == pytest.approx(truth["base_x_m"], abs=0.015)
+    assert est["base_y_m"] == pytest.approx(truth["base_y_m"], abs=0.015)
+    assert est["knob_height_m"] == pytest.approx(truth["knob_height_m"], abs=0.01)
+    # The passive arm is a rod free at both ends: the knob feels a few newtons, not hundreds.
+    assert out["grasp_force_n"]["radial_peak"] < 15.0
+    assert [p["name"] for p in out["phases"]] == ["prepare", "approach", "grasp", "estimate", "set-j2",
+                                                  "plan", "pull", "hold"]
+
+
+def test_a_plan_that_breaks_a_limit_is_refused_before_the_base_moves(virtual_channel):
+    system = _system(virtual_channel)
+    system.start()
+    try:
+        with pytest.raises(SequenceError) as info:
+            asyncio.run(open_door(system, OpenDoorRequest(planner="ellipse")))
+        assert info.value.phase == "plan" and "refused before moving" in info.value.reason
+        snap = system.loop.snapshot()
+        assert snap.base_command.speed == 0.0 and snap.base_command.yaw_rate == 0.0
+        assert all(m is HostMode.POST_ACTIVE for m in snap.modes)      # every joint holding
+        door = system.plant.truth.door_angle
+        assert math.degrees(door) < 20.0                               # only the estimation arc
+    finally:
+        system.stop()
+
+
+def test_cancelling_mid_task_leaves_the_robot_safe(virtual_channel):
+    system = _system(virtual_channel)
+    system.start()
+    phases = []
+
+    async def go():
+        task = asyncio.ensure_future(open_door(system, OpenDoorRequest(),
+                                               lambda p: phases.append(p.phase)))
+        while "estimate" not in phases:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.5)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    try:
+        asyncio.run(go())
+        snap = system.loop.snapshot()
+        assert snap.base_command.speed == 0.0
+        assert all(m is HostMode.POST_ACTIVE for m in snap.modes)
+        v = system.plant.base_speeds()[0]
+        assert abs(v) < 0.05
+    finally:
+        system.stop()
+
+
+def test_a_knob_outside_the_workable_area_is_refused(virtual_channel):
+    system = _system(virtual_channel)
+    system.start()
+    try:
+        with pytest.raises(SequenceError, match="workable area"):
+            asyncio.run(open_door(system, OpenDoorRequest(knob_position=(2.5, 0.0, 0.95))))
+        assert system.plant.base_speeds() == (0.0, 0.0)
+    finally:
+        system.stop()
+
+
+def test_request_validation():
+    with pytest.raises(ValueError):
+        OpenDoorRequest(side="up")
+    with pytest.raises(ValueError):
+        OpenDoorRequest(target_angle_deg=500)
+    with pytest.raises(ValueError):
+        OpenDoorRequest(unknown=1)
+    assert OpenDoorRequest().strategy == "passive"
