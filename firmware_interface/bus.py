@@ -85,6 +85,7 @@ class BusCounters:
     malformed: int = 0          # wrong length, out-of-range values
     own_broadcasts: int = 0     # our own broadcast frames echoed back (ignored)
     filtered: int = 0           # other nodes' frames dropped by the software filter
+    foreign_requests: int = 0   # requests to our nodes from another sender (cansend, a second host)
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,7 @@ class JointModule(_Client):
         elif kind == "PARAM_VALUE":
             self._on_param(p)
         else:
-            self.owner.counters.unknown_ids += 1
+            self.owner.counters.foreign_requests += 1
 
     @property
     def mode(self) -> Mode | None:
@@ -254,7 +255,7 @@ class BaseDrive(_Client):
         elif kind == "PARAM_VALUE":
             self._on_param(p)
         else:
-            self.owner.counters.unknown_ids += 1
+            self.owner.counters.foreign_requests += 1
 
     def command_frame(self, c: BaseCommand) -> can.Message:
         return self.owner.codec.base_command(c)

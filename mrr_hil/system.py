@@ -25,7 +25,13 @@ from mrr_hil.config import ControlConfig, LoopConfig
 from mrr_hil.control_loop import ControlLoop
 from mrr_hil.robot_description import RobotDescription, load_robot
 
-BASE_DIVIDER = 10   # the base is commanded and reports every 10th cycle
+BASE_DIVIDER = 10   # the base is commanded and reports every 10th cycle ...
+BASE_WATCHDOG_S = 0.1  # ... unless that would starve its command watchdog
+
+
+def base_divider(rate_hz: float) -> int:
+    """Every how many cycles the base is commanded: at most 10, and at least 4 commands per watchdog period."""
+    return max(1, min(BASE_DIVIDER, int(rate_hz * BASE_WATCHDOG_S / 4)))
 
 
 class SimMode(str, enum.Enum):
@@ -55,7 +61,8 @@ class System:
         self.settings = s = settings or SystemSettings()
         self.robot = robot or load_robot(s.robot)
         # Refused here, before anything opens, if the bus cannot carry the cycle.
-        self.bus_load = robot_cycle_load(s.bus, s.rate_hz, self.robot.n, BASE_DIVIDER)
+        self.base_divider = base_divider(s.rate_hz)
+        self.bus_load = robot_cycle_load(s.bus, s.rate_hz, self.robot.n, self.base_divider)
         self.codec = Codec(joint_nodes=self.robot.protocol_node_ids, base_node=self.robot.base_node_id, fd=s.bus.fd)
         self.plant = None
         self.emulator = None
@@ -68,7 +75,7 @@ class System:
         self._buses.append(host_bus)
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
         period = 1.0 / s.rate_hz
-        self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=BASE_DIVIDER)
+        self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=self.base_divider)
         base_cfg = s.control or ControlConfig()
         loop_cfg = base_cfg.loop.model_copy(update={"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"})
         cfg = base_cfg.model_copy(update={"loop": loop_cfg})
@@ -90,7 +97,7 @@ class System:
         self._buses.append(sim_bus)
         clock = Clock.LOCKSTEP if s.sim is SimMode.LOCKSTEP else Clock.REALTIME
         self.emulator = Emulator(sim_bus, self.codec, self.robot, self.plant, clock,
-                                 watchdog_timeout=s.watchdog_s, base_feedback_divider=BASE_DIVIDER)
+                                 watchdog_timeout=s.watchdog_s, base_feedback_divider=self.base_divider)
 
     @property
     def lockstep(self) -> bool:

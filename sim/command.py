@@ -68,6 +68,7 @@ def main(args: argparse.Namespace) -> int:
     out = {"sim_time_s": stats.sim_time_s, "wall_time_s": stats.wall_time_s,
            "real_time_factor": stats.real_time_factor, "steps": stats.steps, "syncs": stats.syncs,
            "frames_in": stats.frames_in, "frames_out": stats.frames_out, "malformed": stats.malformed,
+           "error_frames": stats.error_frames, "unknown_ids": stats.unknown_ids, "tx_errors": stats.tx_errors,
            "max_lag_s": stats.max_lag_s, "clock": args.clock, "scenario": scenario.name}
     if args.json:
         print(json.dumps(out))

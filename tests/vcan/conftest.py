@@ -8,8 +8,15 @@ Where vcan0 is absent the tests skip, unless ``MRR_HIL_REQUIRE_VCAN=1`` is set
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import signal
 import socket
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -56,3 +63,327 @@ def vcan_bus(vcan_channel):
     yield make
     for bus in buses:
         bus.shutdown()
+
+
+# ======================================================================================
+# The emulated robot as its own process on vcan0, and the host side that talks to it.
+#
+# The QEMU guest runs Python ~20x slower than the host: every timeout below is scaled
+# by SLOW, and the emulated robot (whose start-up takes 20-40 s in the guest) is started
+# once per session and shared. Tests that need the bus to themselves (the liveness
+# module kills its robot) stop the shared one; the ordering hook below runs them last so
+# that the shared robot is started once.
+# ======================================================================================
+GUEST = os.environ.get("MRR_HIL_VCAN_GUEST") == "1"
+SLOW = 10.0 if GUEST else 1.0          # timeout scale for the emulated (TCG) guest
+SIM_START_TIMEOUT = 300.0 if GUEST else 60.0
+PERIOD = 0.02                           # s of plant time per SYNC in the tests (50 Hz)
+JOINT_NODES = (1, 2, 3, 4, 5)
+BASE_NODE = 8
+EXCLUSIVE_MODULES = ("test_liveness_vcan",)   # need the bus without the shared robot
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Run the modules that stop the shared robot last (stable otherwise)."""
+    def key(item):
+        mod = getattr(item, "module", None)
+        name = mod.__name__.rsplit(".", 1)[-1] if mod is not None else ""
+        return 1 if name in EXCLUSIVE_MODULES else 0
+    items.sort(key=key)
+
+
+def _sim_command() -> list[str]:
+    script = Path(sys.executable).with_name("mrr-hil")
+    if script.exists():
+        return [str(script), "sim"]
+    return [sys.executable, "-m", "mrr_hil.cli", "sim"]
+
+
+class SimProcess:
+    """`mrr-hil sim --bus socketcan --channel vcan0 ...` as a child process."""
+
+    def __init__(self, channel: str, clock: str = "lockstep", extra: tuple[str, ...] = ()):
+        self.channel = channel
+        self.clock = clock
+        self.cmd = [*_sim_command(), "--bus", "socketcan", "--channel", channel, "--clock", clock, "--json", *extra]
+        self.proc: subprocess.Popen | None = None
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        self.final_stats: dict | None = None
+        self.startup_s: float | None = None
+
+    def _pump(self, stream, sink: list[str]) -> None:
+        for line in stream:
+            sink.append(line.rstrip("\n"))
+
+    def output(self) -> str:
+        return "stdout:\n" + "\n".join(self.stdout[-20:]) + "\nstderr:\n" + "\n".join(self.stderr[-40:])
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def start(self, timeout: float = SIM_START_TIMEOUT) -> "SimProcess":
+        """Start it and wait until it serves and every node has sent its boot heartbeat."""
+        import can
+
+        heartbeat_ids = {(n << 5) | 3: n for n in (*JOINT_NODES, BASE_NODE)}
+        # Listen before the child exists: the nodes announce themselves once, at boot.
+        watch = can.Bus(channel=self.channel, interface="socketcan",
+                        can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in heartbeat_ids])
+        t0 = time.monotonic()
+        try:
+            self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+            for stream, sink in ((self.proc.stdout, self.stdout), (self.proc.stderr, self.stderr)):
+                threading.Thread(target=self._pump, args=(stream, sink), daemon=True).start()
+            seen: set[int] = set()
+            deadline = t0 + timeout
+            while not (len(seen) == len(heartbeat_ids) and any("serving" in s for s in self.stderr)):
+                if self.proc.poll() is not None:
+                    time.sleep(0.2)   # let the pumps collect the last lines
+                    raise RuntimeError(f"mrr-hil sim exited with {self.proc.returncode} during start-up\n"
+                                       + self.output())
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"mrr-hil sim not serving within {timeout:.0f} s (heartbeats from "
+                                       f"nodes {sorted(heartbeat_ids[i] for i in seen)})\n" + self.output())
+                msg = watch.recv(timeout=0.2)
+                if msg is not None and msg.arbitration_id in heartbeat_ids:
+                    seen.add(msg.arbitration_id)
+        except BaseException:
+            self.kill()
+            raise
+        finally:
+            watch.shutdown()
+        self.startup_s = time.monotonic() - t0
+        print(f"[vcan] mrr-hil sim ({self.clock}) serving after {self.startup_s:.1f} s, pid {self.proc.pid}")
+        return self
+
+    def stop(self, timeout: float = 30.0 * SLOW) -> dict | None:
+        """SIGTERM: the sim stops and prints its figures (one JSON line); returns them."""
+        if self.proc is None:
+            return self.final_stats
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        time.sleep(0.2)   # the pump threads read to EOF
+        for line in reversed(self.stdout):
+            if line.startswith("{"):
+                try:
+                    self.final_stats = json.loads(line)
+                except ValueError:
+                    pass
+                break
+        self.proc = None
+        return self.final_stats
+
+    def kill(self) -> None:
+        """SIGKILL (no goodbye: its nodes just go silent)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30.0 * SLOW)
+
+
+class SharedSim:
+    """The session's lockstep robot: started on first use, restarted if a test stopped it."""
+
+    def __init__(self, channel: str):
+        self.channel = channel
+        self.sim: SimProcess | None = None
+        self.starts = 0
+
+    def ensure(self) -> SimProcess:
+        if self.sim is None or not self.sim.running():
+            if self.sim is not None and self.sim.proc is not None:
+                self.sim.stop()
+            self.sim = SimProcess(self.channel, "lockstep").start()
+            self.starts += 1
+        return self.sim
+
+    def stop(self) -> dict | None:
+        """Stop it gracefully (if running) and return its final figures."""
+        if self.sim is None:
+            return None
+        stats = self.sim.stop()
+        self.sim = None
+        return stats
+
+
+@pytest.fixture(scope="session")
+def shared_sim_manager(vcan_channel):
+    mgr = SharedSim(vcan_channel)
+    yield mgr
+    mgr.stop()
+
+
+@pytest.fixture
+def sim(shared_sim_manager) -> SimProcess:
+    """The shared lockstep `mrr-hil sim` process on vcan0 (running)."""
+    return shared_sim_manager.ensure()
+
+
+class Host:
+    """The host side in the pytest process: a BusOwner on vcan0 plus helpers for lockstep cycles."""
+
+    def __init__(self, channel: str, liveness_timeout: float = 1.0 * SLOW):
+        from firmware_interface.bus import BusConfig, BusOwner, make_bus
+        from firmware_interface.codec import Codec
+
+        self.codec = Codec()
+        self.owner = BusOwner(make_bus(BusConfig(interface="socketcan", channel=channel)), self.codec,
+                              liveness_timeout=liveness_timeout)
+        self.joints = self.owner.joints
+        self.base = self.owner.base
+        self.counter = 0
+
+    # waiting ---------------------------------------------------------------------
+    def wait(self, predicate, timeout: float = 5.0 * SLOW) -> bool:
+        return self.owner.receive_until(predicate, timeout)
+
+    def expect(self, predicate, what: str, timeout: float = 5.0 * SLOW) -> None:
+        assert self.wait(predicate, timeout), \
+            f"{what}: not within {timeout:g} s; host counters {self.owner.counters}, last error {self.owner.last_error}"
+
+    def settle(self, quiet: float = 0.2 * SLOW) -> None:
+        """Dispatch whatever arrives until nothing has for `quiet` seconds."""
+        while (msg := self.owner.bus.recv(timeout=quiet)) is not None:
+            self.owner.dispatch(msg)
+
+    def fresh_status(self, client, since: float, pred=lambda s: True):
+        return lambda: client.status is not None and client.status.stamp >= since and pred(client.status)
+
+    # one lockstep cycle ------------------------------------------------------------
+    def sync(self, n: int = 1, commands=None, period: float = PERIOD) -> None:
+        """n cycles: the frames from commands() (a list, or a callable of the cycle), then a SYNC;
+        each waits until every joint has answered with a new FEEDBACK frame."""
+        for _ in range(n):
+            before = [j.feedback for j in self.joints]
+            frames = list(commands(self.counter) if callable(commands) else (commands or []))
+            frames.append(self.codec.sync(self.counter, period))
+            assert self.owner.send_cycle(frames) == len(frames), self.owner.last_error
+            self.counter += 1
+            self.expect(lambda: all(j.feedback is not b for j, b in zip(self.joints, before)),
+                        f"FEEDBACK from every joint after SYNC {self.counter - 1}")
+
+    def sync_until(self, predicate, what: str, max_syncs: int, commands=None) -> int:
+        """Cycles (as sync) until predicate() holds; returns how many it took."""
+        for i in range(max_syncs):
+            self.sync(1, commands)
+            if self.wait(predicate, 0.02 * SLOW):
+                return i + 1
+        self.expect(predicate, f"{what} (after {max_syncs} SYNCs of {PERIOD} s)", 0.5 * SLOW)
+        return max_syncs
+
+    # requests ------------------------------------------------------------------------
+    def set_mode(self, j: int, mode):
+        joint = self.joints[j]
+        token = joint.send_mode(mode)
+        self.expect(lambda: joint.last_ack is not None and joint.last_ack.token == token,
+                    f"MODE_ACK from {joint.name} for {mode!r}")
+        return joint.last_ack
+
+    def param(self, client, name: str, value: float | None = None):
+        client.params.pop(name, None)
+        msg = (self.codec.param_read(client.node, name) if value is None
+               else self.codec.param_write(client.node, name, value))
+        assert self.owner.send(msg)
+        self.expect(lambda: name in client.params, f"PARAM_VALUE {name} from {client.name}")
+        return client.params[name]
+
+    def reset(self) -> None:
+        """Bring the shared robot to a known state: every node READY without faults, every joint
+        DISABLED (brake on), the base's command disabled. Uses ESTOP / ESTOP_CLEAR / CLEAR_FAULTS."""
+        from firmware_interface.types import BaseCommand, Fault, Mode, ModeResult, ModuleState
+
+        nodes = [*self.joints, self.base]
+        t0 = self.owner.clock()
+        self.owner.estop()
+        self.expect(lambda: all(self.fresh_status(c, t0, lambda s: s.state is ModuleState.ESTOP)() for c in nodes),
+                    "every node reports ESTOP")
+        t1 = self.owner.clock()
+        self.owner.estop_clear()
+        self.expect(lambda: all(self.fresh_status(c, t1)() for c in nodes), "every node answers ESTOP_CLEAR")
+        t2 = self.owner.clock()
+        for c in nodes:
+            c.clear_faults()
+        self.expect(lambda: all(self.fresh_status(c, t2, lambda s: s.state is ModuleState.READY
+                                                  and s.faults == Fault.NONE)() for c in nodes),
+                    "every node READY without faults after CLEAR_FAULTS")
+        for j in range(len(self.joints)):
+            ack = self.set_mode(j, Mode.DISABLED)
+            assert ack.result is ModeResult.OK and ack.actual is Mode.DISABLED, ack
+        assert self.owner.send(self.codec.base_command(BaseCommand(0.0, 0.0, False)))
+
+    def close(self) -> None:
+        self.owner.close()
+
+
+@pytest.fixture
+def host(vcan_channel, sim):
+    """A fresh host BusOwner on vcan0 and the shared robot reset to a known state."""
+    h = Host(vcan_channel)
+    h.reset()
+    yield h
+    h.close()
+
+
+def need_tool(name: str) -> str:
+    path = shutil.which(name)
+    if path is None:
+        pytest.fail(f"{name} not found (Debian package can-utils)", pytrace=False)
+    return path
+
+
+def cansend(channel: str, frame: str) -> None:
+    res = subprocess.run([need_tool("cansend"), channel, frame], capture_output=True, text=True, timeout=30 * SLOW)
+    assert res.returncode == 0, f"cansend {channel} {frame}: {res.stderr}"
+
+
+@pytest.fixture
+def sim_factory(vcan_channel):
+    """Factory ``sim_factory(clock="lockstep", *extra_args)`` -> a started private SimProcess,
+    killed after the test. The caller must make sure the shared one is stopped first."""
+    made: list[SimProcess] = []
+
+    def make(clock: str = "lockstep", *extra: str) -> SimProcess:
+        sp = SimProcess(vcan_channel, clock, tuple(extra))
+        made.append(sp)
+        return sp.start()
+
+    yield make
+    for sp in made:
+        sp.kill()
+        sp.stop()
+
+
+@pytest.fixture
+def host_factory(vcan_channel):
+    """Factory ``host_factory(liveness_timeout=...)`` -> a Host (no robot reset), closed after the test."""
+    made: list[Host] = []
+
+    def make(**kwargs) -> Host:
+        h = Host(vcan_channel, **kwargs)
+        made.append(h)
+        return h
+
+    yield make
+    for h in made:
+        h.close()
+
+
+@pytest.fixture
+def tools():
+    """can-utils helpers for tests: need_tool(name), cansend(channel, frame)."""
+    class _Tools:
+        pass
+    t = _Tools()
+    t.need_tool = need_tool
+    t.cansend = cansend
+    return t
