@@ -217,17 +217,21 @@ class Pacer:
 class RealtimePacer(Pacer):
     """Sleep until `spin` before the deadline, then busy-wait.  Idle-time work (`idle`, or the
     LoopThread's hook, e.g. its IdleCollector) runs first when at least `spin + idle_margin`
-    remain before the deadline, so it never delays a wake-up it has room for."""
+    remain before the deadline, so it never delays a wake-up it has room for; after
+    `idle_force_after` cycles without room it runs anyway (garbage must not pile up)."""
 
     def __init__(self, period: float, spin: float = 250e-6, clock: Callable[[], float] = time.perf_counter,
-                 sleep=asyncio.sleep, idle: Callable[[], object] | None = None, idle_margin: float = 300e-6):
+                 sleep=asyncio.sleep, idle: Callable[[], object] | None = None, idle_margin: float = 300e-6,
+                 idle_force_after: int = 1000):
         self.period = float(period)
         self.spin = float(spin)
         self.clock = clock
         self.sleep = sleep
         self.idle = idle
         self.idle_margin = float(idle_margin)
+        self.idle_force_after = int(idle_force_after)
         self.idle_runs = 0
+        self._idle_skipped = 0
         self.t0 = 0.0
         self.k = 0
 
@@ -241,12 +245,16 @@ class RealtimePacer(Pacer):
     async def wait(self) -> float:
         deadline = self.deadline()
         remaining = deadline - self.clock()
-        if remaining > self.spin + self.idle_margin:
-            idle = self.idle or thread_idle_hook()
-            if idle is not None:
+        idle = self.idle or thread_idle_hook()
+        if idle is not None:
+            if remaining > self.spin + self.idle_margin or self._idle_skipped >= self.idle_force_after:
+                # (an overloaded loop never has room: the idle work, e.g. the GC, runs anyway now and then)
                 idle()
                 self.idle_runs += 1
+                self._idle_skipped = 0
                 remaining = deadline - self.clock()
+            else:
+                self._idle_skipped += 1
         if remaining > self.spin:
             await self.sleep(remaining - self.spin)
         else:

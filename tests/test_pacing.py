@@ -1,11 +1,14 @@
 """Pacing logic and timing statistics (with a fake clock; no timing figures asserted)."""
 import asyncio
+import gc
+import os
+import sys
 
 import numpy as np
 import pytest
 
-from mrr_hil.pacing import (CycleStats, FreeRunningPacer, LoopThread, RealtimePacer, make_pacer,
-                            precise_event_loop, summarize)
+from mrr_hil.pacing import (CycleStats, FreeRunningPacer, IdleCollector, LoopThread, RealtimePacer, make_pacer,
+                            precise_event_loop, set_thread_affinity, summarize, thread_idle_hook)
 
 
 class FakeClock:
@@ -120,3 +123,114 @@ def test_loop_thread_runs_and_stops():
     assert not th.alive and seen
     loop = precise_event_loop()
     loop.close()
+
+
+def test_idle_work_runs_only_with_room_before_the_deadline():
+    clk = FakeClock()
+    calls = []
+    p = RealtimePacer(0.001, spin=250e-6, clock=clk, sleep=clk.sleep, idle=lambda: calls.append(clk.t),
+                      idle_margin=300e-6)
+    p.start()
+    asyncio.run(p.wait())                         # 1 ms ahead: room for it
+    assert len(calls) == 1 and p.idle_runs == 1
+    p.end_cycle()
+    clk.t = p.deadline() - 400e-6                 # 400 us < spin + margin: no idle work
+    asyncio.run(p.wait())
+    assert len(calls) == 1
+
+
+def test_idle_work_is_forced_when_there_is_never_room():
+    clk = FakeClock()
+    calls = []
+    p = RealtimePacer(0.001, spin=250e-6, clock=clk, sleep=clk.sleep, idle=lambda: calls.append(1),
+                      idle_force_after=3)
+    p.start()
+    for _ in range(8):
+        clk.t = p.deadline() - 100e-6             # always late for idle work
+        asyncio.run(p.wait())
+        p.end_cycle()
+    assert len(calls) == 2                        # after 3 skipped cycles, twice in 8
+
+
+def test_idle_work_is_accounted_before_sleeping():
+    clk = FakeClock()
+
+    def slow_idle():                              # the idle work itself takes 200 us
+        clk.t += 200e-6
+
+    p = RealtimePacer(0.001, spin=250e-6, clock=clk, sleep=clk.sleep, idle=slow_idle)
+    p.start()
+    late = asyncio.run(p.wait())
+    # the sleep is what is left after the idle work, so the wake-up is still at spin before the deadline
+    assert clk.sleeps[0] == pytest.approx(0.001 - 200e-6 - 250e-6, abs=2e-6)
+    assert 0 <= late < 1e-5
+
+
+def test_idle_collector_runs_the_due_generation():
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        gc.collect()
+        c = IdleCollector()
+        assert c.due() is None and c.step() is None
+        keep = [[] for _ in range(gc.get_threshold()[0] + 10)]     # gen-0 count over its threshold
+        assert c.due() == 0
+        assert c.step() == 0 and c.collections == [1, 0, 0] and c.longest > 0
+        assert gc.get_count()[0] < gc.get_threshold()[0]
+        del keep
+    finally:
+        if was:
+            gc.enable()
+
+
+def test_loop_thread_gc_idle_mode_is_set_and_undone():
+    assert gc.isenabled()
+    old_interval = sys.getswitchinterval()
+    th = LoopThread("t", gc_mode="idle", switch_interval=300e-6)
+    seen = {}
+
+    async def main():
+        seen["hook"] = thread_idle_hook()
+        seen["enabled"] = gc.isenabled()
+        seen["frozen"] = gc.get_freeze_count()
+        seen["interval"] = sys.getswitchinterval()
+        while True:
+            await asyncio.sleep(0.001)
+
+    th.run(main)
+    th.submit(asyncio.sleep(0)).result(2.0)
+    th.stop()
+    assert seen["hook"] == th.collector.step and not seen["enabled"] and seen["frozen"] > 0
+    assert seen["interval"] == pytest.approx(300e-6)
+    # undone at exit; and the hook is the loop thread's only
+    assert gc.isenabled() and gc.get_freeze_count() == 0 and sys.getswitchinterval() == old_interval
+    assert thread_idle_hook() is None
+
+
+def test_loop_thread_default_gc_mode_leaves_the_collector_alone():
+    th = LoopThread("t", gc_mode="default", switch_interval=None)
+    seen = {}
+
+    async def main():
+        seen["hook"], seen["enabled"] = thread_idle_hook(), gc.isenabled()
+
+    th.run(main)
+    th.join(2.0)
+    assert seen == {"hook": None, "enabled": True} and th.collector is None
+    with pytest.raises(ValueError):
+        LoopThread("t", gc_mode="bogus")
+
+
+def test_loop_thread_pins_itself():
+    cpu = min(os.sched_getaffinity(0))
+    th = LoopThread("t", cpu=cpu)
+    seen = {}
+
+    async def main():
+        seen["cpus"] = os.sched_getaffinity(0)
+
+    th.run(main)
+    th.join(2.0)
+    assert th.affinity_set and seen["cpus"] == {cpu}
+    assert os.sched_getaffinity(0) != {cpu} or len(os.sched_getaffinity(0)) == 1   # only that thread
+    assert set_thread_affinity(10_000) is False
