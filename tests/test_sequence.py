@@ -69,8 +69,9 @@ def test_cancelling_mid_task_leaves_the_robot_safe(virtual_channel):
         snap = system.loop.snapshot()
         assert snap.base_command.speed == 0.0
         assert all(m is HostMode.POST_ACTIVE for m in snap.modes)
-        v = system.plant.base_speeds()[0]
-        assert abs(v) < 0.05
+        # The tracks decelerate at the base's limit: at rest within half a second of loop time.
+        system.loop.wait_until(lambda _: abs(system.plant.base_speeds()[0]) < 1e-3, 0.5,
+                               "base at rest").result(timeout=30)
     finally:
         system.stop()
 
