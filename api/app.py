@@ -1,0 +1,61 @@
+"""The FastAPI application: `create_app(service)`.
+
+The app's lifespan starts the service (bus, loop, emulated robot) and stops it on shutdown, the
+running task being brought to a safe stop and recorded `interrupted`.
+"""
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+
+from api.errors import install_error_handlers
+from api.routes import joints, safety, status, tasks
+from api import telemetry
+
+DESCRIPTION = """
+Hardware-in-the-loop service of the MRR door-opening robot (tracked base + 5-joint arm of CAN modules).
+
+* **Start an opening**: `POST /tasks/open-door` with `{}` (token needed); poll `GET /tasks/{id}`.
+* **Stop**: `POST /tasks/{id}/cancel` (safe stop of the task) or **`POST /estop`** (no token needed; latched in
+  every module until `POST /estop/reset`, which needs the token).
+* **Watch**: `GET /joints`, `GET /bus`, `GET /health`, `GET /metrics` (Prometheus), `GET /telemetry` (SSE).
+
+**Auth**: `Authorization: Bearer <token>` on everything that moves or changes anything (401 without, 403 wrong).
+Reads are open unless `MRR_HIL_READ_REQUIRES_TOKEN=true`.  Every error is JSON `{"error": ..., "detail": ...}`.
+"""
+
+
+def create_app(service, manage_service: bool = True) -> FastAPI:
+    """The app over `service` (mrr_hil.service.Service); the lifespan starts/stops it if manage_service."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if manage_service:
+            await service.start()
+        try:
+            yield
+        finally:
+            if manage_service:
+                await service.stop()
+
+    app = FastAPI(title="mrr-hil", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+                  openapi_tags=[{"name": "tasks", "description": "motion tasks (one at a time)"},
+                                {"name": "safety", "description": "e-stop"},
+                                {"name": "joints"}, {"name": "status"}, {"name": "telemetry"}])
+    app.state.service = service
+    install_error_handlers(app)
+    # The e-stop first: matched before anything else.
+    app.include_router(safety.router)
+    app.include_router(tasks.router)
+    app.include_router(joints.router)
+    app.include_router(status.router)
+    app.include_router(telemetry.router)
+
+    @app.get("/", include_in_schema=False)
+    async def index(request: Request):
+        return {"service": "mrr-hil", "docs": "/docs", "openapi": "/openapi.json",
+                "endpoints": ["/tasks", "/tasks/open-door", "/joints", "/bus", "/health", "/metrics",
+                              "/telemetry", "/estop", "/estop/reset"]}
+
+    return app

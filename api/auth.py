@@ -1,0 +1,44 @@
+"""Bearer-token authentication.
+
+Every endpoint that moves or changes anything needs `Authorization: Bearer <token>` (401 without
+it, 403 with a wrong one), e-stop RESET included.  POST /estop does not, by default: stopping the
+robot must never wait for a credential (set MRR_HIL_ESTOP_REQUIRES_TOKEN=true to change that).
+Reading status is open unless MRR_HIL_READ_REQUIRES_TOKEN=true.
+"""
+from __future__ import annotations
+
+import hmac
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from api.errors import ApiError
+
+bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
+                    description="the service's API token: MRR_HIL_API_TOKEN, the api_token_file, or the one "
+                                "generated into <data_dir>/api_token at first start")
+
+_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="mrr-hil"'}
+
+
+def check_token(request: Request, creds: HTTPAuthorizationCredentials | None) -> None:
+    svc = request.app.state.service
+    if creds is None or not creds.credentials:
+        raise ApiError(401, "authentication required",
+                       "send the API token as `Authorization: Bearer <token>`; it is in MRR_HIL_API_TOKEN or "
+                       f"the token file ({svc.token.source})", headers=_CHALLENGE)
+    if not hmac.compare_digest(creds.credentials.encode(), svc.token.value.encode()):
+        raise ApiError(403, "wrong API token",
+                       f"the bearer token does not match the service's (from {svc.token.source})",
+                       headers=_CHALLENGE)
+
+
+def require_token(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+    """For every endpoint that moves or changes anything."""
+    check_token(request, creds)
+
+
+def read_access(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+    """For status reads: open unless read_requires_token."""
+    if request.app.state.service.settings.read_requires_token:
+        check_token(request, creds)

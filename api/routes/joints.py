@@ -1,0 +1,55 @@
+"""Joint modules: state and mode."""
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Path, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from api.auth import read_access, require_token
+from api.errors import ApiError
+from api.responses import fast_json
+from api.schemas import ErrorBody, JointModeBody, JointView
+from firmware_interface.types import Mode
+
+router = APIRouter(tags=["joints"])
+_ERR = {"model": ErrorBody}
+
+
+def _check(svc, joint_id: int) -> None:
+    ids = svc.joint_ids()
+    if joint_id not in ids:
+        raise ApiError(404, "no such joint", f"joint {joint_id} does not exist; joints are numbered "
+                                             f"{ids[0]}..{ids[-1]} (J1..J{ids[-1]})")
+
+
+@router.get("/joints", response_model=list[JointView], dependencies=[Depends(read_access)],
+            summary="Every joint: mode, position, velocity, torque, limit switches, liveness, faults")
+async def joints(request: Request):
+    return fast_json(request.app.state.service.joints())
+
+
+@router.get("/joints/{joint_id}", response_model=JointView, dependencies=[Depends(read_access)],
+            responses={404: _ERR}, summary="One joint (1-based: 1 is J1)")
+async def joint(request: Request, joint_id: int = Path(description="1..5 (J1..J5)")):
+    svc = request.app.state.service
+    _check(svc, joint_id)
+    return fast_json(svc.joint(joint_id))
+
+
+@router.put("/joints/{joint_id}/mode", response_model=JointView, dependencies=[Depends(require_token)],
+            responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR, 422: _ERR},
+            openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                "schema": JointModeBody.model_json_schema(), "example": {"mode": "POST_ACTIVE"}}}}},
+            summary="Switch a joint's mode (only while no task runs)",
+            description="Waits for the module's acknowledgement (at most 2 s).  409 while a task runs, while the "
+                        "e-stop is latched, or if the transition is not allowed (the reason says why).")
+async def set_mode(request: Request, joint_id: int = Path(description="1..5 (J1..J5)")):
+    # The body is read as JSON whatever its Content-Type (curl -d sends form-encoded by default).
+    raw = await request.body()
+    try:
+        body = JointModeBody.model_validate_json(raw if raw.strip() else b"{}", strict=True)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors(include_url=False))
+    svc = request.app.state.service
+    _check(svc, joint_id)
+    return await svc.set_joint_mode(joint_id, Mode[body.mode])

@@ -1,0 +1,77 @@
+"""Motion tasks: start an opening, list, poll, cancel."""
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from api.auth import read_access, require_token
+from api.errors import ApiError
+from api.responses import fast_json
+from api.schemas import OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
+
+router = APIRouter(tags=["tasks"])
+
+_ERR = {"model": ErrorBody}
+_BODY_SCHEMA = OpenDoorRequest.model_json_schema()
+
+
+@router.post(
+    "/tasks/open-door", status_code=202, response_model=TaskView,
+    dependencies=[Depends(require_token)],
+    summary="Open the door (starts a task)",
+    description=(
+        "Starts the open-door task (paper section III.C): grasp and turn the knob, estimate the door, set J2, "
+        "pull the door open with J1, J4, J5 passive.  Every field has a default: `{}` (or no body) opens the "
+        "door as configured.  Answers 202 with the task; poll its URL (also in `Location`).  One motion task at "
+        "a time: 409 names the running one.  With an `Idempotency-Key` header a retried POST returns the same "
+        "task (header `Idempotent-Replayed: true`); the same key with a different body is refused (422).  "
+        "Types are checked strictly: `\"90\"` is not a number."),
+    responses={401: _ERR, 403: _ERR, 409: _ERR, 422: _ERR},
+    openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
+        "schema": _BODY_SCHEMA, "examples": OPEN_DOOR_EXAMPLES}}}},
+)
+async def open_door(request: Request, response: Response,
+                    idempotency_key: str | None = Header(None, max_length=200, description=(
+                        "makes retries safe: the same key and body return the same task"))):
+    raw = await request.body()
+    try:
+        body = OpenDoorRequest.model_validate_json(raw if raw.strip() else b"{}", strict=True)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors(include_url=False))
+    svc = request.app.state.service
+    task, created = svc.submit_open_door(body.model_dump(mode="json"), idempotency_key)
+    response.headers["Location"] = task["url"]
+    if not created:
+        response.headers["Idempotent-Replayed"] = "true"
+    return task
+
+
+@router.get("/tasks", response_model=TaskList, dependencies=[Depends(read_access)], summary="List tasks (newest first)")
+async def list_tasks(request: Request,
+                     status: str | None = Query(None, pattern="^(queued|running|succeeded|failed|cancelled|interrupted)$",
+                                                description="only tasks in this status"),
+                     limit: int = Query(50, ge=1, le=1000)):
+    svc = request.app.state.service
+    a = svc.tasks.active
+    return fast_json({"tasks": svc.tasks.list(limit, status), "active": None if a is None else a.id})
+
+
+@router.get("/tasks/{task_id}", response_model=TaskView, dependencies=[Depends(read_access)],
+            summary="A task: status, phase, progress, door angle, estimate, errors, timestamps",
+            responses={404: _ERR, 405: _ERR})
+async def get_task(request: Request, task_id: str):
+    if task_id == "open-door":
+        raise ApiError(405, "method not allowed", "POST /tasks/open-door starts an opening; GET /tasks lists the "
+                                                  "tasks, GET /tasks/{id} shows one")
+    return fast_json(request.app.state.service.tasks.get(task_id))
+
+
+@router.post("/tasks/{task_id}/cancel", status_code=202, response_model=TaskView,
+             dependencies=[Depends(require_token)], responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR},
+             summary="Cancel a task",
+             description="Asks the running task to stop: the base stops and every joint holds; the task then "
+                         "ends `cancelled` (poll it).  409 if it has already finished.  For an emergency use "
+                         "POST /estop instead.")
+async def cancel_task(request: Request, task_id: str):
+    return request.app.state.service.tasks.cancel(task_id)

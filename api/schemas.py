@@ -1,0 +1,111 @@
+"""Request and response models of the HTTP API (the OpenAPI document at /docs is built from them)."""
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from mrr_hil.sequence import OpenDoorRequest
+
+__all__ = ["OpenDoorRequest", "ErrorBody", "TaskView", "TaskList", "JointView", "JointModeBody", "EstopBody",
+           "EstopState", "OPEN_DOOR_EXAMPLES"]
+
+
+class ErrorBody(BaseModel):
+    """Every error: what went wrong and what to do about it."""
+
+    error: str = Field(description="short, stable description of the error")
+    detail: Any = Field(description="what exactly, and what to do (for 422: one entry per bad field)")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"error": "a motion task is already running",
+         "detail": "task 3f2a9c01d4e7 (open-door) is running (phase pull); wait for it to finish or cancel it "
+                   "with POST /tasks/3f2a9c01d4e7/cancel", "task_id": "3f2a9c01d4e7"}]})
+
+
+class TaskView(BaseModel):
+    """A task and its record."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "id": "3f2a9c01d4e7", "kind": "open-door", "status": "running", "phase": "pull", "progress": 0.62,
+        "door_angle_deg": 41.3, "url": "/tasks/3f2a9c01d4e7",
+        "estimate": {"radius_m": 0.78, "base_x_m": 0.41, "base_y_m": -0.66, "knob_height_m": 0.95},
+        "errors": [], "created_at": 1765590000.1, "started_at": 1765590000.1, "finished_at": None}]})
+
+    id: str
+    kind: str
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
+    phase: str | None = None
+    progress: float = 0.0
+    door_angle_deg: float | None = None
+    estimate: dict[str, Any] | None = None
+    message: str | None = None
+    request: dict[str, Any]
+    result: dict[str, Any] | None = None
+    errors: list[dict[str, Any]] = []
+    phases: list[dict[str, Any]] = []
+    idempotency_key: str | None = None
+    can_log: str | None = Field(None, description="the task's CAN log (python-can ASC/BLF; replay with "
+                                "`python -m can.player`)")
+    telemetry_file: str | None = Field(None, description="joint states sampled during the task (JSONL)")
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    updated_at: float | None = None
+    url: str
+
+
+class TaskList(BaseModel):
+    tasks: list[TaskView]
+    active: str | None = Field(None, description="id of the running task, if any")
+
+
+class JointView(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    id: int
+    name: str
+    mode: str = Field(description="the mode the module acknowledged (host's view): DISABLED, PASSIVE, ACTIVE, "
+                      "POST_ACTIVE, BRAKED, FAULT, ESTOPPED")
+    position_rad: float | None
+    velocity_rad_s: float | None
+    torque_nm: float | None
+    limit_switches: dict[str, bool | None]
+    faults: list[str]
+    liveness: dict[str, Any]
+
+
+class JointModeBody(BaseModel):
+    """A joint's new working mode (only while no task runs)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"mode": "POST_ACTIVE"}]})
+
+    mode: Literal["DISABLED", "BRAKED", "POST_ACTIVE", "PASSIVE", "ACTIVE"] = Field(
+        description="POST_ACTIVE holds the angle; PASSIVE turns freely (friction cancelled); ACTIVE follows the "
+                    "host's trajectory; BRAKED/DISABLED: brake on, amplifier off.  Joints are released "
+                    "(ACTIVE/PASSIVE) only from POST_ACTIVE")
+
+
+class EstopBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    reason: str = Field("operator", max_length=200, description="recorded with the e-stop and the aborted task")
+
+
+class EstopState(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    estop: bool
+
+
+OPEN_DOOR_EXAMPLES = {
+    "default": {"summary": "open the door as configured", "value": {}},
+    "70 degrees, slower": {"summary": "open to 70 degrees with a slower base",
+                           "value": {"target_angle_deg": 70, "max_speed": 0.1}},
+    "right-hinged door": {"summary": "a door hinged on the robot's right (the scenario's door must be)",
+                          "value": {"side": "right"}},
+    "all-active baseline": {"summary": "every joint position-controlled (the paper's comparison)",
+                            "value": {"strategy": "all-active", "planner": "ellipse"}},
+    "hinge error": {"summary": "test robustness: the host believes the hinge 50 mm off",
+                    "value": {"hinge_error_mm": 50}},
+}
