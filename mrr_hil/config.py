@@ -72,13 +72,17 @@ class PostActiveGains(_Cfg):
 class PassiveConfig(_Cfg):
     """Eq. 32 (see mrr_hil.friction.passive_torque)."""
 
-    kappa_c: float = Field(0.8, ge=0, lt=1)
-    kappa_s: float = Field(0.8, ge=0, lt=1)     # f_m = kappa_s f_s < f_s
-    kappa_b: float = Field(0.8, ge=0, lt=1)
+    # The share of the model's friction fed forward.  0.9 leaves 10 % for the door to overcome and
+    # stays below the real friction down to 10 % under the model (the opening bench's scenarios
+    # spread friction +-30 %; above the real friction a free joint creeps in its direction of motion).
+    kappa_c: float = Field(0.9, ge=0, lt=1)
+    kappa_s: float = Field(0.9, ge=0, lt=1)     # f_m = kappa_s f_s < f_s
+    kappa_b: float = Field(0.9, ge=0, lt=1)
     v_eps: float = Field(0.02, gt=0)
     deadband: float = Field(0.0, ge=0)
     gravity_ff: bool = True      # also feed g(q) forward: the joint is free *and* weightless
     torque_trend: bool = True    # at rest, the torque sensor gives the motion trend (friction.passive_trend_torque)
+    trend_gain: float = Field(10.0, ge=0, le=50)  # outside-torque gain of that trend (sensor noise x gain < level)
 
 
 class TrajectoryLimits(_Cfg):

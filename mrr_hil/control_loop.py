@@ -734,7 +734,7 @@ class ControlLoop:
             if pc.torque_trend:
                 # The sensor reads the torque the drive transmits; at rest that is g minus what pushes.
                 passive = passive + passive_trend_torque(qd, g - self.tau_meas, self.friction, pc.kappa_c,
-                                                         pc.kappa_s, pc.v_eps)
+                                                         pc.kappa_s, pc.v_eps, pc.trend_gain)
             if pc.gravity_ff:
                 passive = passive + g
             passive = np.clip(passive, -self.max_torque, self.max_torque)

@@ -85,7 +85,7 @@ def passive_torque(qd, p: FrictionParams, kappa_c=0.8, kappa_s=0.8, kappa_b=0.8,
         + kappa_b * p.viscous * qd
 
 
-def passive_trend_torque(qd, external, p: FrictionParams, kappa_c=0.8, kappa_s=0.8, v_eps=0.02):
+def passive_trend_torque(qd, external, p: FrictionParams, kappa_c=0.8, kappa_s=0.8, v_eps=0.02, gain=1.0):
     """The "motion trend" of a passive joint at rest, from its torque sensor.
 
     eq. 32 compensates friction in the direction of the joint's velocity, so a
@@ -93,13 +93,16 @@ def passive_trend_torque(qd, external, p: FrictionParams, kappa_c=0.8, kappa_s=0
     must break it away: (f_c + f_s) / lever of force. A module with a joint
     torque sensor knows which way it is pushed before it moves: `external` is
     the torque the link receives from outside (gravity removed). Near rest
-    this adds that torque back, saturated at the compensated friction level,
-    fading out as the velocity takes over as the trend.
+    this adds `gain` times that torque, saturated at the compensated friction
+    level, fading out as the velocity takes over as the trend.  The joint then
+    breaks away at an outside torque of (f_c + f_s) / (1 + gain) until the
+    saturation takes over, and never by itself: the level stays below f_c + f_s,
+    so the sensor's noise alone cannot move it.
     """
     qd = np.asarray(qd, float)
     level = kappa_c * p.f_c + kappa_s * p.f_s
     at_rest = 1.0 - np.abs(np.tanh(qd / v_eps))
-    return np.clip(np.asarray(external, float), -level, level) * at_rest
+    return np.clip(gain * np.asarray(external, float), -level, level) * at_rest
 
 
 # ------------------------------------------------------------ identification

@@ -145,3 +145,22 @@ def test_passive_trend_pushes_with_the_external_torque_only_at_rest():
     assert passive_trend_torque([0.0], [-5.0], p)[0] == pytest.approx(-level)
     # ... and nothing once the joint moves (eq. 32's velocity sign is the trend then).
     assert abs(passive_trend_torque([0.5], [0.3], p)[0]) < 1e-6
+
+
+def test_passive_trend_gain_lowers_the_breakaway_but_never_moves_the_joint_alone():
+    from mrr_hil.friction import passive_trend_torque
+    p = FrictionParams(np.array([0.5]), np.array([1.0]), np.array([0.5]), np.array([40.0]))
+    static = 1.0 + 0.5                       # f_c + f_s: what holds a joint at rest
+    level = 0.8 * 1.0 + 0.8 * 0.5
+
+    def breakaway(gain):                     # the smallest outside torque that beats static friction
+        ext = np.linspace(0.0, static, 3001)
+        total = ext + passive_trend_torque(np.zeros_like(ext), ext, p, gain=gain)
+        return ext[np.argmax(total > static)]
+
+    assert breakaway(1.0) == pytest.approx(static / 2, abs=1e-3)
+    assert breakaway(10.0) == pytest.approx(static - level, abs=1e-3)   # the saturation decides
+    assert breakaway(10.0) < 0.5 * breakaway(1.0)
+    # Whatever the gain, the term alone (e.g. sensor noise amplified) stays under static friction.
+    noise = np.random.default_rng(0).normal(0.0, 0.5, 1000)
+    assert np.max(np.abs(passive_trend_torque(np.zeros(1000), noise, p, gain=50.0))) <= level < static
