@@ -10,10 +10,11 @@
 from __future__ import annotations
 
 import enum
+import math
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -51,6 +52,10 @@ class SystemSettings(BaseModel):
     watchdog_s: float = Field(0.05, gt=0, le=10, description="the modules' command watchdog")
     liveness_timeout_s: float = Field(0.5, gt=0, le=60, description="heartbeat age after which a node is dead")
     control: ControlConfig | None = Field(None, description="gains and limits (default: mrr_hil.config defaults)")
+    host_clock: Literal["auto", "realtime", "lockstep"] = Field(
+        "auto", description="lockstep: send a SYNC and wait for the robot's answer every cycle (for a "
+                            "`mrr-hil sim --clock lockstep` elsewhere); auto: lockstep iff sim=lockstep")
+    feedback_timeout_s: float = Field(0.25, gt=0, le=60, description="lockstep: wall time to wait for feedback")
 
 
 class System:
@@ -68,16 +73,26 @@ class System:
         self.emulator = None
         self.scenario = None
         self._buses = []
-        lockstep = s.sim is SimMode.LOCKSTEP
+        lockstep = s.sim is SimMode.LOCKSTEP if s.host_clock == "auto" else s.host_clock == "lockstep"
+        self._lockstep = lockstep
         if s.sim is not SimMode.NONE:
             self._build_sim(scenario)
         host_bus = make_bus(s.bus)
         self._buses.append(host_bus)
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
         period = 1.0 / s.rate_hz
-        self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=self.base_divider)
+        self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=self.base_divider,
+                                    feedback_timeout=s.feedback_timeout_s)
         base_cfg = s.control or ControlConfig()
-        loop_cfg = base_cfg.loop.model_copy(update={"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"})
+        loop_update: dict[str, Any] = {"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"}
+        if s.sim is SimMode.REALTIME:
+            # The emulated modules share this interpreter and its CPU: a scheduling stall of their
+            # thread is not a dead module.  Feedback may pause up to the modules' own watchdog,
+            # which still protects the (emulated) robot; a real robot (sim none) keeps the tight limit.
+            watchdog_cycles = math.ceil(s.watchdog_s * s.rate_hz)
+            loop_update["stale_feedback_cycles"] = max(base_cfg.loop.stale_feedback_cycles, watchdog_cycles)
+            loop_update["stale_base_cycles"] = max(base_cfg.loop.stale_base_cycles, watchdog_cycles)
+        loop_cfg = base_cfg.loop.model_copy(update=loop_update)
         cfg = base_cfg.model_copy(update={"loop": loop_cfg})
         self.loop = ControlLoop(self.hardware, self.robot, cfg)
         self.estop_latched = False
@@ -101,7 +116,7 @@ class System:
 
     @property
     def lockstep(self) -> bool:
-        return self.settings.sim is SimMode.LOCKSTEP
+        return self._lockstep
 
     def start(self) -> "System":
         if self.emulator is not None:
