@@ -1,7 +1,7 @@
 """The opening task's figures: internal forces against hinge error, and robustness.
 
     python bench/opening.py forces [--errors 0 5 20 50] [--json]
-    python bench/opening.py robustness [--n 100] [--json]
+    python bench/opening.py robustness [--n 100] [--jobs 2] [--json]
 
 forces: the default scenario at each believed-hinge error, with the passive
 method and the all-active baseline side by side in one run: peak and RMS
@@ -14,6 +14,7 @@ Each run is a lockstep simulation through the CAN protocol (mrr-hil open-door).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import math
 import sys
@@ -62,29 +63,41 @@ def forces(errors: list[float], as_json: bool) -> None:
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
-def robustness(n: int, as_json: bool, first_seed: int = 0) -> None:
+def _robustness_run(seed: int) -> dict:
+    sc = random_scenario(seed)
+    out = _run(sc)
+    angle = out["true_door_angle_deg"]
+    return {"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
+            "side": sc.door.side, "success": bool(out["success"] and abs(angle - 90.0) <= 2.0),
+            "true_door_angle_deg": angle, "radial_peak_n": out["grasp_force_n"]["radial_peak"],
+            "message": out["message"]}
+
+
+def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1) -> None:
     rows = []
     ok = 0
     t_start = time.perf_counter()
-    for k in range(n):
-        seed = first_seed + k
-        sc = random_scenario(seed)
-        out = _run(sc)
-        angle = out["true_door_angle_deg"]
-        good = out["success"] and abs(angle - 90.0) <= 2.0
-        ok += good
-        rows.append({"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
-                     "side": sc.door.side, "success": good, "true_door_angle_deg": angle,
-                     "radial_peak_n": out["grasp_force_n"]["radial_peak"], "message": out["message"]})
-        el = time.perf_counter() - t_start
-        print(f"  [{k + 1:3d}/{n}] seed {seed:3d} r {sc.door.radius_m:.3f} h {sc.door.knob_height_m:.3f} "
-              f"{sc.door.side:<5} -> {'ok  ' if good else 'FAIL'} {angle:5.1f} deg  "
-              f"({ok}/{k + 1} ok, {el / (k + 1):.0f} s/run, ~{el / (k + 1) * (n - k - 1) / 60:.0f} min left)"
-              + ("" if good else f"  {out['message']}"), file=sys.stderr, flush=True)
+    # Each run is its own lockstep simulation, independent of the others: they spread over processes.
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(_robustness_run, s) for s in range(first_seed, first_seed + n)]
+        for k, fut in enumerate(concurrent.futures.as_completed(futures)):
+            r = fut.result()
+            rows.append(r)
+            ok += r["success"]
+            el = time.perf_counter() - t_start
+            print(f"  [{k + 1:3d}/{n}] seed {r['seed']:3d} r {r['radius_m']:.3f} h {r['knob_height_m']:.3f} "
+                  f"{r['side']:<5} -> {'ok  ' if r['success'] else 'FAIL'} {r['true_door_angle_deg']:5.1f} deg  "
+                  f"({ok}/{k + 1} ok, {el / (k + 1):.0f} s/run, ~{el / (k + 1) * (n - k - 1) / 60:.0f} min left)"
+                  + ("" if r["success"] else f"  {r['message']}"), file=sys.stderr, flush=True)
+    rows.sort(key=lambda r: r["seed"])
     if as_json:
         print(json.dumps({"n": n, "succeeded": ok, "rows": rows}))
         return
     print(f"\n{ok}/{n} scenarios opened to 90 +- 2 deg ({100.0 * ok / n:.0f}%).")
+    peaks = sorted(r["radial_peak_n"] for r in rows if r["success"])
+    if peaks:
+        print(f"Peak radial grasp force over those: median {peaks[len(peaks) // 2]:.2f} N, "
+              f"90th percentile {peaks[int(0.9 * (len(peaks) - 1))]:.2f} N, max {peaks[-1]:.2f} N.")
     fails = [r for r in rows if not r["success"]]
     if fails:
         print("\n| seed | radius (m) | knob height (m) | side | door (deg) | reason |")
@@ -104,11 +117,12 @@ def main() -> None:
     r.add_argument("--n", type=int, default=100)
     r.add_argument("--first-seed", type=int, default=0)
     r.add_argument("--json", action="store_true")
+    r.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     a = ap.parse_args()
     if a.what == "forces":
         forces(a.errors, a.json)
     else:
-        robustness(a.n, a.json, a.first_seed)
+        robustness(a.n, a.json, a.first_seed, a.jobs)
 
 
 if __name__ == "__main__":
