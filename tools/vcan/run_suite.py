@@ -15,7 +15,7 @@ Usage (from the repository root)::
    ``MRR_HIL_REQUIRE_VCAN=1``.
 
 Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
-``MRR_HIL_VCAN_TIMEOUT`` (seconds for boot + tests, default 900),
+``MRR_HIL_VCAN_TIMEOUT`` (seconds for boot + tests, default 2400),
 ``MRR_HIL_VCAN_CACHE`` (cache folder, default ``<repo>/.cache/vcan``),
 ``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively).
 """
@@ -211,7 +211,7 @@ def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[s
     python = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
     cmd = pytest_cmd(python, extra)
     (results / "job.sh").write_text(shlex.join(cmd) + "\n")
-    timeout = int(os.environ.get("MRR_HIL_VCAN_TIMEOUT", "900"))
+    timeout = int(os.environ.get("MRR_HIL_VCAN_TIMEOUT", "2400"))
     append = " ".join([
         "console=ttyS0", "panic=-1", "quiet", "loglevel=3",
         f"mrr_stage2={STAGE2}", f"mrr_repo={REPO}", f"mrr_results={results}",

@@ -1,0 +1,59 @@
+"""A short lockstep opening over vcan: the host here, the emulated robot in its own process.
+
+The whole sequence (approach, grasp, estimate, set J2, plan, pull) runs at the
+loop's 500 Hz: about 8,300 SYNC cycles of some 14 frames each. In the TCG guest
+that is the slowest test of the suite (minutes), so it has its own time limit
+and prints each phase with the wall time it was reached.
+"""
+import asyncio
+import sys
+import time
+
+import pytest
+
+from firmware_interface.bus import BusConfig
+from mrr_hil.robot_description import load_robot
+from mrr_hil.sequence import OpenDoorRequest, open_door
+from mrr_hil.system import SimMode, System, SystemSettings
+from sim.plant import Plant
+from sim.scenario import load_scenario
+
+from .conftest import SLOW, SimProcess
+
+pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1500 if SLOW > 1 else 300)]
+TARGET_DEG = 25.0          # the estimation arc ends near 15 deg: ten degrees of passive pulling
+
+
+def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
+    shared_sim_manager.stop()          # a fresh robot, at its start pose, alone on the bus
+    # What a vision system would report: the knob in the robot's frame (the sim's default scenario).
+    knob = Plant(load_robot(), load_scenario()).truth.knob_in_O()
+    sim = SimProcess(vcan_channel, clock="lockstep").start()
+    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep",
+                                   bus=BusConfig(interface="socketcan", channel=vcan_channel),
+                                   liveness_timeout_s=min(60.0, 5.0 * SLOW),
+                                   feedback_timeout_s=min(60.0, 2.0 * SLOW)))
+    phases: list[str] = []
+    t0 = time.monotonic()
+
+    def progress(p) -> None:
+        if not phases or phases[-1] != p.phase:
+            phases.append(p.phase)
+            print(f"[open-door over vcan] {time.monotonic() - t0:6.1f} s wall, loop time "
+                  f"{system.loop.snapshot().time:5.2f} s: {p.phase}", file=sys.stderr, flush=True)
+
+    try:
+        system.start()
+        result = asyncio.run(open_door(system, OpenDoorRequest(
+            target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob)), progress))
+        assert result.success, result.message
+        assert result.final_door_angle_deg == pytest.approx(TARGET_DEG, abs=2.0)
+        assert result.estimate["radius_m"] == pytest.approx(0.80, abs=0.02)
+        assert system.owner.kernel_filters
+        c = system.owner.counters
+        assert c.malformed == 0 and c.tx_errors == 0 and c.frames_in > 1000
+    finally:
+        system.stop()
+        stats = sim.stop()
+    assert phases[-2:] == ["pull", "hold"]
+    assert stats is not None and stats["syncs"] > 1000 and stats["malformed"] == 0
