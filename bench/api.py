@@ -121,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--concurrency", type=int, default=4, help="keep-alive connections of the load")
     ap.add_argument("--max-requests", type=int, default=20_000, help="upper bound of requests sent")
     ap.add_argument("--loop-rate", type=float, default=500.0, help="control rate, Hz")
+    ap.add_argument("--rt-priority", default="default", metavar="N|none",
+                    help="the loop thread's SCHED_FIFO priority (default: the service's, 50; none: normal)")
     ap.add_argument("--json", action="store_true", help="print JSON instead of the table")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -141,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()[0]
     data = tempfile.mkdtemp(prefix="mrr-hil-bench-")
     settings = ServiceSettings(sim="realtime", data_dir=data, channel=f"bench-{os.getpid()}", api_token=TOKEN,
-                               rate_hz=a.loop_rate, host="127.0.0.1")
+                               rate_hz=a.loop_rate, host="127.0.0.1",
+                               **({} if a.rt_priority == "default" else
+                                  {"realtime_priority": None if a.rt_priority == "none" else int(a.rt_priority)}))
     service = Service(settings)
     server = uvicorn.Server(uvicorn.Config(create_app(service), host="127.0.0.1", port=0, log_level="warning",
                                            lifespan="on", access_log=False))
@@ -155,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     port = server.servers[0].sockets[0].getsockname()[1]
     url = f"http://127.0.0.1:{port}"
     loop = service.system.loop
+    fifo = bool(loop._thread is not None and loop._thread.realtime_set)
     try:
         time.sleep(1.0)                                   # let the loop and the robot settle
         with _Phase(loop) as idle:
@@ -187,13 +192,17 @@ def main(argv: list[str] | None = None) -> int:
         "api_achieved_rate": len(w["latencies_s"]) / max(1e-9, w["wall_s"]),
         "estop_under_load_us": None if estop_s is None else estop_s * 1e6,
         "cpus": os.cpu_count(), "loadavg_1min_at_start": load0, "loadavg_1min_at_end": os.getloadavg()[0],
+        "loop_sched_fifo": fifo,
+        "realtime_priority": settings.realtime_priority,
     }
     if a.json:
         print(json.dumps(result, indent=2))
         return 0
     print(f"API benchmark: loop at {a.loop_rate:g} Hz (emulated robot, real time, virtual bus), "
           f"GET /joints at {a.rate:g} req/s from {a.concurrency} connections, {a.seconds:g} s per phase, "
-          f"{os.cpu_count()} CPUs, load average {load0:.1f} -> {result['loadavg_1min_at_end']:.1f} "
+          f"{os.cpu_count()} CPUs, loop SCHED_FIFO "
+          f"{settings.realtime_priority if result['loop_sched_fifo'] else 'off'}, "
+          f"load average {load0:.1f} -> {result['loadavg_1min_at_end']:.1f} "
           "(other work on the machine shows in every figure)\n")
     print("| phase  | loop cycles/s | lateness p50 us | p99 us | max us | overruns | missed |")
     print("|--------|--------------:|----------------:|-------:|-------:|---------:|-------:|")

@@ -48,6 +48,10 @@ class ServiceSettings(BaseSettings):
     scenario: Path | None = Field(None, description="scenario TOML of the emulated robot (door, hinge, knob)")
     robot: Path | None = Field(None, description="robot description TOML (default: the packaged one)")
     rate_hz: float = Field(500.0, ge=10, le=4000, description="control rate, Hz")
+    realtime_priority: int | None = Field(50, ge=11, le=98, description="SCHED_FIFO priority of the control loop's "
+                                          "thread where permitted (root or CAP_SYS_NICE; silently normal "
+                                          "scheduling elsewhere); the embedded robot's thread gets 10 less. "
+                                          "Keeps the HTTP side from delaying the loop; null: normal scheduling")
 
     # HTTP
     host: str = Field("127.0.0.1", description="address to bind; 0.0.0.0 exposes the robot to the network")
@@ -103,4 +107,5 @@ class ServiceSettings(BaseSettings):
     def system_settings(self) -> SystemSettings:
         return SystemSettings(bus=BusConfig(interface=self.bus, channel=self.channel, fd=self.fd,
                                             bitrate=self.bitrate),
-                              sim=self.sim, scenario=self.scenario, robot=self.robot, rate_hz=self.rate_hz)
+                              sim=self.sim, scenario=self.scenario, robot=self.robot, rate_hz=self.rate_hz,
+                              realtime_priority=self.realtime_priority)

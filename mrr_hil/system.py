@@ -56,6 +56,8 @@ class SystemSettings(BaseModel):
         "auto", description="lockstep: send a SYNC and wait for the robot's answer every cycle (for a "
                             "`mrr-hil sim --clock lockstep` elsewhere); auto: lockstep iff sim=lockstep")
     feedback_timeout_s: float = Field(0.25, gt=0, le=60, description="lockstep: wall time to wait for feedback")
+    realtime_priority: int | None = Field(None, ge=11, le=98, description="SCHED_FIFO priority of the loop's "
+                                          "thread where permitted (the embedded emulator's: 10 less)")
 
 
 class System:
@@ -85,6 +87,9 @@ class System:
                                     feedback_timeout=s.feedback_timeout_s)
         base_cfg = s.control or ControlConfig()
         loop_update: dict[str, Any] = {"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"}
+        if s.realtime_priority is not None and not lockstep:
+            # (a free-running lockstep loop at SCHED_FIFO would take a whole core from everything else)
+            loop_update["realtime_priority"] = s.realtime_priority
         if s.sim is SimMode.REALTIME:
             # The emulated modules share this interpreter and its CPU: a scheduling stall of their
             # thread is not a dead module.  Feedback may pause up to the modules' own watchdog,
@@ -120,7 +125,10 @@ class System:
 
     def start(self) -> "System":
         if self.emulator is not None:
-            self.emulator.start()
+            # Below the loop, above everything else: its feedback is what the loop waits for.
+            prio = self.settings.realtime_priority
+            prio = None if prio is None or self.settings.sim is not SimMode.REALTIME else prio - 10
+            self.emulator.start(realtime_priority=prio)
         self.loop.start()
         self.started_at = time.time()
         return self

@@ -15,6 +15,7 @@ Clocks:
 from __future__ import annotations
 
 import enum
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -99,6 +100,7 @@ class Emulator:
         self.last_error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.realtime_set = False       # SCHED_FIFO was granted to the serving thread
         self._listen = {0, *self._by_node}
         self.kernel_filters = install_node_filters(bus, self._listen)
         self._heartbeats()    # the nodes boot and announce themselves
@@ -256,13 +258,22 @@ class Emulator:
                 if msg is not None:
                     self.handle(msg)
 
-    def start(self) -> "Emulator":
+    def start(self, realtime_priority: int | None = None) -> "Emulator":
+        """Serve on a thread of its own; SCHED_FIFO at `realtime_priority` where permitted."""
         self._stop.clear()
-        self._thread = threading.Thread(target=self._serve_guarded, name="mrr-hil-emulator", daemon=True)
+        self.realtime_set = False
+        self._thread = threading.Thread(target=self._serve_guarded, args=(realtime_priority,),
+                                        name="mrr-hil-emulator", daemon=True)
         self._thread.start()
         return self
 
-    def _serve_guarded(self) -> None:
+    def _serve_guarded(self, realtime_priority: int | None = None) -> None:
+        if realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+                self.realtime_set = True
+            except (AttributeError, PermissionError, OSError):
+                pass        # not permitted here: normal scheduling, as `realtime_set` says
         try:
             self.serve_forever()
         except Exception as exc:   # reported, not swallowed: the host sees the nodes go silent

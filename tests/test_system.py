@@ -20,3 +20,16 @@ def test_an_embedded_realtime_robot_may_pause_up_to_its_watchdog(virtual_channel
 
 def test_a_real_robot_keeps_the_tight_staleness_limit(virtual_channel):
     assert _stale_limits(virtual_channel, SimMode.NONE) == (5, 25)
+
+
+def test_realtime_priority_only_where_the_loop_keeps_the_wall_clock(virtual_channel):
+    def prio(sim: SimMode):
+        system = System(SystemSettings(sim=sim, bus=BusConfig(channel=virtual_channel), realtime_priority=50))
+        try:
+            return system.loop.cfg.loop.realtime_priority
+        finally:
+            system.stop()
+
+    assert prio(SimMode.REALTIME) == 50
+    assert prio(SimMode.NONE) == 50
+    assert prio(SimMode.LOCKSTEP) is None       # free-running: it would take a core at SCHED_FIFO
