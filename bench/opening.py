@@ -1,7 +1,7 @@
 """The opening task's figures: internal forces against hinge error, and robustness.
 
     python bench/opening.py forces [--errors 0 5 20 50] [--json]
-    python bench/opening.py robustness [--n 100] [--jobs 2] [--json]
+    python bench/opening.py robustness [--n 100] [--jobs 2] [--side left|right] [--json]
 
 forces: the default scenario at each believed-hinge error, with the passive
 method and the all-active baseline side by side in one run: peak and RMS
@@ -63,8 +63,8 @@ def forces(errors: list[float], as_json: bool) -> None:
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
-def _robustness_run(seed: int) -> dict:
-    sc = random_scenario(seed)
+def _robustness_run(seed: int, side: str | None = None) -> dict:
+    sc = random_scenario(seed, side=side)
     out = _run(sc)
     angle = out["true_door_angle_deg"]
     return {"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
@@ -73,13 +73,13 @@ def _robustness_run(seed: int) -> dict:
             "message": out["message"]}
 
 
-def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1) -> None:
+def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1, side: str | None = None) -> None:
     rows = []
     ok = 0
     t_start = time.perf_counter()
     # Each run is its own lockstep simulation, independent of the others: they spread over processes.
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_robustness_run, s) for s in range(first_seed, first_seed + n)]
+        futures = [pool.submit(_robustness_run, s, side) for s in range(first_seed, first_seed + n)]
         for k, fut in enumerate(concurrent.futures.as_completed(futures)):
             r = fut.result()
             rows.append(r)
@@ -118,11 +118,12 @@ def main() -> None:
     r.add_argument("--first-seed", type=int, default=0)
     r.add_argument("--json", action="store_true")
     r.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    r.add_argument("--side", choices=["left", "right"], help="every door this side (default: the scenario's)")
     a = ap.parse_args()
     if a.what == "forces":
         forces(a.errors, a.json)
     else:
-        robustness(a.n, a.json, a.first_seed, a.jobs)
+        robustness(a.n, a.json, a.first_seed, a.jobs, a.side)
 
 
 if __name__ == "__main__":
