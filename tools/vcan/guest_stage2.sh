@@ -12,12 +12,17 @@ finish() {
 }
 die() { log "FAILED: $*"; finish; }
 
-$B mount -t tmpfs -o mode=1777 tmpfs /tmp || die "tmpfs /tmp"
-$B mount -t tmpfs -o mode=755 tmpfs /run || die "tmpfs /run"
+[ -n "$mrr_results" ] || die "mrr_results not set on the kernel command line"
+# A tmpfs over /tmp or /run would hide a checkout (and its results folder) that lives there, as a
+# CI runner's clone may: those stay the host's, read-only, and the scratch space moves to /dev/shm.
+under() { case "$1/" in "$2"/*) return 0;; esac; return 1; }
+covers() { under "$mrr_repo" "$1" || under "$mrr_results" "$1"; }
 $B mkdir -p /dev/shm /dev/pts
 $B mount -t tmpfs -o mode=1777 tmpfs /dev/shm || die "tmpfs /dev/shm"
 $B mount -t devpts devpts /dev/pts 2>/dev/null
-[ -n "$mrr_results" ] || die "mrr_results not set on the kernel command line"
+SCRATCH=/tmp
+if covers /tmp; then SCRATCH=/dev/shm; else $B mount -t tmpfs -o mode=1777 tmpfs /tmp || die "tmpfs /tmp"; fi
+covers /run || $B mount -t tmpfs -o mode=755 tmpfs /run || die "tmpfs /run"
 $B mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000 results "$mrr_results" \
     || die "mount of the results share on $mrr_results"
 
@@ -26,9 +31,9 @@ $B ip link add dev vcan0 type vcan || die "ip link add vcan0 type vcan"
 $B ip link set up dev vcan0 || die "ip link set up vcan0"
 
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
-export HOME=/tmp TMPDIR=/tmp LANG=C.UTF-8 TERM=dumb COLUMNS=120
+export HOME=$SCRATCH TMPDIR=$SCRATCH LANG=C.UTF-8 TERM=dumb COLUMNS=120
 export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PY_COLORS=0 MPLBACKEND=Agg
-export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
+export HYPOTHESIS_STORAGE_DIRECTORY=$SCRATCH/hypothesis
 export MRR_HIL_REQUIRE_VCAN=1 MRR_HIL_VCAN_GUEST=1
 cd "$mrr_repo" || die "cd $mrr_repo"
 # The host root must be read-only in here (QEMU readonly=on + ro mount).
