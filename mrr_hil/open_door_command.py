@@ -20,7 +20,7 @@ import numpy as np
 
 from mrr_hil.sequence import OpenDoorRequest, Progress, SequenceError, open_door
 
-PROBE_EVERY = 10     # record the plant every 10th SYNC (50 Hz at 500 Hz)
+PROBE_EVERY = 10     # figure rows: the plant every 10th SYNC (50 Hz at 500 Hz); forces: every SYNC
 
 
 @dataclass
@@ -30,6 +30,8 @@ class Recording:
     rows: list[tuple] = field(default_factory=list)
     arm: list[np.ndarray] = field(default_factory=list)
     k: int = 0
+    # The grasp wrench over the pull at every SYNC: a 50 Hz subsample misses its spikes.
+    pull_forces: list[tuple[float, float, float]] = field(default_factory=list)
 
     def probe(self, system):
         plant = system.plant
@@ -38,9 +40,12 @@ class Recording:
 
         def sample(_plant) -> None:
             self.k += 1
+            t = plant.truth
+            if system.phase == "pull":
+                w = t.grasp_wrench()
+                self.pull_forces.append((w.radial, w.vertical, w.tangential))
             if self.k % PROBE_EVERY:
                 return
-            t = plant.truth
             w = t.grasp_wrench()
             x, y, yaw = t.base_pose_in_G()
             self.rows.append((plant.time, system.phase, t.door_angle, w.radial, w.vertical, w.tangential,
@@ -58,11 +63,11 @@ class Recording:
 
 
 def grasp_forces(rec: Recording) -> dict[str, float]:
-    pull, _ = rec.phase("pull")
-    if len(pull) == 0:
+    """Peak and RMS of the grasp's force components over the pull, from every SYNC."""
+    if not rec.pull_forces:
         return {"radial_peak": math.nan, "radial_rms": math.nan, "vertical_peak": math.nan,
                 "tangential_peak": math.nan}
-    radial, vertical, tangential = pull[:, 2], pull[:, 3], pull[:, 4]
+    radial, vertical, tangential = np.asarray(rec.pull_forces, float).T
     return {"radial_peak": float(np.max(np.abs(radial))), "radial_rms": float(np.sqrt(np.mean(radial ** 2))),
             "vertical_peak": float(np.max(np.abs(vertical))), "tangential_peak": float(np.max(np.abs(tangential)))}
 

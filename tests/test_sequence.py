@@ -95,3 +95,15 @@ def test_request_validation():
     with pytest.raises(ValueError):
         OpenDoorRequest(unknown=1)
     assert OpenDoorRequest().strategy == "passive"
+
+
+def test_grasp_force_figures_use_every_sync_of_the_pull():
+    from mrr_hil.open_door_command import Recording, grasp_forces
+    rec = Recording()
+    assert math.isnan(grasp_forces(rec)["radial_peak"])
+    # One spike among 10 SYNCs: a 1-in-10 figure row could miss it, the force figures must not.
+    rec.pull_forces = [(0.5, -3.0, 1.0)] * 9 + [(-2.5, -3.0, 1.0)]
+    f = grasp_forces(rec)
+    assert f["radial_peak"] == pytest.approx(2.5)
+    assert f["radial_rms"] == pytest.approx(math.sqrt((9 * 0.25 + 6.25) / 10))
+    assert f["vertical_peak"] == pytest.approx(3.0) and f["tangential_peak"] == pytest.approx(1.0)
