@@ -3,7 +3,9 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mrr_hil.sequence import OpenDoorRequest
 
@@ -109,3 +111,13 @@ OPEN_DOOR_EXAMPLES = {
     "hinge error": {"summary": "test robustness: the host believes the hinge 50 mm off",
                     "value": {"hinge_error_mm": 50}},
 }
+
+
+async def read_json_body(request: Request, model: type[BaseModel]) -> BaseModel:
+    """The request's body validated strictly as `model`, whatever its Content-Type (curl -d sends
+    form-encoded by default); an empty body is `{}`.  Validation errors answer 422 like FastAPI's."""
+    raw = await request.body()
+    try:
+        return model.model_validate_json(raw if raw.strip() else b"{}", strict=True)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors(include_url=False))

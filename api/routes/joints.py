@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Path, Request
-from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
 
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
-from api.schemas import ErrorBody, JointModeBody, JointView
+from api.schemas import read_json_body, ErrorBody, JointModeBody, JointView
 from firmware_interface.types import Mode
 
 router = APIRouter(tags=["joints"])
@@ -44,12 +42,7 @@ async def joint(request: Request, joint_id: int = Path(description="1..5 (J1..J5
             description="Waits for the module's acknowledgement (at most 2 s).  409 while a task runs, while the "
                         "e-stop is latched, or if the transition is not allowed (the reason says why).")
 async def set_mode(request: Request, joint_id: int = Path(description="1..5 (J1..J5)")):
-    # The body is read as JSON whatever its Content-Type (curl -d sends form-encoded by default).
-    raw = await request.body()
-    try:
-        body = JointModeBody.model_validate_json(raw if raw.strip() else b"{}", strict=True)
-    except ValidationError as exc:
-        raise RequestValidationError(exc.errors(include_url=False))
+    body = await read_json_body(request, JointModeBody)
     svc = request.app.state.service
     _check(svc, joint_id)
     return await svc.set_joint_mode(joint_id, Mode[body.mode])

@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
-from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
 
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
-from api.schemas import OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
+from api.schemas import read_json_body, OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
 
 router = APIRouter(tags=["tasks"])
 
@@ -34,11 +32,7 @@ _BODY_SCHEMA = OpenDoorRequest.model_json_schema()
 async def open_door(request: Request, response: Response,
                     idempotency_key: str | None = Header(None, max_length=200, description=(
                         "makes retries safe: the same key and body return the same task"))):
-    raw = await request.body()
-    try:
-        body = OpenDoorRequest.model_validate_json(raw if raw.strip() else b"{}", strict=True)
-    except ValidationError as exc:
-        raise RequestValidationError(exc.errors(include_url=False))
+    body = await read_json_body(request, OpenDoorRequest)
     svc = request.app.state.service
     task, created = svc.submit_open_door(body.model_dump(mode="json"), idempotency_key)
     response.headers["Location"] = task["url"]
