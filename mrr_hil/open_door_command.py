@@ -41,12 +41,14 @@ class Recording:
         def sample(_plant) -> None:
             self.k += 1
             t = plant.truth
-            if system.phase == "pull":
-                w = t.grasp_wrench()
-                self.pull_forces.append((w.radial, w.vertical, w.tangential))
-            if self.k % PROBE_EVERY:
+            pulling, row_due = system.phase == "pull", self.k % PROBE_EVERY == 0
+            if not (pulling or row_due):
                 return
             w = t.grasp_wrench()
+            if pulling:
+                self.pull_forces.append((w.radial, w.vertical, w.tangential))
+            if not row_due:
+                return
             x, y, yaw = t.base_pose_in_G()
             self.rows.append((plant.time, system.phase, t.door_angle, w.radial, w.vertical, w.tangential,
                               x, y, yaw, *plant.arm_configuration()))
