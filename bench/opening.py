@@ -1,11 +1,12 @@
 """The opening task's figures: internal forces against hinge error, and robustness.
 
-    python bench/opening.py forces [--errors 0 5 20 50] [--json]
+    python bench/opening.py forces [--errors 0 5 20 50] [--jobs 2] [--json]
     python bench/opening.py robustness [--n 100] [--jobs 2] [--side left|right] [--json]
 
 forces: the default scenario at each believed-hinge error, with the passive
 method and the all-active baseline side by side in one run: peak and RMS
-radial grasp force, vertical peak, final door angle.
+radial grasp force over the pull, vertical peak, the radial peak over the
+alignment before it (door at rest), final door angle.
 robustness: seeded random scenarios (door radius 0.70-0.95 m, knob height
 0.85-1.10 m, base start error up to 5 cm and 5 deg, joint friction +-30%),
 passive method; the share that opens to 90 +- 2 deg, failures with reasons.
@@ -34,32 +35,40 @@ def _run(scenario, **req) -> dict:
     return out
 
 
-def forces(errors: list[float], as_json: bool) -> None:
-    scenario = load_scenario()
+def _forces_run(e: float, strategy: str) -> dict:
+    t0 = time.perf_counter()
+    out = _run(load_scenario(), strategy=strategy, hinge_error_mm=e)
+    f, fa = out["grasp_force_n"], out["align_grasp_force_n"]
+    return {"hinge_error_mm": e, "strategy": strategy, "success": out["success"],
+            "final_door_angle_deg": out["final_door_angle_deg"], "true_door_angle_deg": out["true_door_angle_deg"],
+            **f, "align_radial_peak": fa["radial_peak"], "message": out["message"],
+            "wall_s": time.perf_counter() - t0}
+
+
+def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
     rows = []
-    for e in errors:
-        for strategy in ("passive", "all-active"):
-            t0 = time.perf_counter()
-            out = _run(scenario, strategy=strategy, hinge_error_mm=e)
-            f = out["grasp_force_n"]
-            rows.append({"hinge_error_mm": e, "strategy": strategy, "success": out["success"],
-                         "final_door_angle_deg": out["final_door_angle_deg"],
-                         "true_door_angle_deg": out["true_door_angle_deg"], **f, "message": out["message"]})
-            print(f"  {e:5.1f} mm {strategy:<10} radial peak {f['radial_peak']:8.2f} N  rms {f['radial_rms']:7.2f} N  "
-                  f"door {out['true_door_angle_deg']:5.1f} deg  ({time.perf_counter() - t0:.0f} s)",
-                  file=sys.stderr, flush=True)
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(_forces_run, e, s) for e in errors for s in ("passive", "all-active")]
+        for fut in futures:
+            r = fut.result()
+            rows.append(r)
+            print(f"  {r['hinge_error_mm']:5.1f} mm {r['strategy']:<10} radial peak {r['radial_peak']:8.2f} N  "
+                  f"rms {r['radial_rms']:7.2f} N  (alignment {r['align_radial_peak']:6.2f} N)  "
+                  f"door {r['true_door_angle_deg']:5.1f} deg  ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     if as_json:
         print(json.dumps(rows))
         return
     print("| hinge error (mm) | passive radial peak (N) | all-active radial peak (N) | ratio | passive radial rms (N) "
-          "| all-active radial rms (N) | passive vertical peak (N) | all-active vertical peak (N) | door, passive / all-active (deg) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|:---|")
+          "| all-active radial rms (N) | passive vertical peak (N) | all-active vertical peak (N) "
+          "| alignment radial peak, passive / all-active (N) | door, passive / all-active (deg) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|:---|:---|")
     for e in errors:
         p = next(r for r in rows if r["hinge_error_mm"] == e and r["strategy"] == "passive")
         a = next(r for r in rows if r["hinge_error_mm"] == e and r["strategy"] == "all-active")
         ratio = a["radial_peak"] / p["radial_peak"] if p["radial_peak"] > 0 else math.nan
         print(f"| {e:g} | {p['radial_peak']:.2f} | {a['radial_peak']:.2f} | {ratio:.1f}x | {p['radial_rms']:.2f} | "
               f"{a['radial_rms']:.2f} | {p['vertical_peak']:.2f} | {a['vertical_peak']:.2f} | "
+              f"{p['align_radial_peak']:.2f} / {a['align_radial_peak']:.2f} | "
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
@@ -70,7 +79,7 @@ def _robustness_run(seed: int, side: str | None = None) -> dict:
     return {"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
             "side": sc.door.side, "success": bool(out["success"] and abs(angle - 90.0) <= 2.0),
             "true_door_angle_deg": angle, "radial_peak_n": out["grasp_force_n"]["radial_peak"],
-            "message": out["message"]}
+            "align_radial_peak_n": out["align_grasp_force_n"]["radial_peak"], "message": out["message"]}
 
 
 def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1, side: str | None = None) -> None:
@@ -98,6 +107,11 @@ def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1, side: 
     if peaks:
         print(f"Peak radial grasp force over those: median {peaks[len(peaks) // 2]:.2f} N, "
               f"90th percentile {peaks[int(0.9 * (len(peaks) - 1))]:.2f} N, max {peaks[-1]:.2f} N.")
+        worst = sorted((r for r in rows if r["success"]), key=lambda r: -r["radial_peak_n"])[:5]
+        print("Highest: " + ", ".join(f"seed {r['seed']} {r['radial_peak_n']:.2f} N" for r in worst) + ".")
+        align = sorted(r["align_radial_peak_n"] for r in rows if r["success"])
+        print(f"Over the alignment before the pull (door at rest): median {align[len(align) // 2]:.2f} N, "
+              f"max {align[-1]:.2f} N.")
     fails = [r for r in rows if not r["success"]]
     if fails:
         print("\n| seed | radius (m) | knob height (m) | side | door (deg) | reason |")
@@ -113,6 +127,7 @@ def main() -> None:
     f = sub.add_parser("forces")
     f.add_argument("--errors", type=float, nargs="+", default=[0.0, 5.0, 20.0, 50.0])
     f.add_argument("--json", action="store_true")
+    f.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     r = sub.add_parser("robustness")
     r.add_argument("--n", type=int, default=100)
     r.add_argument("--first-seed", type=int, default=0)
@@ -121,7 +136,7 @@ def main() -> None:
     r.add_argument("--side", choices=["left", "right"], help="every door this side (default: the scenario's)")
     a = ap.parse_args()
     if a.what == "forces":
-        forces(a.errors, a.json)
+        forces(a.errors, a.json, a.jobs)
     else:
         robustness(a.n, a.json, a.first_seed, a.jobs, a.side)
 

@@ -264,6 +264,36 @@ def trajectory_from_plan(plan, limits: BaseLimits, dt: float = 0.01) -> BaseTraj
                             start_yaw=plan.start_yaw, dt=dt)
 
 
+def align_and_pull_trajectories(plan, limits: BaseLimits,
+                                dt: float = 0.01) -> tuple[BaseTrajectory | None, BaseTrajectory]:
+    """A plan's trajectory in two: the alignment, with the door at rest, then the pull.
+
+    The alignment is everything before the door is meant to move: the turn in
+    place from the start heading, the arc planner's swing of the arm about J5
+    (plan.n_square nodes) and the turn to the pull's heading; None if there is
+    nothing to do. The pull starts at rest with the base already on its heading.
+    """
+    xy, yaw, direction = plan.base_xy, plan.base_yaw, plan.direction
+    n = int(getattr(plan, "n_square", 0))
+    if n:
+        swing_yaw = yaw[:n + 1].copy()
+        swing_yaw[n] = yaw[n - 1]
+        swing = time_parametrise(xy[:n + 1], swing_yaw, direction[:n + 1], limits,
+                                 start_yaw=plan.start_yaw, dt=dt)
+        turn = _turn_part(xy[n, 0], xy[n, 1], float(swing.yaw[-1]), float(yaw[n]), limits, dt)
+        parts = [(swing.t, swing.x, swing.y, swing.yaw, swing.v, swing.w)]
+        if len(turn[0]) > 1:
+            parts.append(turn)
+        align = _concatenate(parts, dt)
+    else:
+        heading = yaw[0] - float(_wrap(yaw[0] - plan.start_yaw))
+        align = None
+        if abs(yaw[0] - heading) > 1e-9:
+            align = BaseTrajectory(*_turn_part(xy[0, 0], xy[0, 1], heading, float(yaw[0]), limits, dt))
+    pull = time_parametrise(xy[n:], yaw[n:], direction[n:], limits, dt=dt)
+    return align, pull
+
+
 # ----------------------------------------------------------------------------
 # tracking
 # ----------------------------------------------------------------------------
@@ -282,17 +312,23 @@ class TrackingController:
     w = w_r + v_r k_y e_y + (|v_r| k_th + k_th0) sin(e_th)
     (the |v_r| and the sign of v_r k_y e_y make it the forward law for the
     base turned by pi when v_r < 0; k_th0 keeps the heading during turns in
-    place, when v_r = 0 and the usual law has no heading feedback). The output
-    is saturated to the speed limits and rate-limited to the acceleration limits.
+    place, when v_r = 0 and the usual law has no heading feedback). While the
+    reference is at rest, along-track and heading errors within rest_tolerance
+    (m, rad) are left alone. The output is saturated to the speed limits and
+    rate-limited to the acceleration limits.
     """
 
     def __init__(self, trajectory: BaseTrajectory, limits: BaseLimits, k_x: float = 2.0,
-                 k_y: float = 40.0, k_th: float = 8.0, k_th0: float = 2.0) -> None:
+                 k_y: float = 40.0, k_th: float = 8.0, k_th0: float = 2.0,
+                 rest_tolerance: tuple[float, float] = (0.005, 0.02)) -> None:
         if min(k_x, k_y, k_th, k_th0) < 0:
             raise ValueError("gains must be non-negative")
+        if min(rest_tolerance) < 0:
+            raise ValueError("rest tolerances must be non-negative")
         self.trajectory = trajectory
         self.limits = limits
         self.gains = (k_x, k_y, k_th, k_th0)
+        self.rest_tolerance = (float(rest_tolerance[0]), float(rest_tolerance[1]))   # m, rad
         self._last: tuple[float, float, float] | None = None  # t, v, w
 
     def reset(self) -> None:
@@ -307,6 +343,14 @@ class TrackingController:
         ref, v_r, w_r = self.trajectory.sample(t)
         e_x, e_y, e_th = tracking_error(pose, ref)
         k_x, k_y, k_th, k_th0 = self.gains
+        if v_r == 0.0 and w_r == 0.0:
+            # The reference is at rest (between pieces, at the end): correct only errors beyond
+            # the tolerances. Nudging the base back and forth about its goal would swing the
+            # passive J1 about zero velocity, and each reversal passes its stiction to the arm.
+            if abs(e_th) < self.rest_tolerance[1]:
+                e_th = 0.0
+            if abs(e_x) < self.rest_tolerance[0]:
+                e_x = 0.0
         v = v_r * np.cos(e_th) + k_x * e_x
         w = w_r + v_r * k_y * e_y + (abs(v_r) * k_th + k_th0) * np.sin(e_th)
         return self._saturate(float(v), float(w), float(t))

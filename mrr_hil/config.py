@@ -83,6 +83,9 @@ class PassiveConfig(_Cfg):
     gravity_ff: bool = True      # also feed g(q) forward: the joint is free *and* weightless
     torque_trend: bool = True    # at rest, the torque sensor gives the motion trend (friction.passive_trend_torque)
     trend_gain: float = Field(10.0, ge=0, le=50)  # outside-torque gain of that trend (sensor noise x gain < level)
+    # Low-pass time constant (s) of the outside torque that trend feeds back: times trend_gain,
+    # the sensor's noise would otherwise swing the drive by much of the friction level every cycle.
+    trend_filter_s: float = Field(0.01, ge=0, le=0.5)
 
 
 class TrajectoryLimits(_Cfg):

@@ -196,6 +196,9 @@ class ControlLoop:
         self.period = lc.period
         self.dyn = dynamics or ArmDynamics(self.robot)
         self.friction = FrictionParams.from_robot(self.robot)
+        # First-order low-pass of the outside torque the torque trend feeds back.
+        tf = self.cfg.passive.trend_filter_s
+        self._outside_alpha = self.period / (tf + self.period)
         self.max_torque = self.robot.array("max_torque") * self.cfg.torque_limit_scale
         self.vmax = self.robot.array("max_velocity") * self.cfg.trajectory.velocity_scale
         self.amax = np.asarray(self.cfg.trajectory.max_acceleration, float)
@@ -210,6 +213,8 @@ class ControlLoop:
         self.q = np.zeros(n)
         self.qd = np.zeros(n)
         self.tau_meas = np.zeros(n)
+        self._outside = np.zeros(n)   # passive joints' outside torque (g - tau_s), low-passed
+        self._was_passive = np.zeros(n, bool)
         self.tau_cmd = np.zeros(n)
         self.q_hold = np.zeros(n)
         self.q_ref = np.zeros(n)
@@ -728,12 +733,20 @@ class ControlLoop:
         if safe or HostMode.POST_ACTIVE in modes:
             hold = post_active_law(q, qd, self._q_safe if safe else self.q_hold, self.kp, self.kd,
                                    self.max_torque, g if self.cfg.post_active.gravity_ff or safe else None)
-        if HostMode.PASSIVE in modes:
+        if HostMode.PASSIVE not in modes:
+            self._was_passive[:] = False
+        else:
             pc = self.cfg.passive
             passive = passive_law(qd, self.friction, pc, self.max_torque)
             if pc.torque_trend:
                 # The sensor reads the torque the drive transmits; at rest that is g minus what pushes.
-                passive = passive + passive_trend_torque(qd, g - self.tau_meas, self.friction, pc.kappa_c,
+                # Filtered: times trend_gain, the sensor's noise alone would swing the drive by
+                # most of the friction level from one cycle to the next, and the grasp feels it.
+                outside = g - self.tau_meas
+                self._outside = np.where(self._was_passive,
+                                         self._outside + self._outside_alpha * (outside - self._outside), outside)
+                self._was_passive = np.array([m is HostMode.PASSIVE for m in modes])
+                passive = passive + passive_trend_torque(qd, self._outside, self.friction, pc.kappa_c,
                                                          pc.kappa_s, pc.v_eps, pc.trend_gain)
             if pc.gravity_ff:
                 passive = passive + g

@@ -25,6 +25,9 @@ def top_view(rec, result: dict, path: Path, side: str) -> Path:
     pull, arm = rec.phase("pull")
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     leaf = result["truth"]["radius_m"] + 0.08
+    align, _ = rec.phase("align")
+    if len(align):
+        ax.plot(align[:, BX], align[:, BY], ":", color="0.4", lw=1.2, label="alignment, door at rest (J1)")
     ax.plot(pull[:, BX], pull[:, BY], "-", color="0.6", lw=1, label="base path (J1)")
     picks = np.linspace(0, len(pull) - 1, 7).astype(int) if len(pull) else []
     colors = plt.cm.viridis(np.linspace(0, 1, len(picks)))

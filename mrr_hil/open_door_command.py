@@ -32,6 +32,8 @@ class Recording:
     k: int = 0
     # The grasp wrench over the pull at every SYNC: a 50 Hz subsample misses its spikes.
     pull_forces: list[tuple[float, float, float]] = field(default_factory=list)
+    # ... and over the alignment before it (the door at rest, the base turning under the arm).
+    align_forces: list[tuple[float, float, float]] = field(default_factory=list)
 
     def probe(self, system):
         plant = system.plant
@@ -41,12 +43,14 @@ class Recording:
         def sample(_plant) -> None:
             self.k += 1
             t = plant.truth
-            pulling, row_due = system.phase == "pull", self.k % PROBE_EVERY == 0
-            if not (pulling or row_due):
+            phase = system.phase
+            forces = self.pull_forces if phase == "pull" else self.align_forces if phase == "align" else None
+            row_due = self.k % PROBE_EVERY == 0
+            if forces is None and not row_due:
                 return
             w = t.grasp_wrench()
-            if pulling:
-                self.pull_forces.append((w.radial, w.vertical, w.tangential))
+            if forces is not None:
+                forces.append((w.radial, w.vertical, w.tangential))
             if not row_due:
                 return
             x, y, yaw = t.base_pose_in_G()
@@ -64,12 +68,13 @@ class Recording:
         return num, np.array([self.arm[i] for i in idx])
 
 
-def grasp_forces(rec: Recording) -> dict[str, float]:
-    """Peak and RMS of the grasp's force components over the pull, from every SYNC."""
-    if not rec.pull_forces:
+def grasp_forces(rec: Recording, phase: str = "pull") -> dict[str, float]:
+    """Peak and RMS of the grasp's force components over the pull (or the alignment), from every SYNC."""
+    samples = rec.pull_forces if phase == "pull" else rec.align_forces
+    if not samples:
         return {"radial_peak": math.nan, "radial_rms": math.nan, "vertical_peak": math.nan,
                 "tangential_peak": math.nan}
-    radial, vertical, tangential = np.asarray(rec.pull_forces, float).T
+    radial, vertical, tangential = np.asarray(samples, float).T
     return {"radial_peak": float(np.max(np.abs(radial))), "radial_rms": float(np.sqrt(np.mean(radial ** 2))),
             "vertical_peak": float(np.max(np.abs(vertical))), "tangential_peak": float(np.max(np.abs(tangential)))}
 
@@ -111,6 +116,7 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
                     "knob_height_m": t.knob_height}
     out["true_door_angle_deg"] = true_angle
     out["grasp_force_n"] = grasp_forces(rec)
+    out["align_grasp_force_n"] = grasp_forces(rec, "align")
     out["sim_time_s"] = sim_time
     out["wall_time_s"] = time.perf_counter() - wall0
     out["strategy"] = request.strategy
@@ -172,6 +178,9 @@ def main(args: argparse.Namespace) -> int:
                   f"{e['knob_height_m']:.4f} m (true {t['knob_height_m']:.4f})")
         print(f"  grasp force while pulling: radial peak {f['radial_peak']:.2f} N (rms {f['radial_rms']:.2f}), "
               f"vertical peak {f['vertical_peak']:.2f} N, tangential peak {f['tangential_peak']:.2f} N")
+        fa = out["align_grasp_force_n"]
+        print(f"  grasp force while aligning (door at rest): radial peak {fa['radial_peak']:.2f} N "
+              f"(rms {fa['radial_rms']:.2f})")
         for fig in out.get("figures", []):
             print(f"  wrote {fig}")
     return 0 if out["success"] else 1

@@ -13,7 +13,11 @@ eq. 28 exactly:
 * ``"ellipse"``: the point of that circle closest to the paper's ellipse
   (eq. 26, 29, 30, with h_e solved so that the ellipse passes through the
   start, which is what eq. 31 was meant to do).
-* ``"shortest"`` (default): the cheaper (travel + turn_weight * turning) of
+* ``"arc"`` (default): the rod along the leaf's normal, J1 on a circle about
+  the hinge, so the base pulls square to the door and q5 ~ 0. If the arm
+  starts more than SQUARE_UP_MIN off that normal, the path begins with a
+  swing of J1 about J5 at the start angle (the door standing still).
+* ``"shortest"``: the cheaper (travel + turn_weight * turning) of
   two feasible candidates, both keeping q1, q5 within limits and the base
   clear of the leaf: the best straight path through the start (one turn in
   place, then no steering at all), and the pulled cable (J1 is the circle
@@ -38,6 +42,12 @@ PLANNERS = ("arc", "shortest", "ellipse")
 # position, where the door stops following the base and may swing to the other branch.
 MIN_TRANSMISSION = 0.35
 ARC_BLEND = np.radians(20.0)      # the arc planner squares the arm to the leaf over this much opening
+# ... unless the rod starts further than this off the leaf's normal: then the base first
+# swings the arm square about J5 with the door standing still. A rod in tension that is
+# off the normal by delta pushes the knob radially with sin(delta) of the pull, and the
+# pull peaks when the door breaks away from its hinge friction, at the very start.
+SQUARE_UP_MIN = np.radians(3.0)
+_SQUARE_UP_STEP = np.radians(0.5)
 
 #: How far the leaf extends beyond the grasp point (m): the knob sits a few
 #: centimetres from the free edge; this also serves as a collision margin.
@@ -508,19 +518,22 @@ def _segment_tangents(xy: np.ndarray) -> np.ndarray:
     return np.r_[ang, ang[-1]]
 
 
-def base_headings(xy: np.ndarray, rod_angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def base_headings(xy: np.ndarray, rod_angle: np.ndarray,
+                  prefer: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Heading along a path for a non-holonomic base (rad, unwrapped) and the driving direction.
 
     The heading is the path tangent or its reverse: at the start, whichever is
-    closer to the rod (so q1 starts small and the base backs away from the
-    door if that is the way the path goes); afterwards whichever changes the
-    heading least (a cusp then becomes a change of driving direction).
-    direction[k] is +1 (forward) or -1 (reverse) on the segment leaving node k.
+    closer to ``prefer`` (default: the rod, so q1 starts small and the base
+    backs away from the door if that is the way the path goes); afterwards
+    whichever changes the heading least (a cusp then becomes a change of
+    driving direction). direction[k] is +1 (forward) or -1 (reverse) on the
+    segment leaving node k.
     """
     tangent = _segment_tangents(xy)
     yaw = np.empty_like(tangent)
     fwd = tangent[0]
-    yaw[0] = fwd if abs(_wrap(fwd - rod_angle[0])) <= np.pi / 2 else fwd + np.pi
+    ref = rod_angle[0] if prefer is None else prefer
+    yaw[0] = fwd if abs(_wrap(fwd - ref)) <= np.pi / 2 else fwd + np.pi
     for k in range(1, len(tangent)):
         delta = _wrap(tangent[k] - yaw[k - 1])
         if abs(delta) > np.pi / 2:
@@ -566,6 +579,8 @@ class OpeningPlan:
     informative, see sweep_clearance).
     start_xy / start_yaw: the base pose before the initial turn in place.
     initial_turn: heading change done in place before the pull (rad).
+    square_up: how far the arc planner swings the rod about J5 before the door
+    moves (rad); n_square: the nodes before the pull proper (they share phi[0]).
     path_length (m), total_turning (rad, initial turn included).
     """
 
@@ -586,6 +601,8 @@ class OpeningPlan:
     path_length: float
     total_turning: float
     ellipse: PaperEllipse | None = field(default=None)
+    square_up: float = 0.0
+    n_square: int = 0
 
     @property
     def q1_start(self) -> float:
@@ -619,7 +636,7 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
 
     start_base_xy: J1 (O's origin) in G at the start (m), e.g. DoorEstimate.base_xy.
     start_yaw: base heading in G at the start (rad); 0 when G is parallel to O.
-    planner: "shortest" (default) or "ellipse", the paper's (module
+    planner: "arc" (default), "shortest" or "ellipse", the paper's (module
     docstring; its plans break J5's limit, see docs/planning.md). n_steps: number of
     door angles (default one per 0.5 deg). joint_limits: |q1|, |q5| limits
     (rad) the "shortest" planner keeps clear of by JOINT_MARGIN.
@@ -637,15 +654,23 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
     J5 = j5_position(geometry, phi)
     j1_0 = _on_circle(J5[0], start, geometry.d15)
     ellipse = None
+    n_square = 0
     if planner == "arc":
-        J1 = _arc_path(geometry, phi, j1_0)
+        square = _square_up(geometry, phi[0], j1_0)
+        n_square = len(square) - 1
+        J1 = np.vstack([square[:-1], _arc_path(geometry, phi, square[-1])])
+        phi = np.r_[np.full(n_square, phi[0]), phi]
+        J5 = j5_position(geometry, phi)
     elif planner == "shortest":
         J1 = _shortest(geometry, phi, j1_0, start_yaw, joint_limits, turn_weight)
     else:
         ellipse = paper_ellipse(geometry, j1_0)
         J1 = _ellipse_path(geometry, phi, j1_0, ellipse)
     rod = _angle(J5 - J1)
-    yaw, direction = base_headings(J1, rod)
+    if n_square:
+        yaw, direction = _swing_then_pull_headings(J1, rod, n_square)
+    else:
+        yaw, direction = base_headings(J1, rod)
     # Turn in place to the path's heading, the short way, before pulling.
     initial_turn = float(_wrap(yaw[0] - start_yaw))
     yaw = yaw - yaw[0] + start_yaw + initial_turn
@@ -660,7 +685,54 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
         path_length=float(np.sum(np.linalg.norm(np.diff(J1, axis=0), axis=1))),
         total_turning=float(abs(initial_turn) + np.sum(np.abs(np.diff(yaw)))),
         ellipse=ellipse,
+        square_up=float(_wrap(rod[n_square] - rod[0])) if n_square else 0.0, n_square=n_square,
     )
+
+
+def _square_up(geometry: OpeningGeometry, phi0: float, j1_0: np.ndarray) -> np.ndarray:
+    """J1 (M, 2) swung about J5(phi0) from j1_0 onto the leaf's normal; just j1_0 if nearly there.
+
+    J5 stands still, so the door does too: the base drives on the circle of
+    radius d15 about J5 (heading across the rod, q1 held) and only J5 turns.
+    """
+    j5 = j5_position(geometry, phi0)
+    _, n = door_directions(geometry, phi0)
+    normal = float(_angle(n))
+    delta = float(_wrap(_angle(j1_0 - j5) - normal))
+    if abs(delta) < SQUARE_UP_MIN:
+        return j1_0[None, :]
+    m = int(np.ceil(abs(delta) / _SQUARE_UP_STEP)) + 1
+    ang = normal + delta * np.linspace(1.0, 0.0, m)
+    d = float(np.linalg.norm(j1_0 - j5))
+    return j5 + d * np.column_stack([np.cos(ang), np.sin(ang)])
+
+
+def _swing_then_pull_headings(J1: np.ndarray, rod: np.ndarray, n_square: int) -> tuple[np.ndarray, np.ndarray]:
+    """Headings and driving directions for a square-up swing (nodes 0..n_square) then the pull.
+
+    The swing runs across the rod, forward or in reverse; then the base turns in
+    place to the pull's heading. When the pull starts (the door still at rest)
+    the base's yaw rate drags J1 on, so that turn is made the way that yaw rate
+    goes, even when it is the longer way round: J1 then keeps turning one way.
+    A passive joint whose motion reverses passes its stiction, and a
+    compensation a cycle late, to the grasp.
+    """
+    pull_yaw, pull_dir = base_headings(J1[n_square:], rod[n_square:])
+    k = min(len(pull_yaw) - 1, 5)
+    steer = float(np.sign(pull_yaw[k] - pull_yaw[0])) or 1.0
+    tangent = float(_segment_tangents(J1[:n_square + 1])[0])
+    best = None
+    for flip in (0.0, np.pi):
+        swing_yaw, swing_dir = base_headings(J1[:n_square + 1], rod[:n_square + 1], tangent + flip)
+        end = float(swing_yaw[n_square - 1])
+        turn = float(_wrap(pull_yaw[0] - end))
+        if np.sign(turn) != steer:
+            turn += steer * 2 * np.pi
+        if best is None or abs(turn) < abs(best[0]):
+            best = (turn, swing_yaw[:n_square], swing_dir[:n_square], end)
+    turn, swing_yaw, swing_dir, end = best
+    yaw = np.r_[swing_yaw, pull_yaw - pull_yaw[0] + end + turn]
+    return yaw, np.r_[swing_dir, pull_dir]
 
 
 def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray) -> np.ndarray:

@@ -12,6 +12,8 @@ Phases (each with a timeout in loop time, i.e. simulated time in lockstep):
             J3 keeping the forearm level
   plan      the base path to the target angle, checked against every joint
             limit before anything moves (mrr_hil.planning)
+  align     with the door at rest, the base turns to the path's heading (the
+            arc planner first swings the arm square to the leaf about J5)
   pull      the base follows the path (J1, J4, J5 passive: the arm is a rod
             free at both ends) until the door reaches the target angle
   hold      base stopped, every joint holding
@@ -31,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_interface.types import GripperAction, Mode
-from mrr_hil.base_trajectory import BaseLimits, TrackingController, trajectory_from_plan
+from mrr_hil.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
 from mrr_hil.estimation import DoorEstimate, fit_door
 from mrr_hil.joint_modes import HostMode
 from mrr_hil.kinematics import ArmKinematics, IKError
@@ -121,9 +123,11 @@ class SequenceError(Exception):
         self.reason = reason
 
 
-PHASES = ("prepare", "approach", "grasp", "estimate", "set-j2", "plan", "pull", "hold")
+PHASES = ("prepare", "approach", "grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
 _WEIGHT = {"prepare": 0.02, "approach": 0.10, "grasp": 0.05, "estimate": 0.10, "set-j2": 0.03,
-           "plan": 0.02, "pull": 0.65, "hold": 0.03}
+           "plan": 0.02, "align": 0.10, "pull": 0.55, "hold": 0.03}
+#: After the alignment trajectory ends, the base settles this long (s) before the pull.
+ALIGN_SETTLE_S = 0.3
 
 
 def estimate_dict(est: DoorEstimate) -> dict[str, float | str]:
@@ -208,7 +212,8 @@ class OpenDoor:
             await self._grasp()
             await self._estimate()
             await self._set_j2()
-            pull = await self._plan()
+            align, pull = await self._plan()
+            await self._align(align)
             await self._pull_door(pull)
             await self._hold()
         except asyncio.CancelledError:
@@ -382,7 +387,7 @@ class OpenDoor:
                                    base_xy=(float(-hinge[0]), float(-hinge[1])), radius=radius,
                                    closed_bearing=bearing)
 
-    async def _plan(self) -> Pull:
+    async def _plan(self) -> tuple[Pull | None, Pull]:
         self._enter("plan")
         est = self._believed_estimate()
         hinge = np.array(est.hinge_xy, float)
@@ -397,24 +402,50 @@ class OpenDoor:
             check_plan(plan, self.robot)
         except PlanError as exc:
             raise SequenceError("plan", f"refused before moving: {exc}") from exc
-        traj = trajectory_from_plan(plan, self.limits, dt=self.loop.period * 5)
+        align_traj, pull_traj = align_and_pull_trajectories(plan, self.limits, dt=self.loop.period * 5)
+        align_s = 0.0 if align_traj is None else align_traj.duration
         self.plan_info = {"planner": plan.planner, "path_length_m": plan.path_length,
-                          "total_turning_rad": plan.total_turning, "duration_s": traj.duration,
+                          "total_turning_rad": plan.total_turning, "duration_s": align_s + pull_traj.duration,
+                          "align_duration_s": align_s, "square_up_deg": math.degrees(plan.square_up),
                           "start_angle_deg": math.degrees(phi0), "base_xy_g": plan.base_xy.tolist(),
                           "base_yaw_g": plan.base_yaw.tolist(), "phi_deg": np.degrees(plan.phi).tolist(),
                           "q_plan": plan.q.tolist(), "hinge_t": hinge.tolist()}
         door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
-        all_active = None
-        if self.req.strategy == "all-active":
-            all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
-        return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target, hinge,
-                    samples=self.samples, all_active=all_active)
+
+        def follower(traj, target_angle: float, overtime_s: float) -> Pull:
+            all_active = None
+            if self.req.strategy == "all-active":
+                all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
+            return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
+                        samples=self.samples, all_active=all_active, overtime_s=overtime_s)
+
+        # The alignment never ends by the door angle: the door is meant to stay where it is.
+        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_SETTLE_S)
+        return align, follower(pull_traj, target, 5.0)
+
+    async def _all_active(self) -> None:
+        if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
+            await self._switch({j: Mode.ACTIVE for j in ALL}, what="every joint active (all-active baseline)")
+
+    async def _align(self, align: Pull | None) -> None:
+        self._enter("align", self.req.strategy)
+        if align is None:
+            return
+        await self._all_active()
+        fut = self.loop.run_controller(align)
+        duration = align.trajectory.duration + ALIGN_SETTLE_S
+        t0 = self.loop.snapshot().time
+        while not fut.done():
+            await asyncio.sleep(0.05)
+            self._report((self.loop.snapshot().time - t0) / duration)
+        await self._await(fut, "align the base and the arm with the door at rest")
+        if not math.isnan(align.door_angle):
+            self.door_angle = align.door_angle
 
     async def _pull_door(self, pull: Pull) -> None:
         self._enter("pull", self.req.strategy)
         self._pull = pull
-        if self.req.strategy == "all-active":
-            await self._switch({j: Mode.ACTIVE for j in ALL}, what="every joint active (all-active baseline)")
+        await self._all_active()
         fut = self.loop.run_controller(pull)
         start = math.degrees(pull.door.angle(tool_pose(self.kin, self.loop.q, base_pose(self.loop))[0]))
         target = self.req.target_angle_deg

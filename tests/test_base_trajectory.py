@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrr_hil.base_trajectory import (BaseLimits, TrackingController, simulate_unicycle,
+from mrr_hil.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories, simulate_unicycle,
                                      time_parametrise, tracking_error, trajectory_from_plan)
 from mrr_hil.planning import OpeningGeometry, j5_position, plan_opening
 from mrr_hil.robot_description import load_robot
@@ -99,3 +99,48 @@ def test_controller_refuses_bad_pose(trajectory):
     _, tr = trajectory
     with pytest.raises(ValueError, match="pose"):
         TrackingController(tr, LIMITS)(np.array([0.0, np.nan, 0.0]), 0.0)
+
+
+def test_alignment_and_pull_split_where_the_door_starts_to_move():
+    g = OpeningGeometry.from_robot(ROBOT, 0.80, 0.95, "left")
+    phi0 = np.radians(15)
+    start = j5_position(g, phi0) - g.d15 * np.array([1.0, 0.0])
+    plan = plan_opening(g, start, 0.0, np.pi / 2, "arc", start_angle=phi0)
+    align, pull = align_and_pull_trajectories(plan, LIMITS)
+    n = plan.n_square
+    assert align is not None and np.allclose([align.x[0], align.y[0], align.yaw[0]], [*start, 0.0])
+    # The alignment ends at rest where the pull starts, on the pull's heading: no turn in the pull.
+    assert np.allclose([align.x[-1], align.y[-1]], plan.base_xy[n], atol=1e-9)
+    assert align.yaw[-1] == pytest.approx(plan.base_yaw[n]) == pytest.approx(pull.yaw[0])
+    assert align.v[-1] == 0 and align.w[-1] == 0 and pull.v[0] == 0
+    first_move = int(np.argmax(np.abs(pull.v) > 0))
+    assert np.allclose(pull.w[:first_move], 0.0)
+    assert np.allclose([pull.x[-1], pull.y[-1]], plan.base_xy[-1], atol=1e-9)
+    # Together they drive what the whole trajectory drives.
+    whole = trajectory_from_plan(plan, LIMITS)
+    assert align.duration + pull.duration == pytest.approx(whole.duration, abs=0.05)
+
+
+def test_alignment_of_a_square_start_is_just_the_turn():
+    g = OpeningGeometry.from_robot(ROBOT, 0.80, 0.95, "left")
+    start = j5_position(g, 0.0) - g.d15 * np.array([1.0, 0.0])
+    plan = plan_opening(g, start, 0.0, np.pi / 2, "arc")
+    align, pull = align_and_pull_trajectories(plan, LIMITS)
+    assert plan.n_square == 0
+    assert align is not None and np.allclose(align.v, 0.0) and np.allclose(align.x, start[0])
+    assert align.yaw[-1] == pytest.approx(plan.base_yaw[0])
+
+
+def test_tracker_leaves_small_errors_alone_while_the_reference_rests():
+    xy = np.column_stack([np.linspace(0, -0.5, 11), np.zeros(11)])
+    tr = time_parametrise(xy, np.zeros(11), -np.ones(11), LIMITS)
+    end = tr.duration + 1.0
+    ctl = TrackingController(tr, LIMITS)
+    ctl(np.array([-0.5, 0.0, 0.0]), end - 0.1)
+    # Within the rest tolerances: no nudging (the passive J1 would swing about zero velocity).
+    assert ctl(np.array([-0.5 + 0.003, 0.0, 0.01]), end) == (0.0, 0.0)
+    # Beyond them: corrected.
+    v, w = ctl(np.array([-0.5 + 0.003, 0.0, 0.05]), end + 0.5)
+    assert w < 0 and v == 0.0
+    v, w = ctl(np.array([-0.5 + 0.02, 0.0, 0.0]), end + 1.0)
+    assert v < 0

@@ -45,6 +45,7 @@ class FakeArm:
         self.fail_reads = 0
         self.brake_at = self.d.qpos.copy()
         self.fault: dict[int, Fault] = {}
+        self.sensor_torque = np.zeros(5)      # what the joint torque sensors read (N m)
 
     @property
     def n_joints(self):
@@ -56,7 +57,8 @@ class FakeArm:
             raise RuntimeError("injected read failure")
         joints = []
         for i in range(5):
-            fb = JointFeedback(float(self.d.qpos[i]), float(self.d.qvel[i]), 0.0, seq=self.seq[i])
+            fb = JointFeedback(float(self.d.qpos[i]), float(self.d.qvel[i]), float(self.sensor_torque[i]),
+                               seq=self.seq[i])
             state = ModuleState.FAULT if i in self.fault else ModuleState.READY
             joints.append(JointReading(fb, JointStatus(state, self.modes[i], self.fault.get(i, Fault.NONE))))
         return HardwareState(joints, BaseOdometry(0.0, 0.0, 0.0, seq=self.base_seq))
@@ -291,6 +293,40 @@ def test_passive_joint_gets_friction_feedforward():
         await cycles(loop, 1)
         cmd = fake.writes[-1].joints[0]
         assert cmd.mode == Mode.PASSIVE and cmd.torque > 0.5
+
+    asyncio.run(scenario())
+
+
+def test_passive_torque_trend_is_low_passed():
+    """At rest, an outside torque step reaches the drive through the trend filter, and sensor
+    noise swinging every cycle is damped rather than amplified by the trend gain."""
+    fake = FakeArm()
+    fake.m.dof_damping[0] = 1e6       # J1 held still, as by a grasped door
+    loop = make_loop(fake)
+    pc = loop.cfg.passive
+    alpha = loop.period / (pc.trend_filter_s + loop.period)
+
+    async def scenario():
+        await enable(loop)
+        loop.switch_modes({0: Mode.PASSIVE})
+        await cycles(loop, 5)
+        assert loop.snapshot().modes[0] == HostMode.PASSIVE
+        await cycles(loop, 50)
+        base = fake.writes[-1].joints[0].torque
+        fake.sensor_torque[0] = -0.1           # pushed: the outside torque is +0.1 N m
+        await cycles(loop, 1)
+        first = fake.writes[-1].joints[0].torque - base
+        await cycles(loop, 60)
+        settled = fake.writes[-1].joints[0].torque - base
+        assert settled == pytest.approx(pc.trend_gain * 0.1, rel=0.05)
+        assert 0.0 < first < 2 * alpha * settled      # one filter step, not the whole step at once
+        swings = []
+        for k in range(20):
+            fake.sensor_torque[0] = -0.1 + (0.05 if k % 2 else -0.05)
+            await cycles(loop, 1)
+            swings.append(fake.writes[-1].joints[0].torque)
+        # Unfiltered, +-0.05 N m times the gain would swing the drive by 2 * 0.05 * gain per cycle.
+        assert np.max(np.abs(np.diff(swings))) < 0.5 * 2 * 0.05 * pc.trend_gain
 
     asyncio.run(scenario())
 

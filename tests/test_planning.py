@@ -255,3 +255,31 @@ def test_path_check_detects_a_base_on_the_paper_ellipse():
     assert errors["j5_circle"] < 1e-12
     assert errors["start"] < 1e-3
     assert errors["rod_length"] > 0.05
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_arc_squares_the_arm_about_j5_before_the_door_moves(side):
+    g = geometry(side)
+    phi0 = np.radians(15)
+    # As after the estimation: the base backed straight, the rod along its heading, not the normal.
+    start = j5_position(g, phi0) - g.d15 * np.array([1.0, 0.0])
+    plan = plan_opening(g, start, 0.0, np.pi / 2, "arc", start_angle=phi0)
+    check_plan(plan, ROBOT)
+    n = plan.n_square
+    assert n > 0 and abs(np.degrees(plan.square_up)) > 10.0
+    assert np.all(plan.phi[:n + 1] == phi0)                      # the door stays where it is
+    assert np.allclose(plan.base_xy[0], start)
+    assert np.allclose(np.linalg.norm(plan.base_xy[:n + 1] - plan.j5_xy[0], axis=1), g.d15)
+    # Square after the swing: the rod along the leaf's normal, so J5 and the gripper in line.
+    assert np.allclose(plan.q[n:, 4], 0.0, atol=0.05)
+    assert transmission(g, plan.phi[n:], plan.base_xy[n:]).min() > 0.98   # J5 moves atan(l_g / r) off n
+    # The turn from the swing's heading to the pull's goes the way the pull then steers, so
+    # the passive J1 keeps turning one way from the turn into the pull.
+    turn = plan.base_yaw[n] - plan.base_yaw[n - 1]
+    steer = plan.base_yaw[n + 5] - plan.base_yaw[n]
+    assert np.sign(turn) == np.sign(steer) and abs(turn) > 0.1
+
+
+def test_arc_from_a_square_start_has_no_swing(plans):
+    a = plans["arc"]
+    assert a.n_square == 0 and a.square_up == 0.0

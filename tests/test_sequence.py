@@ -30,7 +30,14 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     # The passive arm is a rod free at both ends: the knob feels a few newtons, not hundreds.
     assert out["grasp_force_n"]["radial_peak"] < 15.0
     assert [p["name"] for p in out["phases"]] == ["prepare", "approach", "grasp", "estimate", "set-j2",
-                                                  "plan", "pull", "hold"]
+                                                  "plan", "align", "pull", "hold"]
+    # The alignment (turns in place, the arm swung square about J5) leaves the door about where it
+    # is (within a degree: the swing circles the believed J5), and its grasp forces are reported
+    # apart from the pull's.
+    assert out["plan"]["square_up_deg"] != 0.0 and out["plan"]["align_duration_s"] > 0.0
+    align, _ = out["_recording"].phase("align")
+    assert len(align) > 10 and np.degrees(np.ptp(align[:, 1])) < 1.5
+    assert 0.0 < out["align_grasp_force_n"]["radial_peak"] < 15.0
 
 
 def test_a_plan_that_breaks_a_limit_is_refused_before_the_base_moves(virtual_channel):

@@ -1,9 +1,11 @@
 """A short lockstep opening over vcan: the host here, the emulated robot in its own process.
 
-The whole sequence (approach, grasp, estimate, set J2, plan, pull) runs at the
-loop's 500 Hz: about 8,300 SYNC cycles of some 14 frames each. In the TCG guest
-that is the slowest test of the suite (minutes), so it has its own time limit
-and prints each phase with the wall time it was reached.
+The whole sequence (approach, grasp, estimate, set J2, plan, align, pull) runs
+at the loop's 500 Hz: some 10,000 SYNC cycles of some 14 frames each. In the
+TCG guest that is the slowest test of the suite (minutes), so it has its own
+time limit and prints each phase with the wall time it was reached. The base
+turns at its full yaw rate: the alignment's turns in place are most of the
+loop time, and what is tested here is the bus, not the forces.
 """
 import asyncio
 import sys
@@ -20,7 +22,7 @@ from sim.scenario import load_scenario
 
 from .conftest import SLOW, SimProcess
 
-pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1500 if SLOW > 1 else 300)]
+pytestmark = [pytest.mark.vcan, pytest.mark.timeout(2400 if SLOW > 1 else 300)]
 TARGET_DEG = 25.0          # the estimation arc ends near 15 deg: ten degrees of passive pulling
 
 
@@ -45,7 +47,8 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
     try:
         system.start()
         result = asyncio.run(open_door(system, OpenDoorRequest(
-            target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob)), progress))
+            target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob),
+            max_yaw_rate=load_robot().base.max_yaw_rate), progress))
         assert result.success, result.message
         assert result.final_door_angle_deg == pytest.approx(TARGET_DEG, abs=2.0)
         assert result.estimate["radius_m"] == pytest.approx(0.80, abs=0.02)
@@ -55,5 +58,5 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
     finally:
         system.stop()
         stats = sim.stop()
-    assert phases[-2:] == ["pull", "hold"]
+    assert phases[-3:] == ["align", "pull", "hold"]
     assert stats is not None and stats["syncs"] > 1000 and stats["malformed"] == 0
