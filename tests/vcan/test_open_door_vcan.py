@@ -1,7 +1,7 @@
 """A short lockstep opening over vcan: the host here, the emulated robot in its own process.
 
 The whole sequence (approach, grasp, estimate, set J2, plan, align, pull) runs
-at the loop's 500 Hz: some 10,000 SYNC cycles of some 14 frames each. In the
+at the loop's 500 Hz: about 10,700 SYNC cycles of some 14 frames each. In the
 TCG guest that is the slowest test of the suite (minutes), so it has its own
 time limit and prints each phase with the wall time it was reached. The base
 turns at its full yaw rate: the alignment's turns in place are most of the
