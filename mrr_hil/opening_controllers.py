@@ -128,13 +128,14 @@ class Pull:
     def __init__(self, trajectory: BaseTrajectory, tracker: TrackingController, door: DoorTracker,
                  kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
                  every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
-                 tolerance: float = math.radians(0.5)):
+                 tolerance: float = math.radians(0.5), settle_s: float = 0.3):
         self.trajectory, self.tracker, self.door, self.kin = trajectory, tracker, door, kin
         self.target, self.hinge_g = target, hinge_g
         self.samples, self.every, self.overtime_s = samples, max(1, every), overtime_s
-        self.all_active, self.tolerance = all_active, tolerance
+        self.all_active, self.tolerance, self.settle_s = all_active, tolerance, settle_s
         self._t0: float | None = None
         self._k = 0
+        self._still_since: float | None = None
         self.door_angle = float("nan")
         self.finished_by = ""
 
@@ -149,15 +150,25 @@ class Pull:
         if self.samples is not None and self._k % self.every == 0:
             self.samples.add(p, yaw, t)
         self._k += 1
+        pose_g = np.array([pose[0] - self.hinge_g[0], pose[1] - self.hinge_g[1], pose[2]])
+        v, w = self.tracker(pose_g, tau)
+        # The path is done when its reference has ended and the tracker has had nothing left to
+        # correct for settle_s: by the base's own progress, not the clock, so a plant that runs
+        # behind real time still gets there. overtime_s past the reference is the limit.
+        ended = tau > self.trajectory.duration
+        if ended and v == 0.0 and w == 0.0:
+            self._still_since = t if self._still_since is None else self._still_since
+        else:
+            self._still_since = None
         if self.door_angle >= self.target - self.tolerance:
             self.finished_by = "target angle"
-        elif tau > self.trajectory.duration + self.overtime_s:
+        elif self._still_since is not None and t - self._still_since >= self.settle_s:
             self.finished_by = "end of path"
+        elif tau > self.trajectory.duration + self.overtime_s:
+            self.finished_by = "end of path (overtime)"
         if self.finished_by:
             loop.command_base(0.0, 0.0)
             return self.door_angle
-        pose_g = np.array([pose[0] - self.hinge_g[0], pose[1] - self.hinge_g[1], pose[2]])
-        v, w = self.tracker(pose_g, tau)
         loop.command_base(v, w)
         if self.all_active is not None:
             self.all_active.stream(loop, pose_g)

@@ -126,8 +126,9 @@ class SequenceError(Exception):
 PHASES = ("prepare", "approach", "grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
 _WEIGHT = {"prepare": 0.02, "approach": 0.10, "grasp": 0.05, "estimate": 0.10, "set-j2": 0.03,
            "plan": 0.02, "align": 0.10, "pull": 0.55, "hold": 0.03}
-#: After the alignment trajectory ends, the base settles this long (s) before the pull.
-ALIGN_SETTLE_S = 0.3
+#: How long past their reference's end (s) the alignment and the pull may take to reach its end pose.
+ALIGN_OVERTIME_S = 10.0
+PULL_OVERTIME_S = 15.0
 
 
 def estimate_dict(est: DoorEstimate) -> dict[str, float | str]:
@@ -419,9 +420,10 @@ class OpenDoor:
             return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
                         samples=self.samples, all_active=all_active, overtime_s=overtime_s)
 
-        # The alignment never ends by the door angle: the door is meant to stay where it is.
-        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_SETTLE_S)
-        return align, follower(pull_traj, target, 5.0)
+        # The alignment never ends by the door angle: the door is meant to stay where it is. Both
+        # end when the base is done (or a generous overtime: a simulator may run behind real time).
+        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S)
+        return align, follower(pull_traj, target, PULL_OVERTIME_S)
 
     async def _all_active(self) -> None:
         if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
@@ -433,7 +435,7 @@ class OpenDoor:
             return
         await self._all_active()
         fut = self.loop.run_controller(align)
-        duration = align.trajectory.duration + ALIGN_SETTLE_S
+        duration = align.trajectory.duration + align.settle_s
         t0 = self.loop.snapshot().time
         while not fut.done():
             await asyncio.sleep(0.05)
