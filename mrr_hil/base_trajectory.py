@@ -274,7 +274,7 @@ def align_and_pull_trajectories(plan, limits: BaseLimits,
     nothing to do. The pull starts at rest with the base already on its heading.
     """
     xy, yaw, direction = plan.base_xy, plan.base_yaw, plan.direction
-    n = int(getattr(plan, "n_square", 0))
+    n = plan.n_square
     if n:
         swing_yaw = yaw[:n + 1].copy()
         swing_yaw[n] = yaw[n - 1]
