@@ -10,6 +10,7 @@ from typing import Any, Iterable
 
 import can
 
+from firmware_interface.frames import make_message
 from firmware_interface.protocol import (
     BROADCAST_NODE, FrameError, MessageLayout, Protocol, arbitration_id, default_protocol, split_id,
 )
@@ -62,8 +63,8 @@ class Codec:
 
     # -- frame construction -------------------------------------------------
     def _msg(self, node: int, layout: MessageLayout, values: dict[str, float]) -> can.Message:
-        return can.Message(arbitration_id=arbitration_id(node, layout.cmd), data=layout.encode(values),
-                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
+        return make_message(arbitration_id(node, layout.cmd), layout.encode(values), is_fd=self.fd,
+                            bitrate_switch=self.fd)
 
     def role(self, node: int) -> str | None:
         return self._role.get(node)

@@ -15,7 +15,10 @@ limits. SI units; poses are (x, y, yaw) in the door frame G (m, m, rad).
 """
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -27,6 +30,8 @@ _DS = 0.005
 
 
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:
+    if isinstance(a, float):
+        return (a + math.pi) % (2.0 * math.pi) - math.pi
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -66,13 +71,26 @@ class BaseTrajectory:
         return float(self.t[-1])
 
     def sample(self, t: float) -> tuple[np.ndarray, float, float]:
-        """Reference pose (x, y, yaw), speed v and yaw rate w at time t (s), held at the ends."""
-        tc = float(np.clip(t, self.t[0], self.t[-1]))
-        pose = np.array([np.interp(tc, self.t, self.x), np.interp(tc, self.t, self.y),
-                         np.interp(tc, self.t, self.yaw)])
-        if t >= self.t[-1] or t <= self.t[0]:
-            return pose, 0.0, 0.0
-        return pose, float(np.interp(tc, self.t, self.v)), float(np.interp(tc, self.t, self.w))
+        """Reference pose (x, y, yaw), speed v and yaw rate w at time t (s), held at the ends.
+
+        Linear interpolation as np.interp does it, one search for all five signals (the
+        tracker samples this every cycle)."""
+        ts, rows = self._table
+        if t <= ts[0] or t >= ts[-1]:
+            r = rows[0] if t <= ts[0] else rows[-1]
+            return np.array(r[:3]), 0.0, 0.0
+        j = bisect.bisect_right(ts, t) - 1
+        t0, t1 = ts[j], ts[j + 1]
+        a, b = rows[j], rows[j + 1]
+        h = t - t0
+        d = t1 - t0
+        x, y, yaw, v, w = ((b[k] - a[k]) / d * h + a[k] for k in range(5))
+        return np.array([x, y, yaw]), v, w
+
+    @cached_property
+    def _table(self) -> tuple[list[float], list[tuple[float, ...]]]:
+        return self.t.tolist(), list(zip(self.x.tolist(), self.y.tolist(), self.yaw.tolist(), self.v.tolist(),
+                                         self.w.tolist()))
 
 
 # ----------------------------------------------------------------------------
@@ -300,9 +318,14 @@ def align_and_pull_trajectories(plan, limits: BaseLimits,
 
 def tracking_error(pose: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Reference minus pose in the base's frame: (along, lateral, heading) in m, m, rad."""
-    dx, dy = ref[0] - pose[0], ref[1] - pose[1]
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = float(ref[0] - pose[0]), float(ref[1] - pose[1])
+    c, s = math.cos(pose[2]), math.sin(pose[2])
     return np.array([c * dx + s * dy, -s * dx + c * dy, float(_wrap(ref[2] - pose[2]))])
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """np.clip for one float (a tenth of its cost)."""
+    return float(min(max(x, lo), hi))
 
 
 class TrackingController:
@@ -338,7 +361,7 @@ class TrackingController:
     def __call__(self, pose: np.ndarray, t: float) -> tuple[float, float]:
         """Command (v m/s, w rad/s) for the measured pose (x, y, yaw) at time t (s)."""
         pose = np.asarray(pose, dtype=float)
-        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        if pose.shape != (3,) or not all(map(math.isfinite, pose.tolist())):
             raise ValueError(f"pose must be a finite (x, y, yaw), got {pose!r}")
         ref, v_r, w_r = self.trajectory.sample(t)
         e_x, e_y, e_th = tracking_error(pose, ref)
@@ -351,18 +374,18 @@ class TrackingController:
                 e_th = 0.0
             if abs(e_x) < self.rest_tolerance[0]:
                 e_x = 0.0
-        v = v_r * np.cos(e_th) + k_x * e_x
-        w = w_r + v_r * k_y * e_y + (abs(v_r) * k_th + k_th0) * np.sin(e_th)
+        v = v_r * math.cos(e_th) + k_x * e_x
+        w = w_r + v_r * k_y * e_y + (abs(v_r) * k_th + k_th0) * math.sin(e_th)
         return self._saturate(float(v), float(w), float(t))
 
     def _saturate(self, v: float, w: float, t: float) -> tuple[float, float]:
         lim = self.limits
-        v = float(np.clip(v, -lim.max_speed, lim.max_speed))
-        w = float(np.clip(w, -lim.max_yaw_rate, lim.max_yaw_rate))
+        v = _clip(v, -lim.max_speed, lim.max_speed)
+        w = _clip(w, -lim.max_yaw_rate, lim.max_yaw_rate)
         if self._last is not None and t > self._last[0]:
             h = t - self._last[0]
-            v = float(np.clip(v, self._last[1] - lim.max_accel * h, self._last[1] + lim.max_accel * h))
-            w = float(np.clip(w, self._last[2] - lim.max_yaw_accel * h, self._last[2] + lim.max_yaw_accel * h))
+            v = _clip(v, self._last[1] - lim.max_accel * h, self._last[1] + lim.max_accel * h)
+            w = _clip(w, self._last[2] - lim.max_yaw_accel * h, self._last[2] + lim.max_yaw_accel * h)
         elif self._last is None:
             v, w = 0.0, 0.0  # no elapsed time yet: start from rest
         self._last = (t, v, w)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import heapq
 import math
 import time
 import traceback
@@ -134,6 +135,13 @@ class _Streamed:
 
     def sample(self, t: float):
         return self.p, self.v, self.a
+
+
+@dataclass(frozen=True, slots=True)
+class After:
+    """Resolve after `seconds` of loop time (with the loop time then): a task's clock."""
+
+    seconds: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -243,6 +251,8 @@ class ControlLoop:
         self._events: collections.deque[ModeEvent] = collections.deque(maxlen=lc.events_kept)
         self._event_count = 0
         self._requests: collections.deque = collections.deque()
+        self._timers: list[tuple[int, int, concurrent.futures.Future]] = []   # heap: (cycle due, n, future)
+        self._timer_count = 0
         self._switches: dict[int, tuple[concurrent.futures.Future, set[int], PreparedSwitch]] = {}
         self._to_settle: list = []
         self._fest: dict | None = None
@@ -313,6 +323,10 @@ class ControlLoop:
         st.p[joint], st.v[joint], st.a[joint] = q, qd, qdd
         st.t_end = self.pacer.time
         self._traj[joint] = (st, joint)
+
+    def after(self, seconds: float) -> concurrent.futures.Future:
+        """A future resolved once `seconds` of loop time have passed (simulated time in lockstep)."""
+        return self.submit(After(float(seconds)))
 
     def safe_stop(self, reason: str) -> concurrent.futures.Future:
         return self.submit(SafeStop(reason))
@@ -446,6 +460,9 @@ class ControlLoop:
         await self.hw.write(cmds)
         self._wrote = True
         self._last_commands = cmds
+        timers = self._timers
+        while timers and timers[0][0] <= cycle:
+            self._settle(heapq.heappop(timers)[2], t)
         self._snapshot = self._make_snapshot(cycle, t)
         self._flush_settled()
 
@@ -532,6 +549,11 @@ class ControlLoop:
             if self._controller is not None:
                 raise ValueError(f"a controller is already running: {type(self._controller[0]).__name__}")
             self._controller = (req.controller, fut)
+            return _DEFERRED
+        if isinstance(req, After):
+            due = cycle + max(0, math.ceil(req.seconds / self.period - 1e-9))
+            self._timer_count += 1
+            heapq.heappush(self._timers, (due, self._timer_count, fut))
             return _DEFERRED
         if isinstance(req, CancelController):
             self._end_controller(exc=ControllerCancelled(req.reason))

@@ -22,8 +22,11 @@ the chain, so a changed robot.toml changes the kinematics.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
+from functools import cached_property
 
+import mujoco
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -77,6 +80,7 @@ class ArmKinematics:
         self.lower = robot.lower
         self.upper = robot.upper
         self.tcp_offset = np.array([robot.gripper.length, 0.0, 0.0])
+        self._fk = threading.local()
 
     # ------------------------------------------------------------------ FK
     def chain(self, q) -> ChainPose:
@@ -96,11 +100,27 @@ class ArmKinematics:
         return ChainPose(origins, axes, rots, tcp, R)
 
     def tcp_position(self, q) -> np.ndarray:
-        return self.chain(q).tcp
+        return self.tcp_pose(q)[0]
 
     def tcp_pose(self, q) -> tuple[np.ndarray, np.ndarray]:
-        c = self.chain(q)
-        return c.tcp, c.tcp_rotation
+        """The TCP's position and rotation (= chain(q).tcp, .tcp_rotation, to rounding).
+
+        Evaluated by MuJoCo's forward kinematics of the same chain (mrr_hil.arm_mjcf): the
+        control loop's controllers call this every cycle, and walking the chain in numpy
+        costs ~15x more. One MjData per thread: the task and the loop both call it."""
+        d = getattr(self._fk, "data", None)
+        if d is None:
+            d = self._fk.data = mujoco.MjData(self._fk_model)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(self._fk_model, d)
+        return d.site_xpos[self._fk_site].copy(), d.site_xmat[self._fk_site].reshape(3, 3).copy()
+
+    @cached_property
+    def _fk_model(self) -> mujoco.MjModel:
+        from mrr_hil.arm_mjcf import TCP_SITE, fixed_base_arm_xml
+        model = mujoco.MjModel.from_xml_string(fixed_base_arm_xml(self.robot))
+        self._fk_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
+        return model
 
     def jacobian(self, q, pose: ChainPose | None = None) -> np.ndarray:
         """6 x n geometric Jacobian at the TCP: rows 0-2 linear, 3-5 angular (like mj_jacSite)."""

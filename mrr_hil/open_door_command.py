@@ -48,7 +48,7 @@ class Recording:
             row_due = self.k % PROBE_EVERY == 0
             if forces is None and not row_due:
                 return
-            w = t.grasp_wrench()
+            w = t.grasp_wrench(torque=False)
             if forces is not None:
                 forces.append((w.radial, w.vertical, w.tangential))
             if not row_due:
@@ -90,9 +90,8 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
     system.emulator.probes.append(rec.probe(system))
     wall0 = time.perf_counter()
     out: dict[str, Any] = {}
-    system.start()
     try:
-        result = asyncio.run(open_door(system, request, progress))
+        result = asyncio.run(system.run_with(open_door(system, request, progress)))
         out.update(success=result.success, final_door_angle_deg=result.final_door_angle_deg,
                    message=result.message, plan={k: v for k, v in result.plan.items()
                                                  if not isinstance(v, list)},

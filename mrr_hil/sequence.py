@@ -129,6 +129,7 @@ _WEIGHT = {"prepare": 0.02, "approach": 0.10, "grasp": 0.05, "estimate": 0.10, "
 #: How long past their reference's end (s) the alignment and the pull may take to reach its end pose.
 ALIGN_OVERTIME_S = 10.0
 PULL_OVERTIME_S = 15.0
+PROGRESS_S = 0.05           # loop time between progress reports while the base drives
 
 
 def estimate_dict(est: DoorEstimate) -> dict[str, float | str]:
@@ -165,6 +166,17 @@ class OpenDoor:
             raise
         except Exception as exc:
             raise SequenceError(self.phase, f"{what}: {exc}") from exc
+
+    async def _follow(self, fut, report: Callable[[], None], what: str):
+        """Await a loop future, calling report() every PROGRESS_S of loop time meanwhile (loop time,
+        not the wall clock's: in lockstep the task then acts on the same cycles in every run)."""
+        done = asyncio.wrap_future(fut)
+        while not done.done():
+            tick = asyncio.wrap_future(self.loop.after(PROGRESS_S))
+            await asyncio.wait((done, tick), return_when=asyncio.FIRST_COMPLETED)
+            if not done.done():
+                report()
+        return await self._await(fut, what)
 
     async def _wait(self, predicate, timeout_s: float, what: str):
         return await self._await(self.loop.wait_until(predicate, timeout_s * self.req.timeout_scale, what), what)
@@ -437,10 +449,8 @@ class OpenDoor:
         fut = self.loop.run_controller(align)
         duration = align.trajectory.duration + align.settle_s
         t0 = self.loop.snapshot().time
-        while not fut.done():
-            await asyncio.sleep(0.05)
-            self._report((self.loop.snapshot().time - t0) / duration)
-        await self._await(fut, "align the base and the arm with the door at rest")
+        await self._follow(fut, lambda: self._report((self.loop.snapshot().time - t0) / duration),
+                           "align the base and the arm with the door at rest")
         if not math.isnan(align.door_angle):
             self.door_angle = align.door_angle
 
@@ -451,12 +461,12 @@ class OpenDoor:
         fut = self.loop.run_controller(pull)
         start = math.degrees(pull.door.angle(tool_pose(self.kin, self.loop.q, base_pose(self.loop))[0]))
         target = self.req.target_angle_deg
-        while not fut.done():
-            await asyncio.sleep(0.05)
+
+        def report() -> None:
             if not math.isnan(pull.door_angle):
                 self.door_angle = pull.door_angle
                 self._report((math.degrees(pull.door_angle) - start) / max(1e-6, target - start))
-        self.door_angle = await self._await(fut, "pull the door open")
+        self.door_angle = await self._follow(fut, report, "pull the door open")
 
     async def _hold(self) -> None:
         self._enter("hold")

@@ -4,17 +4,23 @@
     sim="realtime": python-can's virtual bus (or vcan) with the emulated robot
                     pacing itself by the wall clock; the loop paced in real time.
     sim="lockstep": the emulated robot advances one period per SYNC; the loop
-                    runs free, as fast as the plant answers (tests, sweeps).
+                    runs free, as fast as the plant answers (tests, sweeps).  On the
+                    default (virtual) bus the robot answers on the host's own thread
+                    through an in-process bus (firmware_interface.inprocess_bus), and
+                    `run_with(task)` runs the loop and the task on one event loop:
+                    the same scenario and seed give the same result, to the last digit.
     sim="none":     whatever is on the bus: `mrr-hil sim` elsewhere, or the robot.
 """
 from __future__ import annotations
 
+import asyncio
 import enum
+import gc
 import math
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Awaitable, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -25,6 +31,8 @@ from mrr_hil.can_hardware import CanHardware
 from mrr_hil.config import ControlConfig, LoopConfig
 from mrr_hil.control_loop import ControlLoop
 from mrr_hil.robot_description import RobotDescription, load_robot
+
+T = TypeVar("T")
 
 BASE_DIVIDER = 10   # the base is commanded and reports every 10th cycle ...
 BASE_WATCHDOG_S = 0.1  # ... unless that would starve its command watchdog
@@ -77,9 +85,11 @@ class System:
         self._buses = []
         lockstep = s.sim is SimMode.LOCKSTEP if s.host_clock == "auto" else s.host_clock == "lockstep"
         self._lockstep = lockstep
+        # Lockstep with the robot in this process: no thread hand-off per cycle (see the docstring).
+        self._inprocess = lockstep and s.sim is SimMode.LOCKSTEP and s.bus.interface == "virtual"
         if s.sim is not SimMode.NONE:
             self._build_sim(scenario)
-        host_bus = make_bus(s.bus)
+        host_bus = self._open_bus()
         self._buses.append(host_bus)
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
         period = 1.0 / s.rate_hz
@@ -113,22 +123,54 @@ class System:
         s = self.settings
         self.scenario = scenario if scenario is not None else load_scenario(s.scenario)
         self.plant = Plant(self.robot, self.scenario)
-        sim_bus = make_bus(s.bus)
+        sim_bus = self._open_bus()
         self._buses.append(sim_bus)
         clock = Clock.LOCKSTEP if s.sim is SimMode.LOCKSTEP else Clock.REALTIME
         self.emulator = Emulator(sim_bus, self.codec, self.robot, self.plant, clock,
                                  watchdog_timeout=s.watchdog_s, base_feedback_divider=self.base_divider)
 
+    def _open_bus(self):
+        if self._inprocess:
+            from firmware_interface.inprocess_bus import InProcessBus
+            return InProcessBus(self.settings.bus.channel, fd=self.settings.bus.fd)
+        return make_bus(self.settings.bus)
+
     @property
     def lockstep(self) -> bool:
         return self._lockstep
 
-    def start(self) -> "System":
-        if self.emulator is not None:
+    def _start_robot(self) -> None:
+        if self.emulator is not None and not self.emulator.attach():
             # Below the loop, above everything else: its feedback is what the loop waits for.
             prio = self.settings.realtime_priority
             prio = None if prio is None or self.settings.sim is not SimMode.REALTIME else prio - 10
             self.emulator.start(realtime_priority=prio)
+
+    async def run_with(self, main: Awaitable[T]) -> T:
+        """Run the control loop on the current event loop, one cycle per turn of it, while `main`
+        (the task) runs there too; stop the loop (it brakes every joint) when `main` ends.
+
+        In lockstep this is what makes a run deterministic: the task's requests reach the loop in
+        loop time, not in a race with another thread.  Use instead of start()/stop()."""
+        if not self._lockstep:
+            raise RuntimeError("run_with() is for lockstep (a real-time loop has its own thread)")
+        self._start_robot()
+        self.started_at = time.time()
+        # Everything built so far (models, plant, tables) lives as long as the run: out of the
+        # collector's sight, a full collection costs microseconds instead of milliseconds.
+        gc.collect()
+        gc.freeze()
+        cycles = asyncio.ensure_future(self.loop.run())
+        try:
+            return await main
+        finally:
+            self.loop.request_stop()
+            await cycles
+            self._stop_robot()
+            gc.unfreeze()
+
+    def start(self) -> "System":
+        self._start_robot()
         self.loop.start()
         self.started_at = time.time()
         return self
@@ -136,6 +178,9 @@ class System:
     def stop(self) -> None:
         """Stop the loop (its last cycle brakes every joint and stops the base), then the robot."""
         self.loop.stop()
+        self._stop_robot()
+
+    def _stop_robot(self) -> None:
         if self.emulator is not None:
             self.emulator.stop()
         for b in self._buses:

@@ -42,7 +42,7 @@ class PlantPort(TypingProtocol):
     timestep: float
     time: float
 
-    def step(self, duration: float) -> None: ...
+    def step(self, duration: float, before_substep: Callable[[float], None] | None = None) -> None: ...
     def set_joint_torque(self, i: int, torque: float) -> None: ...
     def set_brake(self, i: int, engaged: bool) -> None: ...
     def set_base_velocity(self, speed: float, yaw_rate: float) -> None: ...
@@ -101,6 +101,7 @@ class Emulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.realtime_set = False       # SCHED_FIFO was granted to the serving thread
+        self.attached = False           # answering on the sender's thread (attach())
         self._listen = {0, *self._by_node}
         self.kernel_filters = install_node_filters(bus, self._listen)
         self._heartbeats()    # the nodes boot and announce themselves
@@ -114,17 +115,19 @@ class Emulator:
         """Step the plant by `duration`, the firmware deciding each substep's torque."""
         dt = self.plant.timestep
         n = max(1, round(duration / dt))
-        for _ in range(n):
-            t = self.plant.time
-            for i, fw in enumerate(self.joints):
-                act = fw.actuate(t, self.plant.joint_sensors(i))
-                self.plant.set_joint_torque(i, act.torque)
-                self.plant.set_brake(i, act.brake)
-            self.plant.set_base_velocity(*self.base.actuate(t))
-            self.plant.step(dt)
+        self.plant.step(n * dt, self._tick)
         self.stats.steps += n
         self.stats.sim_time_s = self.plant.time
         self._apply_gripper()
+
+    def _tick(self, t: float) -> None:
+        """Every substep: each module's drive from its sensors, and the base's tracks."""
+        plant = self.plant
+        for i, fw in enumerate(self.joints):
+            act = fw.actuate(t, plant.joint_sensors(i))
+            plant.set_joint_torque(i, act.torque)
+            plant.set_brake(i, act.brake)
+        plant.set_base_velocity(*self.base.actuate(t))
 
     def _apply_gripper(self) -> None:
         before = (self.base.gripper_closed, self.base.knob_turned)
@@ -258,6 +261,15 @@ class Emulator:
                 if msg is not None:
                     self.handle(msg)
 
+    def attach(self) -> bool:
+        """Lockstep on a bus that can hand frames to a handler (firmware_interface.inprocess_bus):
+        answer every frame on the sender's thread, no thread of our own. False if the bus cannot."""
+        if self.clock is not Clock.LOCKSTEP or not hasattr(self.bus, "set_handler"):
+            return False
+        self.bus.set_handler(self.handle)
+        self.attached = True
+        return True
+
     def start(self, realtime_priority: int | None = None) -> "Emulator":
         """Serve on a thread of its own; SCHED_FIFO at `realtime_priority` where permitted."""
         self._stop.clear()
@@ -281,6 +293,9 @@ class Emulator:
             raise
 
     def stop(self, timeout: float = 2.0) -> None:
+        if self.attached:
+            self.bus.set_handler(None)
+            self.attached = False
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)

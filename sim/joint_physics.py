@@ -34,6 +34,7 @@ Switches: limit switches close within `limit_margin` of the MJCF range ends;
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -107,16 +108,26 @@ class JointModules:
         self._hist = np.zeros((self.window + 1, self.n))
         self._hist_i = 0
         self._latched: list[JointSensors] = []
+        self._torque = [0.0] * self.n
+        self._inv_window = 1.0 / (self.window * model.opt.timestep)
+        self._lower_switch = self.lower + limit_margin
+        self._upper_switch = self.upper - limit_margin
+        self._max_torque = self.max_torque.tolist()
+        self._brake_list = [True] * self.n
 
     # -- commands ------------------------------------------------------------------------
     def set_torque(self, i: int, torque: float) -> None:
         t = float(torque)
-        if not np.isfinite(t):
+        if not math.isfinite(t):
             raise ValueError(f"joint {i + 1}: torque command {torque!r} is not finite")
-        self.command[i] = min(max(t, -self.max_torque[i]), self.max_torque[i])
+        tmax = self._max_torque[i]
+        self.command[i] = min(max(t, -tmax), tmax)
 
     def set_brake(self, i: int, engaged: bool, data: mujoco.MjData | None = None) -> None:
         engaged = bool(engaged)
+        if engaged == self._brake_list[i] and (engaged or not self.locked[i]):
+            return      # unchanged (the common case, every substep)
+        self._brake_list[i] = engaged
         if engaged and not self.brake[i] and data is not None:
             self._lock(i, data)
         elif not engaged:
@@ -167,20 +178,23 @@ class JointModules:
     def reset_history(self, data: mujoco.MjData) -> None:
         self._hist[:] = self.quantised(data.qpos[self.qadr])
 
-    def sample(self, data: mujoco.MjData) -> None:
-        """Latch all sensors at the end of a plant step (one torque-noise draw per sample)."""
-        torque = self.coupling_torque(data)
-        if self.noise_std > 0:
-            torque = torque + self.rng.normal(0.0, self.noise_std, self.n)
+    def sample(self, data: mujoco.MjData, torque: bool = True) -> None:
+        """Latch the sensors after a substep: encoders and switches always; the torque sensor
+        (one noise draw) only with `torque`, else it keeps its last reading."""
+        if torque:
+            tau = self.coupling_torque(data)
+            if self.noise_std > 0:
+                tau = tau + self.rng.normal(0.0, self.noise_std, self.n)
+            self._torque = tau.tolist()
         q = data.qpos[self.qadr]
         now = self._hist[self._hist_i]
         then = self._hist[(self._hist_i + 1) % (self.window + 1)]
-        vel = (now - then) / (self.window * self.model.opt.timestep)
-        lo = q <= self.lower + self.limit_margin
-        up = q >= self.upper - self.limit_margin
+        vel = (now - then) * self._inv_window
+        lo = q <= self._lower_switch
+        up = q >= self._upper_switch
         home = np.abs(q) < self.home_window
-        self._latched = [JointSensors(*row) for row in zip(
-            now.tolist(), vel.tolist(), torque.tolist(), lo.tolist(), up.tolist(), home.tolist())]
+        self._latched = list(map(JointSensors, now.tolist(), vel.tolist(), self._torque, lo.tolist(), up.tolist(),
+                                 home.tolist()))
 
     # -- sensors -----------------------------------------------------------------------------
     def quantised(self, q: np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ Scenario.seed, one independent stream per noise source).
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -100,6 +101,8 @@ class Plant:
         self._knob_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, S.KNOB_SITE)
         self._base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.BASE_BODY)
 
+        _dims = {int(mujoco.mjtEq.mjEQ_CONNECT): 3, int(mujoco.mjtEq.mjEQ_WELD): 6, int(mujoco.mjtEq.mjEQ_JOINT): 1}
+        self._eq_dims = [(e, _dims.get(int(m.eq_type[e]), 1)) for e in range(m.neq)]
         seeds = np.random.SeedSequence(scenario.seed).spawn(3)
         self._rng_torque, self._rng_odo, self._rng_vision = (np.random.default_rng(s) for s in seeds)
         sc = scenario.sensors
@@ -137,26 +140,35 @@ class Plant:
     def time(self) -> float:
         return self._steps * self.timestep
 
-    def step(self, duration: float) -> None:
-        """Advance by `duration` seconds: an integer number of substeps, else ValueError."""
+    def step(self, duration: float, before_substep: Callable[[float], None] | None = None) -> None:
+        """Advance by `duration` seconds: an integer number of substeps, else ValueError.
+
+        before_substep(t), if given, runs before each substep with the sensors of the one before
+        (the module firmware's tick: it reads joint_sensors() and sets torques and brakes). The
+        encoders and switches are latched after every substep, the torque sensor (the costly
+        one, and only reported in feedback) at the end of the step."""
         n = round(duration / self.timestep)
         if duration < 0 or abs(n * self.timestep - duration) > 1e-9 * max(1.0, abs(duration)):
             raise ValueError(f"step({duration!r}): not an integer number of {self.timestep} s substeps")
         if n == 0:
             return
-        if self._grasped:
-            self._calibrate_grasp()
         self._draw_odometry_noise()
-        m, d = self.model, self.data
-        for _ in range(n):
-            self.joints.before_step(d)
+        m, d, joints = self.model, self.data, self.joints
+        for k in range(n):
+            if before_substep is not None:
+                before_substep(self._steps * self.timestep)
+            if self._grasped:
+                self._calibrate_grasp()
+            joints.before_step(d)
             self._base_drive()
             self._door_and_knob()
             mujoco.mj_step(m, d)
-            self.joints.after_step(d)
+            joints.after_step(d)
             self._integrate_odometry()
             self._steps += 1
-        self.joints.sample(d)
+            if k < n - 1:
+                joints.sample(d, torque=False)
+        joints.sample(d)
         # poses (xpos, site_xpos) consistent with the integrated qpos, for the probes and vision;
         # the efc_* arrays stay those of the last substep (the constraint forces that acted in it)
         mujoco.mj_kinematics(m, d)
@@ -392,16 +404,32 @@ class Plant:
         stiffness, whatever the arm's configuration.  Re-done at every plant step.
         """
         d, m = self.data, self.model
-        nefc = d.nefc
-        rows = np.nonzero((d.efc_type[:nefc] == _EQUALITY)
-                          & (d.efc_id[:nefc] == self._grasp_eq))[0]
-        if rows.size < 3:
+        row = self._grasp_row()
+        if row is None:
             return
-        a = float(np.mean(d.efc_diagA[rows[:3]]))
+        diag = d.efc_diagA
+        a = (float(diag[row]) + float(diag[row + 1]) + float(diag[row + 2])) / 3.0
         imp = S.GRASP_IMPEDANCE
         pc = self.scenario.plant
         m.eq_solref[self._grasp_eq, 0] = -pc.grasp_stiffness * (1 - imp) * a / imp**2
         m.eq_solref[self._grasp_eq, 1] = -pc.grasp_damping * (1 - imp) * a / imp
+
+    def _grasp_row(self) -> int | None:
+        """The grasp weld's first constraint row: equality rows come first, in equality order."""
+        d = self.data
+        active = d.eq_active
+        row = 0
+        for e, dim in self._eq_dims:
+            if e == self._grasp_eq:
+                break
+            if active[e]:
+                row += dim
+        if not active[self._grasp_eq] or row + 3 > d.nefc:
+            return None
+        if d.efc_type[row] != _EQUALITY or d.efc_id[row] != self._grasp_eq:   # MuJoCo's order changed
+            rows = np.nonzero((d.efc_type[:d.nefc] == _EQUALITY) & (d.efc_id[:d.nefc] == self._grasp_eq))[0]
+            return int(rows[0]) if rows.size >= 3 else None
+        return row
 
     def release(self) -> None:
         """Open the gripper."""

@@ -131,22 +131,27 @@ class GroundTruth:
         return p.data.site_xpos[p._tcp].copy()
 
     # -- the grasp's force -----------------------------------------------------------------
-    def grasp_wrench(self) -> GraspWrench:
-        """The weld's constraint wrench of the last substep, split into tangential/radial/vertical."""
+    def grasp_wrench(self, torque: bool = True) -> GraspWrench:
+        """The weld's constraint wrench of the last substep, split into tangential/radial/vertical
+        (torque=False: the force alone, the torque left zero; a third of the cost)."""
         p = self._p
         d = p.data
         zero = np.zeros(3)
-        if not d.eq_active[p._grasp_eq] or d.nefc == 0:
+        row = p._grasp_row()
+        if row is None or row + 6 > d.nefc:
             return GraspWrench(zero, zero, 0.0, 0.0, 0.0, False)
-        nefc = d.nefc
-        rows = np.nonzero((d.efc_type[:nefc] == _EQUALITY)
-                          & (d.efc_id[:nefc] == p._grasp_eq))[0]
-        if rows.size != 6:
-            return GraspWrench(zero, zero, 0.0, 0.0, 0.0, False)
-        f = d.efc_force[rows]
+        f = d.efc_force[row:row + 6]
         # Rows 0..2: world-frame position error (gripper point - knob point); its Jacobian is
         # J_gripper - J_knob, so +f acts on the gripper and -f on the knob.
         f_knob = -f[:3]
+        fx, fy, fz = f_knob.tolist()
+        phi = self.door_angle
+        s = -1.0 if self.side == "left" else 1.0
+        c, sn = math.cos(phi), math.sin(phi)
+        tangential = -c * fx - s * sn * fy        # along door_tangent()
+        radial = -sn * fx + s * c * fy            # along door_u() (sim.scenario.door_u)
+        if not torque:
+            return GraspWrench(f_knob, zero, tangential, radial, fz, True)
         # Rows 3..5: orientation error; map the rows' force back to a world torque on the
         # gripper: row_k(omega) = 0.5*ts*vec(neg(q2) * omega * q1 * relquat)_k (mujoco's weld).
         ts = p.model.eq_data[p._grasp_eq, 10]
@@ -163,7 +168,5 @@ class GroundTruth:
             mujoco.mju_mulQuat(out, tmp, q)
             A[:, j] = 0.5 * ts * out[1:]
         torque_knob = -(A.T @ f[3:])
-        t = self.door_tangent()
-        u = self.door_u()
-        return GraspWrench(force=f_knob, torque=torque_knob, tangential=float(f_knob @ t),
-                           radial=float(f_knob @ u), vertical=float(f_knob[2]), active=True)
+        return GraspWrench(force=f_knob, torque=torque_knob, tangential=tangential, radial=radial, vertical=fz,
+                           active=True)

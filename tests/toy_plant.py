@@ -36,7 +36,14 @@ class ToyPlant:
         self.knob = 0.0
         self.external = [0.0] * n
 
-    def step(self, duration: float) -> None:
+    def step(self, duration: float, before_substep=None) -> None:
+        n = max(1, round(duration / self.timestep))
+        for _ in range(n):
+            if before_substep is not None:
+                before_substep(self.time)
+            self._substep(duration / n)
+
+    def _substep(self, duration: float) -> None:
         for i in range(self.n):
             if self.brake[i]:
                 self.qd[i] = 0.0

@@ -1,0 +1,39 @@
+"""Lockstep is deterministic: the same scenario and seed give the same result, to the last digit.
+
+The task runs on the control loop's own event loop (System.run_with) and the emulated robot
+answers on the same thread, so nothing races with the wall clock: the door angle, the estimate,
+every force figure and every phase time must come out bit-identical from two runs.
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+WALL = {"wall_time_s"}      # the one figure that is the wall clock's
+
+
+def _open_door_json(*args: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "mrr_hil.cli", "open-door", "--json", *args], cwd=REPO,
+                         capture_output=True, text=True, timeout=600)
+    assert out.stdout, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
+def _without_wall_times(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k not in WALL}
+
+
+@pytest.mark.slow
+def test_two_lockstep_openings_give_the_same_json_to_the_last_digit():
+    # Separate processes: nothing carried over between the runs but the scenario and the seed.
+    a = _open_door_json("--target-angle", "20", "--seed", "7")
+    b = _open_door_json("--target-angle", "20", "--seed", "7")
+    assert a["success"], a["message"]
+    assert [p["name"] for p in a["phases"]][-3:] == ["align", "pull", "hold"]
+    assert _without_wall_times(a) == _without_wall_times(b)
+    # ... and the comparison can fail: another seed's sensor noise changes the figures.
+    c = _open_door_json("--target-angle", "20", "--seed", "8")
+    assert _without_wall_times(c) != _without_wall_times(a)
