@@ -6,7 +6,7 @@ Columns (runners), each on the same MuJoCo model and the same simulated span:
   mujoco  bare mj_step on the plant's model (no joint physics, no Python per substep)
   plant   Plant.step(period) with all five joints commanded and read every period
   plant_sub  the same, but one substep per Plant.step() call (as sim/emulator.py drives it)
-  firmware  the emulated module firmware in the loop: frames over python-can's virtual bus
+  firmware  the emulated module firmware in the loop: frames over the in-process lockstep bus
 Add a runner to RUNNERS (name -> function(plant_factory, seconds, period) -> substeps)
 to put another column beside these (e.g. the emulated firmware in the loop).
 """
@@ -77,27 +77,26 @@ def run_plant_substep(factory: Callable[[], Plant], seconds: float, period: floa
 
 
 def run_firmware(factory: Callable[[], Plant], seconds: float, period: float) -> int:
-    """The emulated firmware in the loop: every period 5 COMMAND frames + SYNC over python-can's
-    virtual bus, decoded by the module firmware, which drives the plant substep by substep
-    and answers with 5 FEEDBACK frames that the host decodes (one thread, lockstep)."""
-    import can
-
+    """The emulated firmware in the loop: every period 5 COMMAND frames + SYNC over the
+    in-process bus that lockstep uses (firmware_interface.inprocess_bus), decoded by the module
+    firmware, which drives the plant substep by substep and answers with the base's and 5
+    FEEDBACK frames that the host decodes (one thread, lockstep, as `mrr-hil open-door`)."""
     from firmware_interface.bus import BusOwner
     from firmware_interface.codec import Codec
+    from firmware_interface.inprocess_bus import InProcessBus
     from firmware_interface.types import JointCommand, Mode
     from sim.emulator import Clock, Emulator
 
     p = factory()
     codec = Codec()
-    sim_bus = can.Bus(interface="virtual", channel="bench-plant-fw")
-    host_bus = can.Bus(interface="virtual", channel="bench-plant-fw")
+    sim_bus = InProcessBus("bench-plant-fw")
+    host_bus = InProcessBus("bench-plant-fw")
     try:
         emu = Emulator(sim_bus, codec, p.robot, p, Clock.LOCKSTEP)
+        emu.attach()        # the robot answers inside the host's send
         host = BusOwner(host_bus, codec, clock=lambda: p.time)
 
         def pump() -> None:
-            while (m := sim_bus.recv(timeout=0)) is not None:
-                emu.handle(m)
             host.poll()
 
         for j in host.joints:

@@ -59,6 +59,13 @@ class JointSensors:
     home_switch: bool
 
 
+def equality_rows(model: mujoco.MjModel) -> list[tuple[int, int]]:
+    """(equality id, constraint rows it takes when active), in id order: the order MuJoCo puts the
+    active ones at the head of the efc arrays (connect 3, weld 6, joint/tendon 1)."""
+    dims = {int(mujoco.mjtEq.mjEQ_CONNECT): 3, int(mujoco.mjtEq.mjEQ_WELD): 6}
+    return [(e, dims.get(int(model.eq_type[e]), 1)) for e in range(model.neq)]
+
+
 def eq2_friction(qdot, b_m, gamma, f_c, f_s, f_tau):
     """Eq. 2 of the paper (vectorised), sgn(0) = 0."""
     qdot = np.asarray(qdot, float)
@@ -112,8 +119,12 @@ class JointModules:
         self._inv_window = 1.0 / (self.window * model.opt.timestep)
         self._lower_switch = self.lower + limit_margin
         self._upper_switch = self.upper - limit_margin
+        self._lower_switch_l, self._upper_switch_l = self._lower_switch.tolist(), self._upper_switch.tolist()
         self._max_torque = self.max_torque.tolist()
         self._brake_list = [True] * self.n
+        self._bound: mujoco.MjData | None = None
+        self._eq_dims = equality_rows(model)
+        self._any_slipping = False
 
     # -- commands ------------------------------------------------------------------------
     def set_torque(self, i: int, torque: float) -> None:
@@ -135,6 +146,7 @@ class JointModules:
             if data is not None:
                 data.eq_active[self.brake_eq[i]] = 0
         self.brake[i] = engaged
+        self._update_slipping()
 
     def _lock(self, i: int, data: mujoco.MjData) -> None:
         # joint equality: q - qpos0 - polycoef[0] = 0 (qpos0 of the arm joints is 0)
@@ -149,31 +161,47 @@ class JointModules:
                 self._lock(i, data)
             else:
                 data.eq_active[self.brake_eq[i]] = 0
+        self._update_slipping()
 
     # -- per substep -----------------------------------------------------------------------
+    def _update_slipping(self) -> None:
+        self._any_slipping = bool((self.brake & ~self.locked).any())
+
+    def _views(self, data: mujoco.MjData):
+        # The bindings build a new numpy view at each attribute access (~0.6 us); these arrays
+        # keep their buffers for the life of the model and data (the efc_* ones do not).
+        if self._bound is not data:
+            self._bound = data
+            self._v = (data.qpos, data.qvel, data.ctrl, data.actuator_force, data.qacc, data.eq_active,
+                       self.model.dof_frictionloss)
+        return self._v
+
     def before_step(self, data: mujoco.MjData) -> None:
         """Set the dry friction for the coming substep and the motor torques."""
-        qdot = data.qvel[self.dof]
+        qpos, qvel, ctrl, _, _, _, frictionloss = self._views(data)
+        qdot = qvel[self.dof]
         dry = self.f_c + self.f_s * np.exp(-self.f_tau * qdot * qdot)
-        slipping = self.brake & ~self.locked
-        self.model.dof_frictionloss[self.dof] = np.where(slipping, self.hold, dry)
-        data.ctrl[self.act] = self.command
+        if self._any_slipping:
+            dry = np.where(self.brake & ~self.locked, self.hold, dry)
+        frictionloss[self.dof] = dry
+        ctrl[self.act] = self.command
 
     def after_step(self, data: mujoco.MjData) -> None:
         """Brake slip / re-lock, then record the quantised position for the velocity estimate."""
+        qpos, qvel, _, _, _, eq_active, _ = self._views(data)
         if self.brake.any():
             if self.locked.any():
-                f = self._brake_forces(data)
-                over = self.locked & (np.abs(f) > self.hold)
-                for i in np.nonzero(over)[0]:
-                    self.locked[i] = False
-                    data.eq_active[self.brake_eq[i]] = 0
+                for i, f in self._lock_forces(data, eq_active):
+                    if abs(f) > self.hold[i]:
+                        self.locked[i] = False
+                        eq_active[self.brake_eq[i]] = 0
             slipping = self.brake & ~self.locked
             if slipping.any():
-                for i in np.nonzero(slipping & (np.abs(data.qvel[self.dof]) < 1e-3))[0]:
+                for i in np.nonzero(slipping & (np.abs(qvel[self.dof]) < 1e-3))[0]:
                     self._lock(i, data)
+        self._update_slipping()
         self._hist_i = (self._hist_i + 1) % (self.window + 1)
-        self._hist[self._hist_i] = self.quantised(data.qpos[self.qadr])
+        self._hist[self._hist_i] = self.quantised(qpos[self.qadr])
 
     def reset_history(self, data: mujoco.MjData) -> None:
         self._hist[:] = self.quantised(data.qpos[self.qadr])
@@ -186,15 +214,14 @@ class JointModules:
             if self.noise_std > 0:
                 tau = tau + self.rng.normal(0.0, self.noise_std, self.n)
             self._torque = tau.tolist()
-        q = data.qpos[self.qadr]
-        now = self._hist[self._hist_i]
-        then = self._hist[(self._hist_i + 1) % (self.window + 1)]
-        vel = (now - then) * self._inv_window
-        lo = q <= self._lower_switch
-        up = q >= self._upper_switch
-        home = np.abs(q) < self.home_window
-        self._latched = list(map(JointSensors, now.tolist(), vel.tolist(), self._torque, lo.tolist(), up.tolist(),
-                                 home.tolist()))
+        # Plain floats: five joints are cheaper in Python than in numpy calls.
+        q = self._views(data)[0][self.qadr].tolist()
+        now = self._hist[self._hist_i].tolist()
+        then = self._hist[(self._hist_i + 1) % (self.window + 1)].tolist()
+        inv, home = self._inv_window, self.home_window
+        self._latched = [JointSensors(p, (p - p0) * inv, tau, qi <= lo, qi >= up, abs(qi) < home)
+                         for p, p0, tau, qi, lo, up in zip(now, then, self._torque, q, self._lower_switch_l,
+                                                           self._upper_switch_l)]
 
     # -- sensors -----------------------------------------------------------------------------
     def quantised(self, q: np.ndarray) -> np.ndarray:
@@ -228,6 +255,26 @@ class JointModules:
         self._efc_key, self._efc_cache = data.time, (brake, dry)
         return brake, dry
 
+    def _lock_forces(self, data: mujoco.MjData, eq_active) -> list[tuple[int, float]]:
+        """(joint, torque) of every locked brake in the last substep, straight from its row:
+        equality constraints come first among the efc rows, active ones in id order."""
+        out = []
+        row = 0
+        force = None
+        for e, dim in self._eq_dims:
+            if not eq_active[e]:
+                continue
+            i = self._eq_lut[e]
+            if i >= 0 and self.locked[i]:
+                if force is None:
+                    force, typ, ids = data.efc_force, data.efc_type, data.efc_id
+                if typ[row] != _EQUALITY or ids[row] != e:     # not MuJoCo's order: the general way
+                    f = self._brake_forces(data)
+                    return [(int(k), float(f[k])) for k in np.nonzero(self.locked)[0]]
+                out.append((int(i), float(force[row])))
+            row += dim
+        return out
+
     def _brake_forces(self, data: mujoco.MjData) -> np.ndarray:
         """Torque each brake lock applied in the last substep (0 if not locked)."""
         return self._efc_forces(data)[0]
@@ -239,9 +286,10 @@ class JointModules:
 
     def coupling_torque(self, data: mujoco.MjData) -> np.ndarray:
         """tau_s: motor torque minus friction minus rotor-inertia reaction (noise-free)."""
-        tau_m = data.actuator_force[self.act]
-        viscous = -self.viscous * data.qvel[self.dof]
-        return tau_m + viscous + self.dry_friction_force(data) - self.armature * data.qacc[self.dof]
+        _, qvel, _, actuator_force, qacc, _, _ = self._views(data)
+        tau_m = actuator_force[self.act]
+        viscous = -self.viscous * qvel[self.dof]
+        return tau_m + viscous + self.dry_friction_force(data) - self.armature * qacc[self.dof]
 
     def read(self, i: int, data: mujoco.MjData) -> JointSensors:
         """The module's sensors as latched by the last sample()."""

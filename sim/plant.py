@@ -20,7 +20,7 @@ _FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
 from mrr_hil.robot_description import RobotDescription
 
 from . import scene as S
-from .joint_physics import JointModules, JointSensors
+from .joint_physics import JointModules, JointSensors, equality_rows
 from .probes import GroundTruth
 from .scenario import Scenario, opening_configuration
 
@@ -90,9 +90,9 @@ class Plant:
         self._bd = [int(a) for a in self._base_dof]
         self._base_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in S.BASE_ACTUATORS])
         self._ba = [int(a) for a in self._base_act]
-        self._hinge_qadr = m.jnt_qposadr[jid(S.DOOR_HINGE)]
-        self._hinge_dof = m.jnt_dofadr[jid(S.DOOR_HINGE)]
-        self._knob_qadr = m.jnt_qposadr[jid(S.KNOB_JOINT)]
+        self._hinge_qadr = int(m.jnt_qposadr[jid(S.DOOR_HINGE)])
+        self._hinge_dof = int(m.jnt_dofadr[jid(S.DOOR_HINGE)])
+        self._knob_qadr = int(m.jnt_qposadr[jid(S.KNOB_JOINT)])
         self._grasp_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, S.GRASP_EQ)
         self._latch_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, S.LATCH_EQ)
         self._gripper = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.GRIPPER_BODY)
@@ -101,8 +101,7 @@ class Plant:
         self._knob_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, S.KNOB_SITE)
         self._base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.BASE_BODY)
 
-        _dims = {int(mujoco.mjtEq.mjEQ_CONNECT): 3, int(mujoco.mjtEq.mjEQ_WELD): 6, int(mujoco.mjtEq.mjEQ_JOINT): 1}
-        self._eq_dims = [(e, _dims.get(int(m.eq_type[e]), 1)) for e in range(m.neq)]
+        self._eq_dims = equality_rows(m)
         seeds = np.random.SeedSequence(scenario.seed).spawn(3)
         self._rng_torque, self._rng_odo, self._rng_vision = (np.random.default_rng(s) for s in seeds)
         sc = scenario.sensors
@@ -127,6 +126,10 @@ class Plant:
         self._weld_ref: tuple[np.ndarray, np.ndarray] | None = None
         self._closer = (scenario.door.closer_preload, scenario.door.closer_stiffness)
 
+        # Views of the arrays the substep touches (each attribute access builds a new one).
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._qfrc_applied, self._eq_active = d.qfrc_applied, d.eq_active
         mujoco.mj_resetDataKeyframe(m, self.data, 0)
         self.data.eq_active[self._grasp_eq] = 0
         self.data.eq_active[self._latch_eq] = 1
@@ -277,8 +280,7 @@ class Plant:
         ref[2] += self._track_w * dt
         ref[0] += self._track_v * math.cos(ref[2]) * dt
         ref[1] += self._track_v * math.sin(ref[2]) * dt
-        d = self.data
-        qpos, qvel = d.qpos, d.qvel
+        qpos, qvel = self._qpos, self._qvel
         x, y, yaw = float(qpos[self._bq[0]]), float(qpos[self._bq[1]]), float(qpos[self._bq[2]])
         c, s = math.cos(yaw), math.sin(yaw)
         vx, vy, w = float(qvel[self._bd[0]]), float(qvel[self._bd[1]]), float(qvel[self._bd[2]])
@@ -302,7 +304,7 @@ class Plant:
         f_long = min(max(BASE_KP * e_long_c + BASE_KV * (self._track_v - v_long), -F), F)
         f_lat = min(max(BASE_KP * e_lat_c - BASE_KV * v_lat, -F), F)
         tq = min(max(BASE_KPW * e_yaw_c + BASE_KW * (self._track_w - w), -T), T)
-        ctrl, ba = d.ctrl, self._ba
+        ctrl, ba = self._ctrl, self._ba
         ctrl[ba[0]] = f_long * c - f_lat * s
         ctrl[ba[1]] = f_long * s + f_lat * c
         ctrl[ba[2]] = tq
@@ -327,21 +329,21 @@ class Plant:
 
     # -- door, knob, grasp -----------------------------------------------------------------
     def _door_and_knob(self) -> None:
-        d = self.data
+        qpos, eq_active = self._qpos, self._eq_active
         preload, k = self._closer
         if preload or k:
-            d.qfrc_applied[self._hinge_dof] = -(preload + k * d.qpos[self._hinge_qadr])
+            self._qfrc_applied[self._hinge_dof] = -(preload + k * qpos[self._hinge_qadr])
         if self._grasped and self._roll != self._roll_target:
             step = self.scenario.plant.knob_turn_rate * self.timestep
             self._roll += min(max(self._roll_target - self._roll, -step), step)
             self._set_weld_roll(self._roll)
-        knob = abs(d.qpos[self._knob_qadr])
+        knob = abs(qpos[self._knob_qadr])
         thr = self.scenario.door.latch_threshold_rad
-        if d.eq_active[self._latch_eq]:
+        if eq_active[self._latch_eq]:
             if knob >= thr:
-                d.eq_active[self._latch_eq] = 0
-        elif knob < thr and d.qpos[self._hinge_qadr] < 0.005:
-            d.eq_active[self._latch_eq] = 1          # the latch bolt springs back into a closed door
+                eq_active[self._latch_eq] = 0
+        elif knob < thr and qpos[self._hinge_qadr] < 0.005:
+            eq_active[self._latch_eq] = 1          # the latch bolt springs back into a closed door
 
     def _set_weld_roll(self, roll: float) -> None:
         pos0, quat0 = self._weld_ref
@@ -417,7 +419,7 @@ class Plant:
     def _grasp_row(self) -> int | None:
         """The grasp weld's first constraint row: equality rows come first, in equality order."""
         d = self.data
-        active = d.eq_active
+        active = self._eq_active
         row = 0
         for e, dim in self._eq_dims:
             if e == self._grasp_eq:
