@@ -21,6 +21,7 @@ from firmware_interface.types import (
 )
 
 SEQ_MODULO_FEEDBACK = 32
+_MODES = {int(m): m for m in Mode}
 SEQ_MODULO_ODOMETRY = 256
 
 
@@ -60,6 +61,7 @@ class Codec:
         self._bc = p.broadcast
         self._param_id = {name: pid for name, (pid, _) in p.params.items()}
         self._param_name = p.param_names
+        self._by_id: dict[int, tuple[int, str, MessageLayout]] = {}
 
     # -- frame construction -------------------------------------------------
     def _msg(self, node: int, layout: MessageLayout, values: dict[str, float]) -> can.Message:
@@ -162,21 +164,37 @@ class Codec:
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             raise UnknownFrame(f"id 0x{msg.arbitration_id:x}: not a protocol frame "
                                f"(extended={msg.is_extended_id}, remote={msg.is_remote_frame})")
-        node, cmd = split_id(msg.arbitration_id)
+        entry = self._by_id.get(msg.arbitration_id)
+        if entry is None:
+            entry = self._by_id[msg.arbitration_id] = self._lookup(msg.arbitration_id)
+        node, role, layout = entry
+        v = layout.decode(msg.data)
+        return Decoded(node, layout.kind, role, self._typed(role, layout.kind, v, stamp))
+
+    def _lookup(self, arbitration_id: int) -> tuple[int, str, MessageLayout]:
+        """(node, role, layout) of an identifier; cached by decode(), a dict lookup a frame."""
+        node, cmd = split_id(arbitration_id)
         if node == BROADCAST_NODE:
             role, table = "broadcast", self.protocol.broadcast_by_cmd
         else:
             role = self._role.get(node)
             if role is None:
-                raise UnknownFrame(f"id 0x{msg.arbitration_id:03x}: node {node} is not on this robot")
+                raise UnknownFrame(f"id 0x{arbitration_id:03x}: node {node} is not on this robot")
             table = self.protocol.joint_by_cmd if role == "joint" else self.protocol.base_by_cmd
         layout = table.get(cmd)
         if layout is None:
-            raise UnknownFrame(f"id 0x{msg.arbitration_id:03x}: node {node} has no command {cmd}")
-        v = layout.decode(msg.data)
-        return Decoded(node, layout.kind, role, self._typed(role, layout.kind, v, stamp))
+            raise UnknownFrame(f"id 0x{arbitration_id:03x}: node {node} has no command {cmd}")
+        return node, role, layout
 
     def _typed(self, role: str, kind: str, v: dict[str, float], stamp: float) -> Any:
+        # The cycle's frames first: a joint's FEEDBACK and COMMAND, the SYNC.
+        if kind == "FEEDBACK":
+            return JointFeedback(v["position"], v["velocity"], v["torque"], v["limit_lower"] != 0,
+                                 v["limit_upper"] != 0, v["home_switch"] != 0, int(v["seq"]), stamp)
+        if kind == "COMMAND" and role == "joint":
+            mode = _MODES.get(int(v["mode"]))
+            return JointCommand(Mode(int(v["mode"])) if mode is None else mode, v["torque"], v["position"],
+                                v["velocity"], v["brake"] != 0)
         if role == "broadcast":
             if kind == "SYNC":
                 return Sync(int(v["counter"]), v["period"])
