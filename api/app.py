@@ -5,11 +5,13 @@ running task being brought to a safe stop and recorded `interrupted`.
 """
 from __future__ import annotations
 
+import functools
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 
 from api.errors import install_error_handlers
+from api.estop import EstopFastPath, early_estop
 from api.routes import joints, safety, status, tasks
 from api import telemetry
 
@@ -45,6 +47,10 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
                                 {"name": "joints"}, {"name": "status"}, {"name": "telemetry"}])
     app.state.service = service
     install_error_handlers(app)
+    # POST /estop is answered ahead of routing (api/estop.py; its route stays for the OpenAPI document
+    # and runs the same code); api.server's HTTP protocol sends its frame as soon as the head is parsed.
+    app.add_middleware(EstopFastPath, service=service)
+    app.state.early_request = functools.partial(early_estop, service)
     # The e-stop first: matched before anything else.
     app.include_router(safety.router)
     app.include_router(tasks.router)

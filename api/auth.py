@@ -11,6 +11,7 @@ import hmac
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 
 from api.errors import ApiError
 
@@ -21,13 +22,25 @@ bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="mrr-hil"'}
 
 
+def bearer_token(authorization: str | None) -> str | None:
+    """The token of an `Authorization: Bearer <token>` header value, as fastapi's HTTPBearer reads it."""
+    scheme, credentials = get_authorization_scheme_param(authorization)
+    if not (authorization and scheme and credentials) or scheme.lower() != "bearer":
+        return None
+    return credentials
+
+
 def check_token(request: Request, creds: HTTPAuthorizationCredentials | None) -> None:
-    svc = request.app.state.service
-    if creds is None or not creds.credentials:
+    check_credentials(request.app.state.service, None if creds is None else creds.credentials)
+
+
+def check_credentials(svc, token: str | None) -> None:
+    """401 without a token, 403 with a wrong one."""
+    if not token:
         raise ApiError(401, "authentication required",
                        "send the API token as `Authorization: Bearer <token>`; it is in MRR_HIL_API_TOKEN or "
                        f"the token file ({svc.token.source})", headers=_CHALLENGE)
-    if not hmac.compare_digest(creds.credentials.encode(), svc.token.value.encode()):
+    if not hmac.compare_digest(token.encode(), svc.token.value.encode()):
         raise ApiError(403, "wrong API token",
                        f"the bearer token does not match the service's (from {svc.token.source})",
                        headers=_CHALLENGE)

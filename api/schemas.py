@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from mrr_hil.sequence import OpenDoorRequest
 
 __all__ = ["OpenDoorRequest", "ErrorBody", "TaskView", "TaskList", "JointView", "JointModeBody", "EstopBody",
-           "EstopState", "OPEN_DOOR_EXAMPLES"]
+           "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES"]
 
 
 class ErrorBody(BaseModel):
@@ -98,6 +98,31 @@ class EstopState(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     estop: bool
+
+
+class EstopResult(EstopState):
+    """What POST /estop did, and how fast the stop reached the bus."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "estop": True, "reason": "person in the doorway", "aborted_task": "3f2a9c01d4e7", "frame_sent": True,
+        "sent_at": 1765590012.4182, "sent_monotonic": 5123.0191, "arrival": "socket read",
+        "bus_latency_ms": 0.41, "sent_in": "http parser"}]})
+
+    reason: str = Field(description="recorded with the e-stop and the aborted task")
+    aborted_task: str | None = Field(None, description="id of the task the e-stop failed, if one ran")
+    frame_sent: bool = Field(description="the bus accepted the ESTOP frame (false: the send failed; the host "
+                             "latched anyway)")
+    sent_at: float | None = Field(description="Unix time (s) when the bus' send of the ESTOP frame returned")
+    sent_monotonic: float | None = Field(description="the same moment on CLOCK_MONOTONIC (s; Python's "
+                                         "time.monotonic(), shared by every process on the host)")
+    arrival: Literal["socket read", "asgi call"] | None = Field(
+        description="which moment bus_latency_ms counts from: the server process reading the request from its "
+                    "socket, or (under a server that does not stamp it) the start of the ASGI call")
+    bus_latency_ms: float | None = Field(description="from the request's arrival to the ESTOP frame handed to "
+                                         "the bus, ms")
+    sent_in: Literal["http parser", "asgi"] = Field(
+        description="where the frame was sent from: the HTTP server's parser, as soon as the request's head was "
+                    "read, or the ASGI call")
 
 
 OPEN_DOOR_EXAMPLES = {

@@ -5,7 +5,9 @@ decodes every frame once and hands it to the client of its node
 (`JointModule`, `BaseDrive`); a control cycle sends its commands in one
 `send_cycle()` call. The owner is not thread-safe by design: exactly one
 thread (the control loop's) does the bus I/O, which is what keeps the
-cycle's timing predictable. Receiving is by polling (`poll()` drains what has
+cycle's timing predictable.  The one exception is the e-stop, sent from the
+caller's thread: every send takes `send_lock` (a cycle's batch holds it
+once), so the ESTOP frame never interleaves with a half-sent cycle. Receiving is by polling (`poll()` drains what has
 arrived without blocking), so a cycle reads the newest feedback and nothing
 runs behind its back.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Iterable
@@ -303,6 +306,8 @@ class BusOwner:
         # Called with every frame received (is_rx True) or sent, on the bus thread: keep them cheap
         # (a CAN log tap hands frames to a writer thread).
         self.taps: list[Callable[[can.Message], None]] = []
+        # Serialises sends: the loop's cycles and the e-stop sent from another thread (uncontended: ~0.1 us).
+        self.send_lock = threading.Lock()
         if use_kernel_filters:
             self.apply_filters()
 
@@ -391,12 +396,23 @@ class BusOwner:
 
     # Sending -----------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:
+        with self.send_lock:
+            return self._send(msg)
+
+    def send_timed(self, msg: can.Message) -> float | None:
+        """send(), returning time.monotonic() taken as the bus' send returned (None if it failed).
+        CLOCK_MONOTONIC: comparable with any process' monotonic clock on this host."""
+        with self.send_lock:
+            return self._send(msg, time.monotonic)
+
+    def _send(self, msg: can.Message, stamp: Callable[[], float] | None = None) -> Any:
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             self.counters.tx_errors += 1
             self.last_error = f"send 0x{msg.arbitration_id:03x} failed: {exc}"
-            return False
+            return None if stamp else False
+        sent = stamp() if stamp else True
         self.counters.frames_out += 1
         if self.taps:
             msg.timestamp = time.time()
@@ -406,11 +422,13 @@ class BusOwner:
         client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
         if client is not None:
             client.counters.frames_out += 1
-        return True
+        return sent
 
     def send_cycle(self, frames: Iterable[can.Message]) -> int:
-        """Send one control cycle's frames back to back; returns how many went out."""
-        return sum(self.send(f) for f in frames)
+        """Send one control cycle's frames back to back (under one hold of send_lock); how many went out."""
+        send = self._send
+        with self.send_lock:
+            return sum(send(f) for f in frames)
 
     def estop(self, reason: int = 0) -> bool:
         return self.send(self.codec.estop(reason))

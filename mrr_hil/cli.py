@@ -88,6 +88,7 @@ def _serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from api.app import create_app
+    from api.server import server_config
     from mrr_hil.service import Service
     from mrr_hil.settings import ServiceSettings
 
@@ -118,8 +119,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: cannot start: {exc}", file=sys.stderr)
         return 1
     app = create_app(service)
-    server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                                           lifespan="on", timeout_graceful_shutdown=3))
+    server = uvicorn.Server(server_config(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                                          lifespan="on", timeout_graceful_shutdown=3))
     try:
         server.run()
     except Exception as exc:   # e.g. the bus cannot be opened: said once, plainly

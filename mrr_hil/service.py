@@ -22,7 +22,7 @@ from firmware_interface.types import Fault, Mode
 from mrr_hil.joint_modes import ModeTransitionError
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
 from mrr_hil.settings import ServiceSettings
-from mrr_hil.system import System
+from mrr_hil.system import EstopStamp, System
 from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
 
 log = logging.getLogger("mrr_hil.service")
@@ -93,6 +93,7 @@ class Service:
         self._manual_ops = 0
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
+        self.estop_latency = Histogram(ESTOP_LATENCY_BUCKETS_S)
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -155,15 +156,33 @@ class Service:
         return rec.start(sys_.owner)
 
     # E-stop -------------------------------------------------------------------------
-    def estop(self, reason: str = "operator") -> dict[str, Any]:
-        """Latch the e-stop on the bus (every module) and in the host; fail the running task."""
+    def estop_now(self) -> EstopStamp:
+        """Step one of an e-stop: the ESTOP frame onto the bus and the host's latch (see estop)."""
         sys_ = self.system
         if sys_ is None:
             raise NotReady("the service has no robot yet")
-        sys_.estop(reason)
+        return sys_.estop_now()
+
+    def estop(self, reason: str = "operator", stamp: EstopStamp | None = None,
+              arrival: float | None = None, arrival_source: str | None = None) -> dict[str, Any]:
+        """Latch the e-stop on the bus (every module) and in the host; fail the running task.
+        `stamp`: what estop_now() returned if the frame is already out; `arrival`: time.monotonic()
+        when the request reached the process, for the latency the answer reports."""
+        sys_ = self.system
+        if sys_ is None:
+            raise NotReady("the service has no robot yet")
+        stamp = sys_.estop(reason, stamp)
         self.estop_count += 1
         aborted = self.tasks.abort_active(f"e-stop: {reason}")
-        return {"estop": True, "reason": reason, "aborted_task": aborted}
+        out: dict[str, Any] = {"estop": True, "reason": reason, "aborted_task": aborted,
+                               "frame_sent": stamp.sent_monotonic is not None, "sent_at": stamp.sent_wall,
+                               "sent_monotonic": stamp.sent_monotonic, "arrival": arrival_source,
+                               "bus_latency_ms": None}
+        if arrival is not None and stamp.sent_monotonic is not None:
+            lat = stamp.sent_monotonic - arrival
+            self.estop_latency.observe(lat)
+            out["bus_latency_ms"] = lat * 1e3
+        return out
 
     async def estop_reset(self) -> dict[str, Any]:
         sys_ = self._sys()
@@ -357,6 +376,16 @@ class Service:
                [({"status": s}, counts.get(s, 0)) for s in
                 ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")])
         metric("mrr_hil_estops_total", "counter", "e-stops since start", [({}, self.estop_count)])
+        h = self.estop_latency
+        name = "mrr_hil_estop_bus_latency_seconds"
+        out.append(f"# HELP {name} POST /estop: from the request's arrival in the process to the ESTOP frame "
+                   "handed to the bus")
+        out.append(f"# TYPE {name} histogram")
+        for le, n in h.cumulative():
+            out.append(f'{name}_bucket{{le="{_num(le)}"}} {n}')
+        out.append(f'{name}_bucket{{le="+Inf"}} {h.count}')
+        out.append(f"{name}_sum {_num(h.sum)}")
+        out.append(f"{name}_count {h.count}")
         return "\n".join(out) + "\n"
 
     # Telemetry ------------------------------------------------------------------------
@@ -379,6 +408,34 @@ class Service:
 
 
 _FAULTS = [f for f in Fault if f]
+
+
+ESTOP_LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
+
+
+class Histogram:
+    """A Prometheus-style histogram (upper bounds, count, sum); observe() from one thread."""
+
+    def __init__(self, bounds: tuple[float, ...]):
+        self.bounds = tuple(sorted(bounds))
+        self.counts = [0] * len(self.bounds)
+        self.count = 0
+        self.sum = 0.0
+
+    def observe(self, v: float) -> None:
+        self.count += 1
+        self.sum += v
+        for i, b in enumerate(self.bounds):
+            if v <= b:
+                self.counts[i] += 1
+                break
+
+    def cumulative(self) -> list[tuple[float, int]]:
+        out, n = [], 0
+        for b, c in zip(self.bounds, self.counts):
+            n += c
+            out.append((b, n))
+        return out
 
 
 def _finite(x) -> float | None:

@@ -13,6 +13,7 @@ import enum
 import math
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -33,6 +34,16 @@ BASE_WATCHDOG_S = 0.1  # ... unless that would starve its command watchdog
 def base_divider(rate_hz: float) -> int:
     """Every how many cycles the base is commanded: at most 10, and at least 4 commands per watchdog period."""
     return max(1, min(BASE_DIVIDER, int(rate_hz * BASE_WATCHDOG_S / 4)))
+
+
+@dataclass(frozen=True)
+class EstopStamp:
+    """When the ESTOP frame was handed to the bus (its send returned): time.monotonic() (CLOCK_MONOTONIC,
+    comparable across processes on this host) and time.time(); None if the send failed."""
+
+    sent_monotonic: float | None
+    sent_wall: float | None
+    latched_now: bool           # False: the e-stop was already latched (a repeat)
 
 
 class SimMode(str, enum.Enum):
@@ -145,13 +156,29 @@ class System:
                 pass
         self._buses.clear()
 
-    # E-stop: straight onto the bus from the caller's thread, then the loop's own latch.
-    def estop(self, reason: str = "operator") -> None:
+    # E-stop: straight onto the bus from the caller's thread (under the bus owner's send lock, which
+    # the loop's cycles take too), then the loop's own latch.
+    def estop_now(self) -> EstopStamp:
+        """The ESTOP frame onto the bus and the host's latch, nothing else (the fast path's first step;
+        `estop(reason, stamp)` completes it)."""
         with self._estop_lock:
-            self.owner.estop(0)
+            sent = self.owner.send_timed(self.codec.estop(0))
+            wall = time.time()
+            was = self.estop_latched
             self.estop_latched = True
+            if not was:
+                self.estop_reason = "operator"
+        return EstopStamp(sent, wall if sent is not None else None, not was)
+
+    def estop(self, reason: str = "operator", stamp: EstopStamp | None = None) -> EstopStamp:
+        """Latch the e-stop in every module (ESTOP frame) and in the host, and safe-stop the loop.
+        With the `stamp` of an estop_now() already done, the frame is not sent again."""
+        if stamp is None:
+            stamp = self.estop_now()
+        with self._estop_lock:
             self.estop_reason = reason
         self.loop.safe_stop(f"e-stop: {reason}")
+        return stamp
 
     def estop_reset(self) -> None:
         with self._estop_lock:

@@ -24,6 +24,7 @@ import pytest
 import uvicorn
 
 from api.app import create_app
+from api.server import server_config
 from mrr_hil.service import Service
 from mrr_hil.settings import ServiceSettings
 
@@ -36,13 +37,15 @@ _chan = itertools.count()
 class LiveServer:
     """The app on a real uvicorn in a thread of this process."""
 
-    def __init__(self, data_dir: Path, **overrides):
+    def __init__(self, data_dir: Path, stamping: bool = True, **overrides):
         settings = ServiceSettings(sim="lockstep", data_dir=data_dir, channel=f"api-test-{os.getpid()}-{next(_chan)}",
                                    api_token=TOKEN, **overrides)
         self.service = Service(settings)
         self.app = create_app(self.service)
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=0, log_level="warning",
-                                                    lifespan="on"))
+        # stamping: the service's own HTTP protocol (arrival stamps, the e-stop sent from the parser);
+        # else uvicorn's stock one
+        config = server_config if stamping else uvicorn.Config
+        self.server = uvicorn.Server(config(self.app, host="127.0.0.1", port=0, log_level="warning", lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> "LiveServer":

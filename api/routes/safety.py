@@ -3,43 +3,38 @@
 POST /estop needs no token (by default) and depends on nothing slow: no database, no lock shared
 with anything that waits, no request body parsing that could refuse it.  It sends ESTOP on the bus
 straight away (every module latches it), safe-stops the host's loop and fails the running task.
+The app answers it ahead of routing (api/estop.py, `EstopFastPath`); this route declares it for
+the OpenAPI document and runs the same code where the middleware is not installed.
 """
 from __future__ import annotations
-
-import json
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials
 
-from api.auth import bearer, check_token, require_token
-from api.schemas import ErrorBody, EstopBody, EstopState
+from api.auth import bearer, require_token
+from api.estop import run_estop
+from api.responses import fast_json
+from api.schemas import ErrorBody, EstopBody, EstopResult, EstopState
 
 router = APIRouter(tags=["safety"])
 _ERR = {"model": ErrorBody}
 
 
-@router.post("/estop", response_model=EstopState, summary="Emergency stop (no token needed)",
+@router.post("/estop", response_model=EstopResult, summary="Emergency stop (no token needed)",
+             responses={401: _ERR, 403: _ERR, 503: _ERR},
              description=(
                  "Latches the e-stop in every module (ESTOP broadcast on the bus) and in the host; the running "
                  "task fails with the reason.  Never rate-limited, needs no token (unless the service runs with "
                  "MRR_HIL_ESTOP_REQUIRES_TOKEN=true) and never refused for its body: `{\"reason\": \"...\"}` is "
-                 "optional and ignored if malformed.  Repeating it is harmless.  Clear it with POST /estop/reset."),
+                 "optional and ignored if malformed; the frame goes out before the body is read.  Repeating it is "
+                 "harmless.  Clear it with POST /estop/reset.  The answer says when the ESTOP frame was handed to "
+                 "the bus (`sent_at`, `sent_monotonic`) and how long after the request's arrival "
+                 "(`bus_latency_ms`)."),
              openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
                  "schema": EstopBody.model_json_schema(), "example": {"reason": "person in the doorway"}}}}})
 async def estop(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)):
-    svc = request.app.state.service
-    if svc.settings.estop_requires_token:
-        check_token(request, creds)
-    reason = "operator"
-    try:
-        raw = await request.body()
-        if raw.strip():
-            r = json.loads(raw).get("reason")
-            if isinstance(r, str) and r.strip():
-                reason = r.strip()[:200]
-    except Exception:       # a malformed body must never stand in the way of a stop
-        pass
-    return svc.estop(reason)
+    # (creds: declares the optional bearer for the document; run_estop reads the header itself)
+    return fast_json(await run_estop(request.app.state.service, request.scope, request.receive))
 
 
 @router.post("/estop/reset", response_model=EstopState, dependencies=[Depends(require_token)],
