@@ -12,6 +12,7 @@ from fastapi import FastAPI, Request
 
 from api.errors import install_error_handlers
 from api.estop import EstopFastPath, early_estop
+from api.hot import HotReads
 from api.routes import joints, safety, status, tasks
 from api import telemetry
 
@@ -47,8 +48,10 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
                                 {"name": "joints"}, {"name": "status"}, {"name": "telemetry"}])
     app.state.service = service
     install_error_handlers(app)
-    # POST /estop is answered ahead of routing (api/estop.py; its route stays for the OpenAPI document
-    # and runs the same code); api.server's HTTP protocol sends its frame as soon as the head is parsed.
+    # Answered ahead of routing (their routes stay for the OpenAPI document and run the same code):
+    # GET /joints, the hot read (api/hot.py), and, outermost (added last), POST /estop (api/estop.py),
+    # whose frame api.server's HTTP protocol sends as soon as the request's head is parsed.
+    app.add_middleware(HotReads, service=service)
     app.add_middleware(EstopFastPath, service=service)
     app.state.early_request = functools.partial(early_estop, service)
     # The e-stop first: matched before anything else.

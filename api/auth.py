@@ -46,12 +46,14 @@ def check_credentials(svc, token: str | None) -> None:
                        headers=_CHALLENGE)
 
 
-def require_token(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+# async: FastAPI runs a plain `def` dependency in its thread pool, a hop to another thread and back
+# for every request (each a GIL hand-over, slow while the loop and the emulated robot hold it).
+async def require_token(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
     """For every endpoint that moves or changes anything."""
     check_token(request, creds)
 
 
-def read_access(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+async def read_access(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
     """For status reads: open unless read_requires_token."""
     if request.app.state.service.settings.read_requires_token:
         check_token(request, creds)

@@ -8,6 +8,7 @@ through its immutable snapshots.  The e-stop path touches nothing but the bus an
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import os
@@ -90,6 +91,7 @@ class Service:
         self.interrupted_at_start: list[str] = []
         self.started_at: float | None = None
         self._sampler: asyncio.Task | None = None
+        self._joints_cache: tuple[Any, bytes] | None = None
         self._manual_ops = 0
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
@@ -210,6 +212,17 @@ class Service:
         snap = sys_.loop.snapshot()
         now = sys_.owner.clock()
         return [self._joint(j, snap, now) for j in sys_.owner.joints]
+
+    def joints_json(self) -> bytes:
+        """joints() as JSON, built once per loop snapshot (GET /joints is the hot read: every request
+        within one control cycle gets the same bytes; ages are as of the cycle's first read)."""
+        snap = self._sys().loop.snapshot()
+        c = self._joints_cache
+        if c is not None and c[0] is snap:
+            return c[1]
+        data = json.dumps(self.joints(), separators=(",", ":"), allow_nan=False).encode()
+        self._joints_cache = (snap, data)
+        return data
 
     def joint(self, joint_id: int) -> dict[str, Any]:
         sys_ = self._sys()

@@ -1,7 +1,7 @@
 """Joint modules: state and mode."""
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Path, Request
+from fastapi import APIRouter, Depends, Path, Request, Response
 
 from api.auth import read_access, require_token
 from api.errors import ApiError
@@ -23,7 +23,7 @@ def _check(svc, joint_id: int) -> None:
 @router.get("/joints", response_model=list[JointView], dependencies=[Depends(read_access)],
             summary="Every joint: mode, position, velocity, torque, limit switches, liveness, faults")
 async def joints(request: Request):
-    return fast_json(request.app.state.service.joints())
+    return Response(request.app.state.service.joints_json(), media_type="application/json")
 
 
 @router.get("/joints/{joint_id}", response_model=JointView, dependencies=[Depends(read_access)],
