@@ -69,6 +69,9 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rt-priority", dest="realtime_priority", type=int, metavar="N", help="SCHED_FIFO priority "
                    "of the control loop's thread where permitted (default 50; the embedded robot's thread gets "
                    "N-10)  [MRR_HIL_REALTIME_PRIORITY]")
+    g.add_argument("--http-rt-priority", dest="http_realtime_priority", type=int, metavar="N", help="SCHED_FIFO "
+                   "priority of the HTTP server's thread where permitted, while the loop runs real time at its "
+                   "own (default 30; below the robot's)  [MRR_HIL_HTTP_REALTIME_PRIORITY]")
     h = p.add_argument_group("HTTP and records")
     h.add_argument("--host", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes the robot to your "
                    "network: set a token you trust first)  [MRR_HIL_HOST]")
@@ -92,7 +95,8 @@ def _serve(args: argparse.Namespace) -> int:
     from mrr_hil.service import Service
     from mrr_hil.settings import ServiceSettings
 
-    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority", "host",
+    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority",
+            "http_realtime_priority", "host",
             "port", "data_dir")
     try:
         settings = ServiceSettings.load(args.config, **{k: getattr(args, k) for k in keys})

@@ -92,6 +92,8 @@ class Service:
         self.started_at: float | None = None
         self._sampler: asyncio.Task | None = None
         self._joints_cache: tuple[Any, bytes] | None = None
+        self._http_sched: tuple[int, int] | None = None    # (policy, priority) before start raised it
+        self.http_realtime = False                          # the HTTP thread runs SCHED_FIFO
         self._manual_ops = 0
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
@@ -108,6 +110,8 @@ class Service:
         self.interrupted_at_start = self.tasks.recover()
         self.build()
         self.system.start()
+        self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
+        self.http_realtime = self._http_sched is not None
         self.started_at = time.time()
         self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
         return self
@@ -120,6 +124,10 @@ class Service:
             self._sampler = None
         if self.system is not None:
             await asyncio.to_thread(self.system.stop)
+        if self._http_sched is not None:
+            _restore_thread_sched(self._http_sched)
+            self._http_sched = None
+            self.http_realtime = False
         self.store.close()
 
     def _sys(self) -> System:
@@ -422,6 +430,34 @@ class Service:
 
 _FAULTS = [f for f in Fault if f]
 
+
+def _raise_http_thread(priority: int | None, system: System) -> tuple[int, int] | None:
+    """SCHED_FIFO `priority` for the calling thread (the HTTP server's event loop), where permitted and
+    only while the loop itself runs real time at SCHED_FIFO, kept below the loop's and the embedded
+    robot's priorities; returns what to restore, or None.
+
+    Called after the loop's and the robot's threads exist (they set their own priorities); threads
+    this one starts later inherit it (the task recorder's, asyncio.to_thread's workers), all light."""
+    th = getattr(system.loop, "_thread", None)
+    loop_prio = system.settings.realtime_priority
+    if priority is None or loop_prio is None or system.lockstep or th is None or not th.realtime_set:
+        return None
+    priority = min(priority, loop_prio - 11)      # below the robot's thread (loop_prio - 10)
+    if priority < 1:
+        return None
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, PermissionError, OSError):
+        return None
+    return old
+
+
+def _restore_thread_sched(old: tuple[int, int]) -> None:
+    try:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
+    except (AttributeError, PermissionError, OSError):
+        pass
 
 ESTOP_LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
 

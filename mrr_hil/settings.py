@@ -52,6 +52,13 @@ class ServiceSettings(BaseSettings):
                                           "thread where permitted (root or CAP_SYS_NICE; silently normal "
                                           "scheduling elsewhere); the embedded robot's thread gets 10 less. "
                                           "Keeps the HTTP side from delaying the loop; null: normal scheduling")
+    http_realtime_priority: int | None = Field(30, ge=1, le=97, description="SCHED_FIFO priority of the HTTP "
+                                               "server's thread (the event loop that answers requests, POST /estop "
+                                               "among them) where permitted, while the loop runs real time at its "
+                                               "own SCHED_FIFO priority; kept below the embedded robot's "
+                                               "(at most realtime_priority - 11).  Without it, other processes on a busy "
+                                               "machine delay the e-stop by tens of ms and preempt the thread while "
+                                               "it holds the GIL the loop waits for; null: normal scheduling")
 
     # HTTP
     host: str = Field("127.0.0.1", description="address to bind; 0.0.0.0 exposes the robot to the network")

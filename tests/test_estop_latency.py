@@ -176,3 +176,27 @@ def test_stock_uvicorn_measures_from_the_asgi_call(tmp_path):
         assert b["arrival"] == "asgi call" and b["sent_in"] == "asgi" and b["bus_latency_ms"] >= 0.0
         _wait(lambda: _modules_latched(s), what="every module in ESTOP")
         assert s.client.get("/joints").status_code == 200
+
+
+def test_the_http_thread_priority_stays_below_the_loop_and_the_robot(srv, monkeypatch):
+    from types import SimpleNamespace
+    from mrr_hil.service import _raise_http_thread
+    from mrr_hil.settings import ServiceSettings
+    assert ServiceSettings().http_realtime_priority == 30 and ServiceSettings().realtime_priority == 50
+    # lockstep: the loop is not real time, so neither is the HTTP thread
+    assert srv.service.http_realtime is False
+    assert _raise_http_thread(30, srv.service.system) is None
+
+    def fake(loop_prio):   # a real-time loop at SCHED_FIFO loop_prio that was granted it
+        return SimpleNamespace(lockstep=False, settings=SimpleNamespace(realtime_priority=loop_prio),
+                               loop=SimpleNamespace(_thread=SimpleNamespace(realtime_set=True)))
+    seen = []
+
+    def setsched(pid, policy, param):
+        seen.append(param.sched_priority)
+        raise PermissionError   # nothing is changed in the test process
+    monkeypatch.setattr("os.sched_setscheduler", setsched)
+    for loop_prio in (50, 35, 11):
+        assert _raise_http_thread(30, fake(loop_prio)) is None
+    assert _raise_http_thread(30, fake(None)) is None
+    assert seen == [30, 24]     # 50: as asked; 35: below the robot's 25; 11: none at all
