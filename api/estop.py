@@ -7,11 +7,12 @@ middleware is not installed):
 
 1. if the service runs with estop_requires_token, checks the bearer token (401/403 as everywhere);
 2. sends ESTOP onto the bus and latches the host (`Service.estop_now`): before the body is read,
-   so a slow or missing body never delays the stop.  Earlier still where the server offers it:
-   `early_estop` does steps 1-2 from the HTTP protocol itself, as soon as the request's head is
-   parsed and before its ASGI task waits in the event loop's queue behind other requests'
-   (api.server.StampingH11Protocol calls it); the ASGI call then finds the frame sent
-   (`sent_in: "http parser"`) and does the rest;
+   so a slow or missing body never delays the stop (a task that fails on its own meanwhile, its
+   modules stopped, waits for the reason in its record).  Earlier still where the server offers
+   it: `early_estop` runs from the HTTP protocol itself, as soon as the request's head is parsed
+   and before its ASGI task waits in the event loop's queue behind other requests'
+   (api.server.StampingH11Protocol calls it): the whole e-stop at once if the body came with the
+   head, else steps 1-2; the ASGI call then answers (`sent_in: "http parser"`);
 3. reads the optional body, bounded in size and time (`{"reason": "..."}`; anything else, or no
    body, is "operator": a body never stands in the way of a stop);
 4. records the reason, safe-stops the loop and fails the running task (`Service.estop`);
@@ -36,7 +37,7 @@ from api.errors import ApiError, error_response
 from mrr_hil.tasks import TaskError
 
 ARRIVAL_KEY = "mrr_hil.arrival"     # scope["extensions"][ARRIVAL_KEY]: time.monotonic() of the socket read
-EARLY_KEY = "mrr_hil.estop_sent"    # scope["extensions"][EARLY_KEY]: the EstopStamp of early_estop's send
+EARLY_KEY = "mrr_hil.estop_sent"    # scope["extensions"][EARLY_KEY]: early_estop's answer, or its EstopStamp
 BODY_TIMEOUT_S = 1.0                # the reason is waited for this long after the stop
 BODY_MAX = 16 * 1024
 
@@ -58,7 +59,7 @@ def _header(scope: dict[str, Any], name: bytes) -> str | None:
     return None
 
 
-async def _read_reason(receive: Receive) -> str:
+async def _read_body(receive: Receive) -> bytes:
     chunks: list[bytes] = []
     size = 0
     try:
@@ -74,7 +75,10 @@ async def _read_reason(receive: Receive) -> str:
                     break
     except TimeoutError:
         pass
-    raw = b"".join(chunks)
+    return b"".join(chunks)
+
+
+def reason_of(raw: bytes) -> str:
     try:
         if raw.strip():
             r = json.loads(raw).get("reason")
@@ -94,30 +98,37 @@ def _authorized(service, scope: dict[str, Any]) -> None:
         check_credentials(service, bearer_token(_header(scope, b"authorization")))
 
 
-def early_estop(service, scope: dict[str, Any], path: str = "/estop") -> None:
-    """For the HTTP server, called synchronously once a request's head is parsed: for POST /estop,
-    steps 1-2 at once (nothing if the token is required and wrong, or the service not ready: the
-    ASGI call answers those)."""
+def early_estop(service, scope: dict[str, Any], body: bytes | None, path: str = "/estop") -> None:
+    """For the HTTP server, called synchronously once a request's head is parsed (`body`: the whole
+    body if it has already been read, else None).  For POST /estop: the whole e-stop at once if the
+    body is there, else the frame and the host latch (the ASGI call completes it with the reason).
+    Nothing if the token is required and wrong, or the service is not ready: the ASGI call answers."""
     if not _is_estop(scope, path):
         return
     try:
         _authorized(service, scope)
-        stamp = service.estop_now()
+        arrival, source = arrival_of(scope)
+        if body is not None:
+            result = service.estop(reason_of(body), service.estop_now(), arrival, source)
+            scope.setdefault("extensions", {})[EARLY_KEY] = {**result, "sent_in": "http parser"}
+        else:
+            scope.setdefault("extensions", {})[EARLY_KEY] = service.estop_now(reason_follows=True)
     except (ApiError, TaskError):
         return
-    scope.setdefault("extensions", {})[EARLY_KEY] = stamp
 
 
 async def run_estop(service, scope: dict[str, Any], receive: Receive) -> dict[str, Any]:
     """The whole e-stop for one request; raises ApiError / TaskError (401, 403, 503) before sending."""
     arrival, source = arrival_of(scope)
-    stamp = (scope.get("extensions") or {}).get(EARLY_KEY)
-    sent_in = "http parser"
+    early = (scope.get("extensions") or {}).get(EARLY_KEY)
+    if isinstance(early, dict):             # done while the request was parsed
+        await _read_body(receive)
+        return early
+    stamp, sent_in = early, "http parser"
     if stamp is None:
         _authorized(service, scope)
-        stamp = service.estop_now()
-        sent_in = "asgi"
-    reason = await _read_reason(receive)
+        stamp, sent_in = service.estop_now(reason_follows=True), "asgi"
+    reason = reason_of(await _read_body(receive))
     return {**service.estop(reason, stamp, arrival, source), "sent_in": sent_in}
 
 

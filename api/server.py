@@ -8,7 +8,8 @@ measures its latency from there (api/estop.py).  A pipelined request, parsed onl
 before it is answered, carries the time its bytes were read.
 
 Then, if the app has one (`app.state.early_request`, set by api.app.create_app), the protocol calls
-its early hook with the new scope, synchronously, before the request's task waits in the event
+its early hook with the new scope and the body (if it has all of it already; else None; the app
+still receives it), synchronously, before the request's task waits in the event
 loop's queue: that is how POST /estop's frame reaches the bus without queueing behind other
 requests (api.estop.early_estop).
 """
@@ -28,7 +29,7 @@ log = logging.getLogger("api.server")
 
 
 class StampingH11Protocol(H11Protocol):
-    early_request: Callable[[dict[str, Any]], None] | None = None
+    early_request: Callable[[dict[str, Any], bytes | None], None] | None = None
     _mrr_read_at = 0.0
     _mrr_stamped: Any = None
 
@@ -45,8 +46,10 @@ class StampingH11Protocol(H11Protocol):
             scope.setdefault("extensions", {})[ARRIVAL_KEY] = self._mrr_read_at
             hook = self.early_request
             if hook is not None:
+                cycle = getattr(self, "cycle", None)
+                complete = cycle is not None and cycle.scope is scope and not cycle.more_body
                 try:
-                    hook(scope)
+                    hook(scope, bytes(cycle.body) if complete else None)
                 except Exception:   # the request still reaches the app, which answers it
                     log.exception("early request hook failed")
 

@@ -166,12 +166,17 @@ class Service:
         return rec.start(sys_.owner)
 
     # E-stop -------------------------------------------------------------------------
-    def estop_now(self) -> EstopStamp:
-        """Step one of an e-stop: the ESTOP frame onto the bus and the host's latch (see estop)."""
+    def estop_now(self, reason_follows: bool = False) -> EstopStamp:
+        """Step one of an e-stop: the ESTOP frame onto the bus and the host's latch (see estop).
+        reason_follows: estop(reason, stamp) comes once the reason has arrived; should the running
+        task fail on its own meanwhile (its modules are stopped), its record waits for that reason."""
         sys_ = self.system
         if sys_ is None:
             raise NotReady("the service has no robot yet")
-        return sys_.estop_now()
+        stamp = sys_.estop_now()
+        if reason_follows:
+            self.tasks.abort_pending()
+        return stamp
 
     def estop(self, reason: str = "operator", stamp: EstopStamp | None = None,
               arrival: float | None = None, arrival_source: str | None = None) -> dict[str, Any]:

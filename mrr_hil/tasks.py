@@ -97,6 +97,10 @@ def request_hash(kind: str, request: dict[str, Any]) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
+ABORT_PENDING = "e-stop (its reason did not arrive)"
+ABORT_REASON_WAIT_S = 1.5
+
+
 @dataclass
 class Task:
     id: str
@@ -122,10 +126,11 @@ class Task:
     # not recorded
     abort_reason: str | None = field(default=None, repr=False)
     cancel_requested: bool = field(default=False, repr=False)
+    abort_reason_known: asyncio.Event | None = field(default=None, repr=False)
 
     def record(self) -> dict[str, Any]:
         return {k: (v.value if isinstance(v, TaskStatus) else v) for k, v in self.__dict__.items()
-                if k not in ("abort_reason", "cancel_requested")}
+                if k not in ("abort_reason", "cancel_requested", "abort_reason_known")}
 
 
 def _progress_fields(p: Any) -> dict[str, Any]:
@@ -231,12 +236,31 @@ class TaskManager:
             raise TaskNotFound(f"task {task_id!r} does not exist; GET /tasks lists them")
         raise TaskFinished(f"task {task_id} is {rec['status']}; nothing to cancel", task_id=task_id)
 
+    def abort_pending(self) -> None:
+        """An e-stop is on the bus and its reason still arriving (abort_active follows): should the task
+        fail on its own meanwhile, the failure is the e-stop's, and its record waits (at most
+        ABORT_REASON_WAIT_S) for the reason.  On the event loop's thread."""
+        a = self.active
+        if a is not None and not a.abort_reason:
+            a.abort_reason = ABORT_PENDING
+            a.abort_reason_known = asyncio.Event()
+
+    async def _final_abort_reason(self, task: Task) -> None:
+        ev = task.abort_reason_known
+        if task.abort_reason == ABORT_PENDING and ev is not None:
+            try:
+                await asyncio.wait_for(ev.wait(), ABORT_REASON_WAIT_S)
+            except (asyncio.TimeoutError, asyncio.CancelledError):
+                pass
+
     def abort_active(self, reason: str) -> str | None:
         """Fail the running task (e-stop): it ends `failed` with `reason`.  Returns its id."""
         a = self.active
         if a is None:
             return None
         a.abort_reason = reason
+        if a.abort_reason_known is not None:
+            a.abort_reason_known.set()
         if not a.cancel_requested:          # cancelling twice could interrupt the task's own clean-up
             a.cancel_requested = True
             if self._aio is not None:
@@ -366,6 +390,7 @@ class TaskManager:
                 self._transition(task, TaskStatus.FAILED, result=res, estimate=est, door_angle_deg=angle,
                                  errors=[*task.errors, err])
         except asyncio.CancelledError:
+            await self._final_abort_reason(task)
             now = time.time()
             if task.abort_reason == "__shutdown__":
                 err = {"phase": task.phase, "error": "interrupted", "detail": "the service was shut down while the "
@@ -381,6 +406,7 @@ class TaskManager:
                    "detail": f"the task took longer than {self.timeout_s:g} s (task_timeout_s)", "at": time.time()}
             self._transition(task, TaskStatus.FAILED, errors=[*task.errors, err])
         except Exception as exc:
+            await self._final_abort_reason(task)
             if task.abort_reason and task.abort_reason != "__shutdown__":
                 # e-stopped: the sequence may fail on its own before it sees the cancellation
                 err = {"phase": getattr(exc, "phase", task.phase), "error": "aborted", "detail": task.abort_reason,

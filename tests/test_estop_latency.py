@@ -200,3 +200,29 @@ def test_the_http_thread_priority_stays_below_the_loop_and_the_robot(srv, monkey
         assert _raise_http_thread(30, fake(loop_prio)) is None
     assert _raise_http_thread(30, fake(None)) is None
     assert seen == [30, 24]     # 50: as asked; 35: below the robot's 25; 11: none at all
+
+
+def test_a_task_stopped_before_the_reason_arrives_still_records_it(tmp_path):
+    """The frame goes out on the head; the task's modules stop and it may fail on its own before the
+    body brings the reason: its record still names the reason."""
+    from test_api import done, moving
+    with LiveServer(tmp_path / "data") as s:
+        tid = s.start_task()["id"]
+        s.wait(tid, moving)
+        host, port = s.url.rsplit("//", 1)[1].split(":")
+        body = b'{"reason": "held-back reason"}'
+        with socket.create_connection((host, int(port)), timeout=10) as c:
+            c.sendall(b"POST /estop HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                      b"Content-Length: %d\r\n\r\n" % len(body))
+            _wait(lambda: _modules_latched(s), what="every module in ESTOP before the body")
+            time.sleep(0.3)                 # the task sees its stopped modules meanwhile
+            c.sendall(body)
+            resp = b""
+            while b"held-back reason" not in resp:
+                d = c.recv(65536)
+                assert d, resp
+                resp += d
+        assert resp.startswith(b"HTTP/1.1 200") and tid.encode() in resp
+        t = s.wait(tid, done, timeout=20)
+        assert t["status"] == "failed"
+        assert any("held-back reason" in e["detail"] for e in t["errors"]), t["errors"]
