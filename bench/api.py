@@ -101,7 +101,7 @@ def _worker(url: str, rate: float, seconds: float, max_requests: int, concurrenc
             c.request(_RawClient.encode("GET", "/health"))
             for i in range(per):
                 due = t0 + (i * concurrency + k) / rate
-                if due - t0 > seconds:
+                if due - t0 > seconds or time.perf_counter() - t0 > seconds + 5.0:   # bounded in count and time
                     break
                 d = due - time.perf_counter()
                 if d > 0:
@@ -172,6 +172,16 @@ def _estop_worker(url: str, n: int, rate: float, token: str, seconds: float) -> 
 
 def _spawn(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, os.path.abspath(__file__), *args], stdout=subprocess.PIPE, text=True)
+
+
+def _result(p: subprocess.Popen, timeout: float) -> dict:
+    """A worker's JSON; the worker is killed if it overruns (each bounds itself in count and time)."""
+    try:
+        return json.loads(p.communicate(timeout=timeout)[0])
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        raise RuntimeError(f"a bench worker overran {timeout:g} s and was killed") from None
 
 
 # ------------------------------------------------------------------ the bench
@@ -298,22 +308,30 @@ def main(argv: list[str] | None = None) -> int:
     switch_interval = sys.getswitchinterval()
     estop_args = [str(a.estops), str(a.estop_rate), TOKEN, str(phase_s + 5)]
     timeout = phase_s + 60
+    procs: list[subprocess.Popen] = []
     try:
         time.sleep(1.0)                                   # let the loop and the robot settle
         with _Phase(loop) as idle:
             ew = _spawn("--_estop_worker", url, *estop_args)
+            procs.append(ew)
             time.sleep(phase_s)
             idle.stop()
-            e_idle = json.loads(ew.communicate(timeout=timeout)[0])
+            e_idle = _result(ew, timeout)
         worker = _spawn("--_worker", url, str(a.rate), str(phase_s + 0.5), str(a.max_requests), str(a.concurrency))
+        procs.append(worker)
         time.sleep(0.5)                                  # the worker's imports and connections
         with _Phase(loop) as loaded:
             ew = _spawn("--_estop_worker", url, *estop_args)
+            procs.append(ew)
             time.sleep(phase_s)
             loaded.stop()
-            e_loaded = json.loads(ew.communicate(timeout=timeout)[0])
-            w = json.loads(worker.communicate(timeout=timeout)[0])
+            e_loaded = _result(ew, timeout)
+            w = _result(worker, timeout)
     finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
         server.should_exit = True
         th.join(30)
 
