@@ -26,7 +26,7 @@ _ERR = {"model": ErrorBody}
                  "Latches the e-stop in every module (ESTOP broadcast on the bus) and in the host; the running "
                  "task fails with the reason.  Never rate-limited, needs no token (unless the service runs with "
                  "MRR_HIL_ESTOP_REQUIRES_TOKEN=true) and never refused for its body: `{\"reason\": \"...\"}` is "
-                 "optional and ignored if malformed; the frame goes out before the body is read.  Repeating it is "
+                 "optional and ignored if malformed; the frame never waits for the body.  Repeating it is "
                  "harmless.  Clear it with POST /estop/reset.  The answer says when the ESTOP frame was handed to "
                  "the bus (`sent_at`, `sent_monotonic`) and how long after the request's arrival "
                  "(`bus_latency_ms`)."),
