@@ -69,6 +69,9 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rt-priority", dest="realtime_priority", type=int, metavar="N", help="SCHED_FIFO priority "
                    "of the control loop's thread where permitted (default 50; the embedded robot's thread gets "
                    "N-10)  [MRR_HIL_REALTIME_PRIORITY]")
+    g.add_argument("--http-rt-priority", dest="http_realtime_priority", type=int, metavar="N", help="SCHED_FIFO "
+                   "priority of the HTTP server's thread where permitted, while the loop runs real time at its "
+                   "own (default 30; below the robot's)  [MRR_HIL_HTTP_REALTIME_PRIORITY]")
     h = p.add_argument_group("HTTP and records")
     h.add_argument("--host", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes the robot to your "
                    "network: set a token you trust first)  [MRR_HIL_HOST]")
@@ -88,10 +91,12 @@ def _serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from api.app import create_app
+    from api.server import server_config
     from mrr_hil.service import Service
     from mrr_hil.settings import ServiceSettings
 
-    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority", "host",
+    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority",
+            "http_realtime_priority", "host",
             "port", "data_dir")
     try:
         settings = ServiceSettings.load(args.config, **{k: getattr(args, k) for k in keys})
@@ -118,8 +123,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: cannot start: {exc}", file=sys.stderr)
         return 1
     app = create_app(service)
-    server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                                           lifespan="on", timeout_graceful_shutdown=3))
+    server = uvicorn.Server(server_config(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                                          lifespan="on", timeout_graceful_shutdown=3))
     try:
         server.run()
     except Exception as exc:   # e.g. the bus cannot be opened: said once, plainly

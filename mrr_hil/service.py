@@ -8,6 +8,7 @@ through its immutable snapshots.  The e-stop path touches nothing but the bus an
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import os
@@ -22,7 +23,7 @@ from firmware_interface.types import Fault, Mode
 from mrr_hil.joint_modes import ModeTransitionError
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
 from mrr_hil.settings import ServiceSettings
-from mrr_hil.system import System
+from mrr_hil.system import EstopStamp, System
 from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
 
 log = logging.getLogger("mrr_hil.service")
@@ -90,9 +91,13 @@ class Service:
         self.interrupted_at_start: list[str] = []
         self.started_at: float | None = None
         self._sampler: asyncio.Task | None = None
+        self._joints_cache: tuple[Any, bytes] | None = None
+        self._http_sched: tuple[int, int] | None = None    # (policy, priority) before start raised it
+        self.http_realtime = False                          # the HTTP thread runs SCHED_FIFO
         self._manual_ops = 0
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
+        self.estop_latency = Histogram(ESTOP_LATENCY_BUCKETS_S)
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -105,6 +110,8 @@ class Service:
         self.interrupted_at_start = self.tasks.recover()
         self.build()
         self.system.start()
+        self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
+        self.http_realtime = self._http_sched is not None
         self.started_at = time.time()
         self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
         return self
@@ -117,6 +124,10 @@ class Service:
             self._sampler = None
         if self.system is not None:
             await asyncio.to_thread(self.system.stop)
+        if self._http_sched is not None:
+            _restore_thread_sched(self._http_sched)
+            self._http_sched = None
+            self.http_realtime = False
         self.store.close()
 
     def _sys(self) -> System:
@@ -155,15 +166,38 @@ class Service:
         return rec.start(sys_.owner)
 
     # E-stop -------------------------------------------------------------------------
-    def estop(self, reason: str = "operator") -> dict[str, Any]:
-        """Latch the e-stop on the bus (every module) and in the host; fail the running task."""
+    def estop_now(self, reason_follows: bool = False) -> EstopStamp:
+        """Step one of an e-stop: the ESTOP frame onto the bus and the host's latch (see estop).
+        reason_follows: estop(reason, stamp) comes once the reason has arrived; should the running
+        task fail on its own meanwhile (its modules are stopped), its record waits for that reason."""
         sys_ = self.system
         if sys_ is None:
             raise NotReady("the service has no robot yet")
-        sys_.estop(reason)
+        stamp = sys_.estop_now()
+        if reason_follows:
+            self.tasks.abort_pending()
+        return stamp
+
+    def estop(self, reason: str = "operator", stamp: EstopStamp | None = None,
+              arrival: float | None = None, arrival_source: str | None = None) -> dict[str, Any]:
+        """Latch the e-stop on the bus (every module) and in the host; fail the running task.
+        `stamp`: what estop_now() returned if the frame is already out; `arrival`: time.monotonic()
+        when the request reached the process, for the latency the answer reports."""
+        sys_ = self.system
+        if sys_ is None:
+            raise NotReady("the service has no robot yet")
+        stamp = sys_.estop(reason, stamp)
         self.estop_count += 1
         aborted = self.tasks.abort_active(f"e-stop: {reason}")
-        return {"estop": True, "reason": reason, "aborted_task": aborted}
+        out: dict[str, Any] = {"estop": True, "reason": reason, "aborted_task": aborted,
+                               "frame_sent": stamp.sent_monotonic is not None, "sent_at": stamp.sent_wall,
+                               "sent_monotonic": stamp.sent_monotonic, "arrival": arrival_source,
+                               "bus_latency_ms": None}
+        if arrival is not None and stamp.sent_monotonic is not None:
+            lat = stamp.sent_monotonic - arrival
+            self.estop_latency.observe(lat)
+            out["bus_latency_ms"] = lat * 1e3
+        return out
 
     async def estop_reset(self) -> dict[str, Any]:
         sys_ = self._sys()
@@ -191,6 +225,17 @@ class Service:
         snap = sys_.loop.snapshot()
         now = sys_.owner.clock()
         return [self._joint(j, snap, now) for j in sys_.owner.joints]
+
+    def joints_json(self) -> bytes:
+        """joints() as JSON, built once per loop snapshot (GET /joints is the hot read: every request
+        within one control cycle gets the same bytes; ages are as of the cycle's first read)."""
+        snap = self._sys().loop.snapshot()
+        c = self._joints_cache
+        if c is not None and c[0] is snap:
+            return c[1]
+        data = json.dumps(self.joints(), separators=(",", ":"), allow_nan=False).encode()
+        self._joints_cache = (snap, data)
+        return data
 
     def joint(self, joint_id: int) -> dict[str, Any]:
         sys_ = self._sys()
@@ -357,6 +402,16 @@ class Service:
                [({"status": s}, counts.get(s, 0)) for s in
                 ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")])
         metric("mrr_hil_estops_total", "counter", "e-stops since start", [({}, self.estop_count)])
+        h = self.estop_latency
+        name = "mrr_hil_estop_bus_latency_seconds"
+        out.append(f"# HELP {name} POST /estop: from the request's arrival in the process to the ESTOP frame "
+                   "handed to the bus")
+        out.append(f"# TYPE {name} histogram")
+        for le, n in h.cumulative():
+            out.append(f'{name}_bucket{{le="{_num(le)}"}} {n}')
+        out.append(f'{name}_bucket{{le="+Inf"}} {h.count}')
+        out.append(f"{name}_sum {_num(h.sum)}")
+        out.append(f"{name}_count {h.count}")
         return "\n".join(out) + "\n"
 
     # Telemetry ------------------------------------------------------------------------
@@ -379,6 +434,62 @@ class Service:
 
 
 _FAULTS = [f for f in Fault if f]
+
+
+def _raise_http_thread(priority: int | None, system: System) -> tuple[int, int] | None:
+    """SCHED_FIFO `priority` for the calling thread (the HTTP server's event loop), where permitted and
+    only while the loop itself runs real time at SCHED_FIFO, kept below the loop's and the embedded
+    robot's priorities; returns what to restore, or None.
+
+    Called after the loop's and the robot's threads exist (they set their own priorities); threads
+    this one starts later inherit it (the task recorder's, asyncio.to_thread's workers), all light."""
+    th = getattr(system.loop, "_thread", None)
+    loop_prio = system.settings.realtime_priority
+    if priority is None or loop_prio is None or system.lockstep or th is None or not th.realtime_set:
+        return None
+    priority = min(priority, loop_prio - 11)      # below the robot's thread (loop_prio - 10)
+    if priority < 1:
+        return None
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, PermissionError, OSError):
+        return None
+    return old
+
+
+def _restore_thread_sched(old: tuple[int, int]) -> None:
+    try:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
+    except (AttributeError, PermissionError, OSError):
+        pass
+
+ESTOP_LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
+
+
+class Histogram:
+    """A Prometheus-style histogram (upper bounds, count, sum); observe() from one thread."""
+
+    def __init__(self, bounds: tuple[float, ...]):
+        self.bounds = tuple(sorted(bounds))
+        self.counts = [0] * len(self.bounds)
+        self.count = 0
+        self.sum = 0.0
+
+    def observe(self, v: float) -> None:
+        self.count += 1
+        self.sum += v
+        for i, b in enumerate(self.bounds):
+            if v <= b:
+                self.counts[i] += 1
+                break
+
+    def cumulative(self) -> list[tuple[float, int]]:
+        out, n = [], 0
+        for b, c in zip(self.bounds, self.counts):
+            n += c
+            out.append((b, n))
+        return out
 
 
 def _finite(x) -> float | None:
