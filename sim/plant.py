@@ -112,7 +112,11 @@ class Plant:
             velocity_window_steps=max(1, round(sc.velocity_window_s / self.timestep)),
             torque_noise_std=sc.torque_noise_std_nm, rng=self._rng_torque)
 
-        # Base drive state: commands, the tracks' speeds (rate-limited), odometry.
+        # Base drive: per-substep speed steps and traction limits; state: commands, the tracks'
+        # speeds (rate-limited), odometry.
+        b, pc = robot.base, scenario.plant
+        self._base_limits = (b.max_accel * self.timestep, b.max_yaw_accel * self.timestep,
+                             pc.traction_force_n, pc.traction_torque_nm)
         self._cmd_v = self._cmd_w = 0.0
         self._track_v = self._track_w = 0.0
         self._meas_v = self._meas_w = 0.0
@@ -271,11 +275,12 @@ class Plant:
         no lateral motion); at a limit the force saturates and the anchor is
         dragged along (the tracks slip, the odometry does not know).
         """
-        b, pc, dt = self.robot.base, self.scenario.plant, self.timestep
+        dt = self.timestep
+        dv_max, dw_max, F, T = self._base_limits
         dv = self._cmd_v - self._track_v
-        self._track_v += min(max(dv, -b.max_accel * dt), b.max_accel * dt)
+        self._track_v += min(max(dv, -dv_max), dv_max)
         dw = self._cmd_w - self._track_w
-        self._track_w += min(max(dw, -b.max_yaw_accel * dt), b.max_yaw_accel * dt)
+        self._track_w += min(max(dw, -dw_max), dw_max)
         ref = self._base_ref
         ref[2] += self._track_w * dt
         ref[0] += self._track_v * math.cos(ref[2]) * dt
@@ -290,7 +295,6 @@ class Plant:
         e_long = ex * c + ey * s
         e_lat = -ex * s + ey * c
         e_yaw = ref[2] - yaw
-        F, T = pc.traction_force_n, pc.traction_torque_nm
         # anti-windup: the anchor never pulls harder than the traction limit
         lim, lim_w = F / BASE_KP, T / BASE_KPW
         e_long_c = min(max(e_long, -lim), lim)
