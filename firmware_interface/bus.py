@@ -24,6 +24,7 @@ from firmware_interface.bus_load import FrameSpec, LoadReport, cycle_load, requi
 from firmware_interface.codec import Codec, UnknownFrame
 from firmware_interface.filters import install_node_filters, node_of
 from firmware_interface.protocol import FrameError, NODE_SHIFT
+from firmware_interface.unix_datagram_bus import INTERFACE_NAME, register as register_unix_datagram
 from firmware_interface.types import (
     BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, Fault, GripperAction, JointCommand, JointFeedback,
     JointStatus, Mode, ModeAck, NodeCounters, ParamStatus, ParamValue,
@@ -50,9 +51,10 @@ class BusConfig(BaseModel):
     @field_validator("interface")
     @classmethod
     def _known_interface(cls, v: str) -> str:
-        from can.interfaces import VALID_INTERFACES
-        if v not in VALID_INTERFACES:
-            raise ValueError(f"unknown python-can interface {v!r}; one of {sorted(VALID_INTERFACES)}")
+        from can.interfaces import BACKENDS, VALID_INTERFACES
+        known = VALID_INTERFACES | {INTERFACE_NAME} | set(BACKENDS)
+        if v not in known:
+            raise ValueError(f"unknown python-can interface {v!r}; one of {sorted(known)}")
         return v
 
 
@@ -61,14 +63,21 @@ def make_bus(config: BusConfig, **overrides: Any) -> can.BusABC:
     kwargs: dict[str, Any] = {"interface": config.interface, "channel": config.channel}
     if config.fd:
         kwargs["fd"] = True
-    if config.interface not in ("virtual", "socketcan"):
-        # socketcan's bitrate is the kernel's (ip link); virtual has none.
+    if config.interface == INTERFACE_NAME:
+        register_unix_datagram()        # known even where the package's entry point is not installed
+    if config.interface not in ("virtual", "socketcan", INTERFACE_NAME):
+        # socketcan's bitrate is the kernel's (ip link); virtual and unixdgram have none.
         kwargs["bitrate"] = config.bitrate
         if config.fd:
             kwargs["data_bitrate"] = config.data_bitrate
     kwargs.update(config.options)
     kwargs.update(overrides)
     try:
+        if config.interface == INTERFACE_NAME and INTERFACE_NAME not in can.util.VALID_INTERFACES:
+            # python-can checks names against a set frozen at import (entry points included): without
+            # the installed entry point, open the class directly, with the same keyword arguments.
+            from firmware_interface.unix_datagram_bus import UnixDatagramBus
+            return UnixDatagramBus(**{k: v for k, v in kwargs.items() if k != "interface"})
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         raise BusConfigError(
