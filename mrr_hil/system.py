@@ -1,8 +1,10 @@
 """The whole host on one bus: bus owner, hardware interface, control loop, and
 (optionally) the emulated robot in the same process.
 
-    sim="realtime": python-can's virtual bus (or vcan) with the emulated robot
-                    pacing itself by the wall clock; the loop paced in real time.
+    sim="realtime": the emulated robot in a process of its own (sim.robot_process), pacing
+                    itself by the wall clock, over vcan0 where it is up, else over the
+                    Unix-domain datagram bus (firmware_interface.unix_datagram_bus); the
+                    host's bus is the same transport; the loop paced in real time.
     sim="lockstep": the emulated robot advances one period per SYNC; the loop
                     runs free, as fast as the plant answers (tests, sweeps).
     sim="none":     whatever is on the bus: `mrr-hil sim` elsewhere, or the robot.
@@ -10,7 +12,8 @@
 from __future__ import annotations
 
 import enum
-import math
+import itertools
+import os
 import threading
 import time
 from pathlib import Path
@@ -33,6 +36,29 @@ BASE_WATCHDOG_S = 0.1  # ... unless that would starve its command watchdog
 def base_divider(rate_hz: float) -> int:
     """Every how many cycles the base is commanded: at most 10, and at least 4 commands per watchdog period."""
     return max(1, min(BASE_DIVIDER, int(rate_hz * BASE_WATCHDOG_S / 4)))
+
+
+def vcan0_up() -> bool:
+    try:
+        return int(Path("/sys/class/net/vcan0/flags").read_text(), 16) & 0x1 == 1   # IFF_UP
+    except (OSError, ValueError):
+        return False
+
+
+_robot_channels = itertools.count()
+
+
+def robot_bus_config(bus: BusConfig, transport: str = "auto") -> BusConfig:
+    """The bus between the host and the robot's own process: python-can's virtual bus cannot leave the
+    process, so it becomes vcan0 (where it is up) or a private Unix-domain datagram channel; any other
+    interface (socketcan, unixdgram, ...) already crosses processes and is kept."""
+    if bus.interface != "virtual":
+        return bus
+    if transport == "vcan" or (transport == "auto" and vcan0_up()):
+        return bus.model_copy(update={"interface": "socketcan", "channel": "vcan0"})
+    from firmware_interface.unix_datagram_bus import INTERFACE_NAME
+    channel = f"{bus.channel}-{os.getpid()}-{next(_robot_channels)}"
+    return bus.model_copy(update={"interface": INTERFACE_NAME, "channel": channel})
 
 
 class SimMode(str, enum.Enum):
@@ -58,6 +84,10 @@ class SystemSettings(BaseModel):
     feedback_timeout_s: float = Field(0.25, gt=0, le=60, description="lockstep: wall time to wait for feedback")
     realtime_priority: int | None = Field(None, ge=11, le=98, description="SCHED_FIFO priority of the loop's "
                                           "thread where permitted (the embedded emulator's: 10 less)")
+    robot_transport: Literal["auto", "vcan", "unix"] = Field(
+        "auto", description="sim=realtime with an in-process bus (virtual): the bus between the host and the "
+                            "robot's process; auto: vcan0 where it is up, else the Unix-domain datagram bus")
+    robot_cpus: list[int] | None = Field(None, description="sim=realtime: CPUs the robot's process is pinned to")
 
 
 class System:
@@ -74,10 +104,13 @@ class System:
         self.plant = None
         self.emulator = None
         self.scenario = None
+        self.robot_process = None
         self._buses = []
         lockstep = s.sim is SimMode.LOCKSTEP if s.host_clock == "auto" else s.host_clock == "lockstep"
         self._lockstep = lockstep
-        if s.sim is not SimMode.NONE:
+        if s.sim is SimMode.REALTIME:
+            s = self._prepare_robot_process(scenario)      # replaces settings.bus by the cross-process one
+        elif s.sim is not SimMode.NONE:
             self._build_sim(scenario)
         host_bus = make_bus(s.bus)
         self._buses.append(host_bus)
@@ -90,13 +123,8 @@ class System:
         if s.realtime_priority is not None and not lockstep:
             # (a free-running lockstep loop at SCHED_FIFO would take a whole core from everything else)
             loop_update["realtime_priority"] = s.realtime_priority
-        if s.sim is SimMode.REALTIME:
-            # The emulated modules share this interpreter and its CPU: a scheduling stall of their
-            # thread is not a dead module.  Feedback may pause up to the modules' own watchdog,
-            # which still protects the (emulated) robot; a real robot (sim none) keeps the tight limit.
-            watchdog_cycles = math.ceil(s.watchdog_s * s.rate_hz)
-            loop_update["stale_feedback_cycles"] = max(base_cfg.loop.stale_feedback_cycles, watchdog_cycles)
-            loop_update["stale_base_cycles"] = max(base_cfg.loop.stale_base_cycles, watchdog_cycles)
+        # (sim=realtime: the robot is its own process, as separate as real modules: the real robot's
+        # staleness limits hold for it too.)
         loop_cfg = base_cfg.loop.model_copy(update=loop_update)
         cfg = base_cfg.model_copy(update={"loop": loop_cfg})
         self.loop = ControlLoop(self.hardware, self.robot, cfg)
@@ -119,11 +147,39 @@ class System:
         self.emulator = Emulator(sim_bus, self.codec, self.robot, self.plant, clock,
                                  watchdog_timeout=s.watchdog_s, base_feedback_divider=self.base_divider)
 
+    # The emulated robot in real time: its own process (sim.robot_process) --------------
+    def _prepare_robot_process(self, scenario) -> SystemSettings:
+        from sim.robot_process import RobotProcess
+        from sim.scenario import load_scenario
+        s = self.settings
+        self.scenario = scenario if scenario is not None else load_scenario(s.scenario)
+        bus = robot_bus_config(s.bus, s.robot_transport)
+        self.settings = s = s.model_copy(update={"bus": bus})
+        prio = None if s.realtime_priority is None else s.realtime_priority - 10
+        self.robot_process = RobotProcess(bus, self.robot, self.scenario, watchdog_s=s.watchdog_s,
+                                          base_divider=self.base_divider, realtime_priority=prio,
+                                          cpus=s.robot_cpus)
+        return s
+
+    def robot_status(self) -> dict[str, Any] | None:
+        """sim=realtime: the robot process' ground truth and figures (door angle, lag); None otherwise."""
+        rp = self.robot_process
+        if rp is None:
+            return None
+        try:
+            return {"pid": rp.pid, "alive": rp.alive, **rp.truth()}
+        except Exception as exc:   # reported, not raised: a probe of a simulator
+            return {"pid": rp.pid, "alive": rp.alive, "error": str(exc)}
+
     @property
     def lockstep(self) -> bool:
         return self._lockstep
 
     def start(self) -> "System":
+        if self.robot_process is not None:
+            from sim.robot_process import RemotePlant
+            self.robot_process.start()         # returns once its nodes are on the bus
+            self.plant = RemotePlant(self.robot_process)
         if self.emulator is not None:
             # Below the loop, above everything else: its feedback is what the loop waits for.
             prio = self.settings.realtime_priority
@@ -138,6 +194,8 @@ class System:
         self.loop.stop()
         if self.emulator is not None:
             self.emulator.stop()
+        if self.robot_process is not None:
+            self.robot_process.stop()
         for b in self._buses:
             try:
                 b.shutdown()

@@ -12,10 +12,30 @@ def _stale_limits(channel: str, sim: SimMode) -> tuple[int, int]:
         system.stop()
 
 
-def test_an_embedded_realtime_robot_may_pause_up_to_its_watchdog(virtual_channel):
-    # Sharing the interpreter, the emulated modules' thread can stall for a few cycles:
-    # the host waits up to their 50 ms watchdog (25 cycles at 500 Hz) before calling them stale.
-    assert _stale_limits(virtual_channel, SimMode.REALTIME) == (25, 25)
+def test_a_realtime_robot_in_its_own_process_has_the_real_robots_staleness_limits(virtual_channel):
+    # The emulated robot no longer shares the host's interpreter: no widened limits for it.
+    assert _stale_limits(virtual_channel, SimMode.REALTIME) == (5, 25)
+
+
+def test_the_realtime_robot_gets_a_bus_that_crosses_processes(virtual_channel):
+    system = System(SystemSettings(sim=SimMode.REALTIME, bus=BusConfig(channel=virtual_channel),
+                                   robot_transport="unix"))
+    try:
+        assert system.settings.bus.interface == "unixdgram"
+        assert system.settings.bus.channel.startswith(virtual_channel)
+        assert system.robot_process is not None and not system.robot_process.alive   # spawned by start()
+        assert system.emulator is None
+    finally:
+        system.stop()
+
+
+def test_the_lockstep_robot_stays_in_process(virtual_channel):
+    system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=virtual_channel)))
+    try:
+        assert system.settings.bus.interface == "virtual" and system.robot_process is None
+        assert system.emulator is not None
+    finally:
+        system.stop()
 
 
 def test_a_real_robot_keeps_the_tight_staleness_limit(virtual_channel):

@@ -1,0 +1,293 @@
+"""The emulated robot in real time as a process of its own, started and stopped by the host.
+
+Real modules are separate hardware: their physics never waits for the host's
+thread.  So in real time the plant and the module firmware (sim.emulator)
+run in a child process with its own interpreter and GIL, on a bus that
+crosses processes (vcan0 where the kernel has it, else the Unix-domain
+datagram bus of firmware_interface.unix_datagram_bus); the host only sees
+frames, as it would with the real robot.
+
+    proc = RobotProcess(bus_config, robot, scenario, watchdog_s=0.05, base_divider=10,
+                        realtime_priority=40).start()       # returns once the nodes are up
+    proc.observe_knob()      # ground truth for the host's "vision", from the child's plant
+    proc.truth()             # the door's true angle and the emulator's figures
+    proc.stop()
+
+Life: the child is `python -m sim.robot_process FD` (a fresh interpreter: no
+forked locks or threads of the host's, and unlike multiprocessing's spawn it
+never re-runs the host's __main__), talking over one end of a socketpair
+(multiprocessing.connection framing: pickled tuples).  It dies with its
+parent three ways: PR_SET_PDEATHSIG (Linux), the control socket reaching
+EOF, and a check that its parent's pid is still its parent.  `stop()` asks it
+to stop, then waits, then terminates, then kills.
+
+Side channel: requests on the pipe are answered on the emulator's own thread
+(as a probe, after the next SYNC), so they never race the plant's stepping;
+if no SYNC comes within 0.2 s (the host's loop is not running) they are
+answered from the pipe's thread instead.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+READY_TIMEOUT_S = 60.0
+REQUEST_TIMEOUT_S = 2.0
+
+
+def _die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+class _Requests:
+    """Requests from the host, answered on the emulator's thread after a SYNC (a probe)."""
+
+    def __init__(self, emu):
+        self.emu = emu
+        self._lock = threading.Lock()
+        self._pending: list[tuple[str, threading.Event, list]] = []
+
+    def answer(self, kind: str) -> Any:
+        emu, plant = self.emu, self.emu.plant
+        if kind == "observe_knob":
+            return [float(x) for x in plant.observe_knob()]
+        if kind == "truth":
+            t = plant.truth
+            return {"door_angle_rad": float(t.door_angle), "sim_time_s": float(plant.time),
+                    "grasped": bool(plant.grasped), "knob_turned": bool(plant.knob_turned),
+                    "stats": asdict(emu.stats), "last_error": emu.last_error, "realtime_set": emu.realtime_set,
+                    "pid": os.getpid()}
+        raise ValueError(f"unknown request {kind!r}")
+
+    def probe(self, _plant) -> None:
+        if not self._pending:
+            return
+        with self._lock:
+            pending, self._pending = self._pending, []
+        for kind, done, out in pending:
+            try:
+                out.append(("ok", self.answer(kind)))
+            except Exception as exc:       # answered, never raised into the emulator
+                out.append(("error", repr(exc)))
+            done.set()
+
+    def ask(self, kind: str) -> tuple[str, Any]:
+        done, out = threading.Event(), []
+        with self._lock:
+            self._pending.append((kind, done, out))
+        if not done.wait(0.2):
+            with self._lock:
+                mine = [p for p in self._pending if p[1] is done]
+                self._pending = [p for p in self._pending if p[1] is not done]
+            if mine:        # no SYNC came: the plant is not being stepped by a host; answer here
+                try:
+                    return "ok", self.answer(kind)
+                except Exception as exc:
+                    return "error", repr(exc)
+            done.wait(1.0)
+        return out[0] if out else ("error", "no answer")
+
+
+def _child(conn) -> None:
+    """The robot process: build the plant and nodes, serve the bus, answer the pipe until told to stop."""
+    _die_with_parent()
+    parent = os.getppid()
+    if not conn.poll(10.0):
+        return
+    params = conn.recv()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C goes to the host, which stops us
+    from firmware_interface.bus import BusConfig, make_bus
+    from firmware_interface.codec import Codec
+    from mrr_hil.robot_description import RobotDescription
+    from sim.emulator import Clock, Emulator
+    from sim.plant import Plant
+    from sim.scenario import Scenario
+
+    bus = emu = None
+    try:
+        robot = RobotDescription.model_validate_json(params["robot"])
+        scenario = Scenario.model_validate_json(params["scenario"])
+        plant = Plant(robot, scenario)
+        cfg = BusConfig.model_validate(params["bus"])
+        bus = make_bus(cfg)
+        codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id, fd=cfg.fd)
+        emu = Emulator(bus, codec, robot, plant, Clock.REALTIME, watchdog_timeout=params["watchdog_s"],
+                       base_feedback_divider=params["base_divider"])
+        req = _Requests(emu)
+        emu.probes.append(req.probe)
+        cpus = params.get("cpus")
+        if cpus:
+            try:
+                os.sched_setaffinity(0, set(cpus))
+            except (AttributeError, OSError):
+                pass
+        emu.start(realtime_priority=params.get("realtime_priority"))
+        deadline = time.monotonic() + 5.0
+        while emu._thread is not None and params.get("realtime_priority") is not None and not emu.realtime_set \
+                and time.monotonic() < deadline and emu._thread.is_alive() and emu.stats.steps == 0:
+            time.sleep(0.001)
+        conn.send(("ready", {"pid": os.getpid(), "realtime_set": emu.realtime_set, "bus": cfg.model_dump(),
+                             "channel_info": str(getattr(bus, "channel_info", bus))}))
+    except BaseException as exc:
+        try:
+            conn.send(("failed", repr(exc)))
+        finally:
+            if bus is not None:
+                bus.shutdown()
+        return
+    try:
+        while True:
+            if not conn.poll(0.25):
+                if os.getppid() != parent:
+                    break           # orphaned (PDEATHSIG unavailable): the host is gone
+                continue
+            try:
+                kind = conn.recv()
+            except (EOFError, OSError):
+                break               # the host closed the pipe or died
+            if kind == "stop":
+                break
+            conn.send(req.ask(kind))
+    finally:
+        emu.stop()
+        stats = asdict(emu.stats)
+        bus.shutdown()
+        try:
+            conn.send(("stopped", {"stats": stats, "last_error": emu.last_error}))
+        except (OSError, ValueError):
+            pass
+
+
+class RobotProcessError(RuntimeError):
+    pass
+
+
+class RobotProcess:
+    """Host-side handle of the emulated robot's process (see the module's doc)."""
+
+    def __init__(self, bus: Any, robot: Any, scenario: Any, *, watchdog_s: float = 0.05, base_divider: int = 10,
+                 realtime_priority: int | None = None, cpus: list[int] | None = None):
+        self.params = {"bus": bus.model_dump(mode="json"), "robot": robot.model_dump_json(),
+                       "scenario": scenario.model_dump_json(), "watchdog_s": watchdog_s,
+                       "base_divider": base_divider, "realtime_priority": realtime_priority, "cpus": cpus}
+        self._proc = None
+        self._conn = None
+        self._lock = threading.Lock()
+        self.info: dict[str, Any] = {}
+        self.final: dict[str, Any] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def start(self, timeout: float = READY_TIMEOUT_S) -> "RobotProcess":
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)   # this checkout, first (it may not be installed)
+        env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-m", "sim.robot_process", str(theirs.fileno())],
+                                          pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL,
+                                          start_new_session=False)
+        finally:
+            theirs.close()
+        self._conn = parent_conn = Connection(ours.detach())
+        parent_conn.send(self.params)
+        if not parent_conn.poll(timeout):
+            self.stop()
+            raise RobotProcessError(f"the emulated robot's process did not come up within {timeout:g} s")
+        try:
+            kind, data = parent_conn.recv()
+        except (EOFError, OSError):
+            code = self._proc.wait(2.0) if self._proc is not None else None
+            self.stop()
+            raise RobotProcessError(f"the emulated robot's process died at start (exit code {code})")
+        if kind != "ready":
+            self.stop()
+            raise RobotProcessError(f"the emulated robot could not start: {data}")
+        self.info = data
+        return self
+
+    def request(self, kind: str, timeout: float = REQUEST_TIMEOUT_S) -> Any:
+        with self._lock:
+            if self._conn is None or not self.alive:
+                raise RobotProcessError("the emulated robot's process is not running")
+            self._conn.send(kind)
+            if not self._conn.poll(timeout):
+                raise RobotProcessError(f"the emulated robot did not answer {kind!r} within {timeout:g} s")
+            status, value = self._conn.recv()
+        if status != "ok":
+            raise RobotProcessError(f"the emulated robot could not answer {kind!r}: {value}")
+        return value
+
+    def observe_knob(self) -> list[float]:
+        return self.request("observe_knob")
+
+    def truth(self) -> dict[str, Any]:
+        return self.request("truth")
+
+    def stop(self, timeout: float = 3.0) -> None:
+        p, conn = self._proc, self._conn
+        if p is None:
+            return
+        with self._lock:
+            try:
+                if conn is not None and p.poll() is None:
+                    conn.send("stop")
+                    end = time.monotonic() + timeout
+                    while time.monotonic() < end and conn.poll(max(0.0, end - time.monotonic())):
+                        kind, data = conn.recv()
+                        if kind == "stopped":
+                            self.final = data
+                            break
+            except (OSError, EOFError, ValueError):
+                pass
+            for action, wait in ((None, timeout), (p.terminate, 1.0), (p.kill, 1.0)):
+                if action is not None:
+                    action()
+                try:
+                    p.wait(wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            if conn is not None:
+                conn.close()
+            self._proc = self._conn = None
+
+
+class RemotePlant:
+    """What the host's side reads of `system.plant` in real time, answered by the robot's process."""
+
+    def __init__(self, proc: RobotProcess):
+        self._proc = proc
+
+    def observe_knob(self):
+        import numpy as np
+        return np.asarray(self._proc.observe_knob(), float)
+
+    def truth(self) -> dict[str, Any]:
+        return self._proc.truth()
+
+
+if __name__ == "__main__":
+    _child(Connection(int(sys.argv[1])))
