@@ -34,6 +34,7 @@ the bus).
 """
 from __future__ import annotations
 
+import ctypes
 import errno
 import os
 import secrets
@@ -122,6 +123,34 @@ def unpack_frame(buf: bytes, channel: str | None = None, timestamp: float | None
                    dlc=n, data=b"" if rtr else buf[8:8 + n], channel=channel, is_rx=True, check=False)
 
 
+class _NoGilIO:
+    """Non-blocking send/recv through libc with the GIL kept (ctypes.PyDLL).
+
+    Python's socket methods release the GIL around every system call, even one
+    that cannot block.  A control loop sending and draining ~15 frames a cycle
+    then hands the GIL to any other busy Python thread ~15 times a cycle, and
+    waits up to the switch interval (or much longer on a loaded machine) to get
+    it back each time: cycles of 2 ms took up to 75 ms.  A non-blocking call
+    takes microseconds, so these keep the GIL; only waiting (select) releases it.
+    """
+
+    def __init__(self):
+        libc = ctypes.PyDLL(None, use_errno=True)
+        self.send = libc.send
+        self.send.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int)
+        self.send.restype = ctypes.c_ssize_t
+        self.recv = libc.recv
+        self.recv.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+        self.recv.restype = ctypes.c_ssize_t
+
+
+try:
+    _IO: _NoGilIO | None = _NoGilIO()
+except (OSError, AttributeError):      # no libc to call: the socket module's calls instead
+    _IO = None
+_MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -167,6 +196,7 @@ class UnixDatagramBus(can.BusABC):
         self._prune_dead()
         self._sock.setblocking(False)
         self._fileno = self._sock.fileno()
+        self._rxbuf = ctypes.create_string_buffer(CANFD_MTU + 1)
         self._peers: dict[str, socket.socket] = {}     # name -> connected socket
         self._dir_mtime = -1
         self._next_scan = 0.0
@@ -266,9 +296,15 @@ class UnixDatagramBus(can.BusABC):
         self._rescan()
         wait = self.send_timeout if timeout is None else timeout
         congested = self._congested
+        io = _IO
         for name, s in list(self._peers.items()):
             try:
-                s.send(frame)
+                if io is not None:
+                    if io.send(s.fileno(), frame, len(frame), _MSG_DONTWAIT) < 0:
+                        e = ctypes.get_errno()
+                        raise (BlockingIOError if e in (errno.EAGAIN, errno.EWOULDBLOCK) else OSError)(e, os.strerror(e))
+                else:
+                    s.send(frame)
                 if congested and name in congested:
                     congested.discard(name)
             except BlockingIOError:
@@ -309,7 +345,16 @@ class UnixDatagramBus(can.BusABC):
                     return msg, True
                 continue
             try:
-                buf = self._sock.recv(CANFD_MTU + 1)
+                if _IO is not None:
+                    n = _IO.recv(self._fileno, self._rxbuf, CANFD_MTU + 1, _MSG_DONTWAIT)
+                    if n < 0:
+                        e = ctypes.get_errno()
+                        if e in (errno.EAGAIN, errno.EWOULDBLOCK):
+                            raise BlockingIOError(e, os.strerror(e))
+                        raise OSError(e, os.strerror(e))
+                    buf = self._rxbuf.raw[:n]
+                else:
+                    buf = self._sock.recv(CANFD_MTU + 1)
             except BlockingIOError:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
