@@ -48,6 +48,20 @@ def vcan0_up() -> bool:
 _robot_channels = itertools.count()
 
 
+def _split_cpus(robot_cpus: list[int] | None, pin: bool) -> tuple[list[int] | None, set[int] | None]:
+    """(the robot process' CPUs, the loop thread's CPUs): apart where there are two or more CPUs."""
+    try:
+        mine = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return robot_cpus, None
+    if robot_cpus is None:
+        if not pin or len(mine) < 2:
+            return None, None
+        robot_cpus = [mine[-1]]
+    rest = set(mine) - set(robot_cpus)
+    return list(robot_cpus), (rest or None)
+
+
 def robot_bus_config(bus: BusConfig, transport: str = "auto") -> BusConfig:
     """The bus between the host and the robot's own process: python-can's virtual bus cannot leave the
     process, so it becomes vcan0 (where it is up) or a private Unix-domain datagram channel; any other
@@ -87,7 +101,12 @@ class SystemSettings(BaseModel):
     robot_transport: Literal["auto", "vcan", "unix"] = Field(
         "auto", description="sim=realtime with an in-process bus (virtual): the bus between the host and the "
                             "robot's process; auto: vcan0 where it is up, else the Unix-domain datagram bus")
-    robot_cpus: list[int] | None = Field(None, description="sim=realtime: CPUs the robot's process is pinned to")
+    robot_cpus: list[int] | None = Field(None, description="sim=realtime: CPUs the robot's process is pinned to "
+                                         "(default: the last CPU, the loop's thread on the others, where there "
+                                         "are two or more and pin_robot)")
+    pin_robot: bool = Field(True, description="sim=realtime: keep the robot's process and the loop's thread on "
+                                              "different CPUs (two SCHED_FIFO threads on one CPU trip the "
+                                              "kernel's RT throttling, which stalls both for tens of ms)")
 
 
 class System:
@@ -105,6 +124,7 @@ class System:
         self.emulator = None
         self.scenario = None
         self.robot_process = None
+        self._loop_cpus: set[int] | None = None
         self._buses = []
         lockstep = s.sim is SimMode.LOCKSTEP if s.host_clock == "auto" else s.host_clock == "lockstep"
         self._lockstep = lockstep
@@ -156,10 +176,19 @@ class System:
         bus = robot_bus_config(s.bus, s.robot_transport)
         self.settings = s = s.model_copy(update={"bus": bus})
         prio = None if s.realtime_priority is None else s.realtime_priority - 10
+        robot_cpus, self._loop_cpus = _split_cpus(s.robot_cpus, s.pin_robot)
         self.robot_process = RobotProcess(bus, self.robot, self.scenario, watchdog_s=s.watchdog_s,
                                           base_divider=self.base_divider, realtime_priority=prio,
-                                          cpus=s.robot_cpus)
+                                          cpus=robot_cpus)
         return s
+
+    def _pin_loop_thread(self) -> None:
+        tid = getattr(getattr(self.loop, "_thread", None), "native_id", None)
+        if tid and self._loop_cpus:
+            try:
+                os.sched_setaffinity(tid, self._loop_cpus)
+            except (AttributeError, OSError):
+                pass
 
     def robot_status(self) -> dict[str, Any] | None:
         """sim=realtime: the robot process' ground truth and figures (door angle, lag); None otherwise."""
@@ -186,6 +215,8 @@ class System:
             prio = None if prio is None or self.settings.sim is not SimMode.REALTIME else prio - 10
             self.emulator.start(realtime_priority=prio)
         self.loop.start()
+        if self.robot_process is not None:
+            self._pin_loop_thread()
         self.started_at = time.time()
         return self
 

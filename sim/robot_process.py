@@ -54,6 +54,16 @@ def _die_with_parent() -> None:
         pass
 
 
+def lock_memory() -> bool:
+    """mlockall(MCL_CURRENT | MCL_FUTURE) where permitted: a real-time process must not wait for the
+    kernel to page its code (libmujoco, numpy) back in after reclaim."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.mlockall(1 | 2) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 class _Requests:
     """Requests from the host, answered on the emulator's thread after a SYNC (a probe)."""
 
@@ -137,12 +147,13 @@ def _child(conn) -> None:
                 os.sched_setaffinity(0, set(cpus))
             except (AttributeError, OSError):
                 pass
+        locked = lock_memory() if params.get("realtime_priority") is not None else False
         emu.start(realtime_priority=params.get("realtime_priority"))
         deadline = time.monotonic() + 5.0
         while emu._thread is not None and params.get("realtime_priority") is not None and not emu.realtime_set \
                 and time.monotonic() < deadline and emu._thread.is_alive() and emu.stats.steps == 0:
             time.sleep(0.001)
-        conn.send(("ready", {"pid": os.getpid(), "realtime_set": emu.realtime_set, "bus": cfg.model_dump(),
+        conn.send(("ready", {"pid": os.getpid(), "realtime_set": emu.realtime_set, "memory_locked": locked, "bus": cfg.model_dump(),
                              "channel_info": str(getattr(bus, "channel_info", bus))}))
     except BaseException as exc:
         try:
