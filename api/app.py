@@ -10,7 +10,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 
 from api.errors import install_error_handlers
-from api.routes import joints, safety, status, tasks
+from api.routes import joints, safety, sim, status, tasks
 from api import telemetry
 
 DESCRIPTION = """
@@ -42,7 +42,8 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
     app = FastAPI(title="mrr-hil", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
                   openapi_tags=[{"name": "tasks", "description": "motion tasks (one at a time)"},
                                 {"name": "safety", "description": "e-stop"},
-                                {"name": "joints"}, {"name": "status"}, {"name": "telemetry"}])
+                                {"name": "joints"}, {"name": "status"}, {"name": "telemetry"},
+                                {"name": "sim", "description": "the emulated robot's world"}])
     app.state.service = service
     install_error_handlers(app)
     # The e-stop first: matched before anything else.
@@ -51,11 +52,12 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
     app.include_router(joints.router)
     app.include_router(status.router)
     app.include_router(telemetry.router)
+    app.include_router(sim.router)
 
     @app.get("/", include_in_schema=False)
     async def index(request: Request):
         return {"service": "mrr-hil", "docs": "/docs", "openapi": "/openapi.json",
                 "endpoints": ["/tasks", "/tasks/open-door", "/joints", "/bus", "/health", "/metrics",
-                              "/telemetry", "/estop", "/estop/reset"]}
+                              "/telemetry", "/estop", "/estop/reset", "/sim/reset"]}
 
     return app

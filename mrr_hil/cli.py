@@ -99,6 +99,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: bad settings: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if settings.realtime_priority is not None:
+        _raise_nice(SERVE_NICE)
     try:
         service = Service(settings)
     except Exception as exc:
@@ -126,6 +128,23 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: {exc}", file=sys.stderr)
         return 1
     return 0 if server.started else 1
+
+
+SERVE_NICE = -10
+
+
+def _raise_nice(nice: int) -> bool:
+    """Run the service's ordinary threads (HTTP, task, the robot's process) at a higher CFS weight where
+    permitted.  The control loop's thread is SCHED_FIFO, but it needs the GIL: when the thread holding it
+    (the HTTP server's, the task's) is a nice-0 thread on a machine busy with other work, the loop waited
+    for it 60-200 ms (module watchdogs tripped); at nice -10 such a thread gets the CPU back at once.
+    Threads and processes started after this inherit it."""
+    import os
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0) + nice))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
 
 
 def _bus_load(args: argparse.Namespace) -> int:

@@ -93,6 +93,7 @@ class Service:
         self._manual_ops = 0
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
+        self.last_task: dict[str, Any] | None = None    # the last motion task's loop timing (and sim truth)
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -118,6 +119,31 @@ class Service:
         if self.system is not None:
             await asyncio.to_thread(self.system.stop)
         self.store.close()
+
+    async def reset_sim(self) -> dict[str, Any]:
+        """The emulated robot's world back to its scenario's start: a fresh System (bus, loop, robot) in
+        place of the old one.  Refused with a real robot, while a task runs, and while the e-stop is latched."""
+        sys_ = self._sys()
+        if sys_.settings.sim.value == "none":
+            raise Conflict("there is no emulated robot to reset (sim none)", error="no simulator")
+        if self.tasks.active is not None:
+            raise TaskBusy(f"task {self.tasks.active.id} is running; cancel it or wait for it first")
+        if sys_.estop_latched:
+            raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); POST /estop/reset first",
+                           error="e-stop latched")
+        self.started_at = None                      # NotReady to everyone while the systems swap
+        if self._sampler is not None:
+            self._sampler.cancel()
+            self._sampler = None
+        try:
+            await asyncio.to_thread(sys_.stop)
+            self.system = System(self.settings.system_settings())
+            await asyncio.to_thread(self.system.start)
+        finally:
+            self.started_at = time.time()
+            self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
+        return {"reset": True, "sim": self.system.settings.sim.value,
+                "bus": f"{self.system.settings.bus.interface}:{self.system.settings.bus.channel}"}
 
     def _sys(self) -> System:
         if self.system is None or self.started_at is None:
@@ -146,7 +172,15 @@ class Service:
     async def _open_door(self, task: Task, on_progress) -> Any:
         from mrr_hil.sequence import OpenDoorRequest, open_door
         req = OpenDoorRequest.model_validate(task.request)
-        return await open_door(self._sys(), req, on_progress)
+        sys_ = self._sys()
+        st = sys_.loop.stats
+        c0, o0, m0, w0 = st.cycles, st.overruns, st.missed, time.monotonic()
+        try:
+            return await open_door(sys_, req, on_progress)
+        finally:
+            # The loop's timing over this task's cycles alone, and the simulator's truth (GET /health).
+            self.last_task = {"id": task.id, "loop": _loop_window(st, c0, o0, m0, time.monotonic() - w0),
+                              "robot": await asyncio.to_thread(sys_.robot_status)}
 
     def _make_recorder(self, task: Task) -> TaskRecorder:
         sys_ = self._sys()
@@ -308,6 +342,8 @@ class Service:
             "nodes_dead": dead, "active_task": None if a is None else {"id": a.id, "url": f"/tasks/{a.id}",
                                                                         "status": a.status.value, "phase": a.phase},
             "interrupted_at_start": self.interrupted_at_start,
+            "robot_process": None if sys_.robot_process is None else sys_.robot_status(),
+            "last_task": self.last_task,
         })
 
     def metrics(self) -> str:
@@ -379,6 +415,18 @@ class Service:
 
 
 _FAULTS = [f for f in Fault if f]
+
+
+def _loop_window(stats, c0: int, o0: int, m0: int, wall_s: float) -> dict[str, Any]:
+    """Lateness percentiles (us) over cycles c0.. of the loop's ring buffer, and the overruns since."""
+    import numpy as np
+    c1 = stats.cycles
+    n = min(c1 - c0, stats.window)
+    late = stats._late[np.arange(c1 - n, c1) % stats.window] * 1e6 if n > 0 else np.zeros(0)
+    q = (lambda p: float(np.percentile(late, p))) if n else (lambda p: math.nan)
+    return _clean({"cycles": c1 - c0, "rate_hz": (c1 - c0) / wall_s if wall_s > 0 else None,
+                   "lateness_us": {"p50": q(50), "p99": q(99), "max": float(late.max()) if n else None},
+                   "overruns": stats.overruns - o0, "missed_deadlines": stats.missed - m0})
 
 
 def _finite(x) -> float | None:
