@@ -13,10 +13,13 @@ then for N seconds paced by plain asyncio.sleep on a default event loop
 thread (same cycle body, same absolute deadlines); with --variants, other
 configurations too, all round-robin in --rounds segments so they see the
 same load.  Hardware: `fake` (default) is an in-memory stand-in;
-`virtual` is the real thing -- CanHardware over a BusOwner on python-can's
-virtual bus with the emulated robot (sim.emulator, realtime clock, MuJoCo
-plant) in its own thread (not the default: at 1 kHz the two need more than
-one interpreter's GIL); `fake+emu` is the stand-in plus the emulator running
+`virtual` is the real thing as the service runs it -- CanHardware over a
+BusOwner with the emulated robot (sim.emulator, realtime clock, MuJoCo plant)
+in a process of its own (sim.robot_process), over vcan0 where it is up, else
+the Unix-domain datagram bus, pinned to another CPU than the loop's thread, so
+the CPU per cycle is the host's alone; `virtual-inproc` is the old set-up, the
+robot on a thread of this process over python-can's virtual bus (one GIL for
+both); `fake+emu` is the stand-in plus the emulator running
 idle (what its share of the GIL costs the loop).  Reported: wake-up lateness
 p50/p99/max, overruns, compute and CPU time (time.thread_time) per cycle,
 GC collections, the longest feedback gap, the emulator's real-time factor
@@ -90,10 +93,79 @@ class FakeHardware:
         self.modes[joint] = mode
 
 
+class RobotProcessHardware(CanHardware):
+    """The real thing as `mrr-hil serve` runs it in real time: the host's CanHardware over a BusOwner
+    on a bus that crosses processes (vcan0 where it is up, else the Unix-domain datagram bus), and
+    the emulated robot in a process of its own (sim.robot_process: SCHED_FIFO 40 where permitted,
+    pinned away from the loop's thread).  The loop's CPU per cycle is then the host's alone.
+    `close()` stops the robot and the bus."""
+
+    def __init__(self, robot: RobotDescription, rate_hz: float):
+        from firmware_interface.bus import BusConfig, BusOwner, make_bus
+        from firmware_interface.codec import Codec
+        from mrr_hil.system import _split_cpus, robot_bus_config
+        from sim.robot_process import RobotProcess
+        from sim.scenario import load_scenario
+
+        bus = robot_bus_config(BusConfig(channel=f"mrr-bench-{os.getpid()}-{next(_CHANNELS)}"))
+        codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id)
+        self.host_bus = make_bus(bus)
+        self.transport = f"{bus.interface}:{bus.channel}"
+        robot_cpus, self.loop_cpus = _split_cpus(None, True)
+        # The modules' command watchdog at 0.5 s, as for the in-process robot: timing is measured here.
+        self.robot_process = RobotProcess(bus, robot, load_scenario(), watchdog_s=WATCHDOG_S,
+                                          realtime_priority=EMULATOR_PRIORITY, cpus=robot_cpus).start()
+        self.emulator = None
+        super().__init__(BusOwner(self.host_bus, codec), 1.0 / rate_hz)
+        self._prev: list = [None] * self.n_joints
+        self.age = 0
+        self.max_feedback_age = 0
+        self._wall0 = time.perf_counter()
+        self._sim0 = self.robot_process.truth()["sim_time_s"]
+        self._cpu0 = process_cpu_seconds(self.robot_process.pid)
+        self.emulator_fifo = self.robot_process.info.get("realtime_set")
+
+    async def read(self) -> HardwareState:
+        state = await super().read()
+        fresh = [r.feedback for r in state.joints]
+        if all(f is not p for f, p in zip(fresh, self._prev)):
+            self.age = 0
+        else:
+            self.age += 1
+            self.max_feedback_age = max(self.max_feedback_age, self.age)
+        self._prev = fresh
+        return state
+
+    def emulator_figures(self) -> dict:
+        wall = time.perf_counter() - self._wall0
+        t = self.robot_process.truth()
+        cpu = process_cpu_seconds(self.robot_process.pid) - self._cpu0
+        return {"real_time_factor": round((t["sim_time_s"] - self._sim0) / wall, 3) if wall > 0 else None,
+                "max_lag_ms": round(t["stats"]["max_lag_s"] * 1e3, 1),
+                "cpu_share": round(cpu / wall, 3) if wall > 0 and cpu == cpu else None,
+                "last_error": t["last_error"], "transport": self.transport,
+                "host_bus_overflows": getattr(self.host_bus, "rx_overflows", None)}
+
+    def close(self) -> None:
+        self.robot_process.stop()
+        self.host_bus.shutdown()
+
+
+def process_cpu_seconds(pid: int | None) -> float:
+    """CPU time of a whole process (Linux /proc, 10 ms resolution)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, TypeError):
+        return float("nan")
+
+
 class VirtualHardware(CanHardware):
-    """The real thing on python-can's in-process 'virtual' bus: the host's CanHardware over a
-    BusOwner, and the emulated robot (sim.emulator, firmware in front of the MuJoCo plant,
-    Clock.REALTIME) answering from its own thread.  `close()` stops the emulator and the buses."""
+    """The old in-process set-up (`--hardware virtual-inproc`), for comparison: python-can's virtual
+    bus, the host's CanHardware over a BusOwner, and the emulated robot (sim.emulator, firmware in
+    front of the MuJoCo plant, Clock.REALTIME) answering from a thread of this process, sharing its
+    GIL.  `close()` stops the emulator and the buses."""
 
     def __init__(self, robot: RobotDescription, rate_hz: float):
         import can
@@ -215,7 +287,7 @@ WATCHDOG_S = 0.5
 
 
 def make_virtual_hardware(robot: RobotDescription, rate_hz: float):
-    return VirtualHardware(robot, rate_hz)
+    return RobotProcessHardware(robot, rate_hz)
 
 
 def make_hardware(kind: str, robot: RobotDescription, rate_hz: float):
@@ -223,6 +295,8 @@ def make_hardware(kind: str, robot: RobotDescription, rate_hz: float):
         return FakeHardware(robot, 1.0 / rate_hz)
     if kind == "virtual":
         return make_virtual_hardware(robot, rate_hz)
+    if kind == "virtual-inproc":
+        return VirtualHardware(robot, rate_hz)
     if kind == "fake+emu":
         return FakeWithEmulator(robot, 1.0 / rate_hz)
     raise SystemExit(f"unknown --hardware {kind!r}")
@@ -318,6 +392,8 @@ def run_once(robot, rate_hz: float, seconds: float, hardware: str, plain: bool, 
     watch = GcWatch()
     try:
         thread.run(loop.run)
+        if getattr(hw, "loop_cpus", None) and thread.native_id:
+            os.sched_setaffinity(thread.native_id, hw.loop_cpus)    # apart from the robot's process
         goals_a = {0: 0.6, 1: 0.8, 2: -0.9, 3: 0.4, 4: -0.5}
         goals_b = {0: -0.4, 1: 0.3, 2: -0.3, 3: -0.3, 4: 0.5}
         safe_stop = None
@@ -524,9 +600,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     # Not virtual by default: in one interpreter the emulated robot and the loop need more than
     # the GIL has at 1 kHz (the plant falls behind real time and the joints fault within seconds).
-    ap.add_argument("--hardware", choices=["fake", "virtual", "fake+emu"], default="fake",
+    ap.add_argument("--hardware", choices=["fake", "virtual", "virtual-inproc", "fake+emu"], default="fake",
                     help="fake: an in-memory stand-in, the loop's own cost (default); virtual: CanHardware + "
-                         "the emulated robot on python-can's virtual bus; fake+emu: fake, with the "
+                         "the emulated robot in its own process (vcan0 or the unixdgram bus); virtual-inproc: "
+                         "the robot on a thread of this process (virtual bus); fake+emu: fake, with the "
                          "emulator running idle in its own thread (what its GIL share costs the loop)")
     ap.add_argument("--spin-us", type=float, default=LoopConfig().spin_us)
     ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY,

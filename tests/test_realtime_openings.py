@@ -1,0 +1,26 @@
+"""One opening in real time through the HTTP API, the service as `make run` starts it and the emulated
+robot in its own process (bench/realtime_openings.py; `--n 5` at both rates is the full figure)."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_realtime_openings", Path(__file__).resolve().parent.parent / "bench" / "realtime_openings.py")
+_bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_bench)
+run_mode = _bench.run_mode
+
+pytestmark = pytest.mark.timeout(400)
+
+
+def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_trip():
+    out = run_mode("500", 1, verbose=False)
+    assert out.get("error") is None, out
+    assert out["bus"].startswith(("unixdgram:", "socketcan:vcan0")), out["bus"]
+    (o,) = out["openings"]
+    assert not o["module_faults"] and not o["stale_trip"], o
+    assert o["outcome"] == "succeeded", o
+    assert o["door_true_deg"] is not None and abs(o["door_true_deg"] - 90.0) < 5.0, o
