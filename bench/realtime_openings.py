@@ -137,7 +137,7 @@ def one_opening(client, url: str, timeout: float = 300.0) -> dict:
         "id": tid, "outcome": task.get("status", "timeout"), "message": msg, "duration_s": round(duration, 1),
         "door_true_deg": None if true_angle is None else round(true_angle * 180 / 3.141592653589793, 2),
         "door_host_deg": task.get("door_angle_deg"),
-        "lateness_us": loop.get("lateness_us"), "overruns": loop.get("overruns"),
+        "lateness_us": loop.get("lateness_us"), "compute_us": loop.get("compute_us"), "overruns": loop.get("overruns"),
         "missed_deadlines": loop.get("missed_deadlines"), "cycles": loop.get("cycles"), "rate_hz": loop.get("rate_hz"),
         "module_faults": faults, "stale_trip": "stale" in (safe + " " + msg).lower(), "safe_stop_reason": safe or None,
         "robot_max_lag_ms": None if "max_lag_s" not in stats else round(stats["max_lag_s"] * 1e3, 2),
@@ -188,6 +188,7 @@ def _line(o: dict) -> str:
     return (f"{o.get('outcome'):9s} {o.get('duration_s', 0):5.1f} s  door true {o.get('door_true_deg')} deg "
             f"(host {None if o.get('door_host_deg') is None else round(o['door_host_deg'], 1)})  "
             f"lateness p50/p99/max {f(lat.get('p50'))}/{f(lat.get('p99'))}/{f(lat.get('max'))} us  "
+            f"compute p99/max {f((o.get('compute_us') or {}).get('p99'))}/{f((o.get('compute_us') or {}).get('max'))} us  "
             f"overruns {o.get('overruns')}  faults {o.get('module_faults') or 'none'}  "
             f"stale {'YES' if o.get('stale_trip') else 'no'}  robot lag max {o.get('robot_max_lag_ms')} ms"
             + (f"  | {o['message']}" if o.get("outcome") != "succeeded" and o.get("message") else ""))

@@ -104,6 +104,10 @@ class Service:
 
     async def start(self) -> "Service":
         self.interrupted_at_start = self.tasks.recover()
+        # The task's modules (scipy.optimize among them) before the loop runs: importing an extension
+        # module holds the GIL for its whole load, and the first opening's import of them kept the
+        # loop's thread from its cycles for 130 ms (every module's watchdog tripped).
+        import mrr_hil.sequence  # noqa: F401
         self.build()
         self.system.start()
         self.started_at = time.time()
@@ -422,10 +426,13 @@ def _loop_window(stats, c0: int, o0: int, m0: int, wall_s: float) -> dict[str, A
     import numpy as np
     c1 = stats.cycles
     n = min(c1 - c0, stats.window)
-    late = stats._late[np.arange(c1 - n, c1) % stats.window] * 1e6 if n > 0 else np.zeros(0)
-    q = (lambda p: float(np.percentile(late, p))) if n else (lambda p: math.nan)
+    idx = np.arange(c1 - n, c1) % stats.window
+    late = stats._late[idx] * 1e6 if n > 0 else np.zeros(0)
+    comp = stats._comp[idx] * 1e6 if n > 0 else np.zeros(0)
+    q = (lambda a, p: float(np.percentile(a, p))) if n else (lambda a, p: math.nan)
     return _clean({"cycles": c1 - c0, "rate_hz": (c1 - c0) / wall_s if wall_s > 0 else None,
-                   "lateness_us": {"p50": q(50), "p99": q(99), "max": float(late.max()) if n else None},
+                   "lateness_us": {"p50": q(late, 50), "p99": q(late, 99), "max": float(late.max()) if n else None},
+                   "compute_us": {"p50": q(comp, 50), "p99": q(comp, 99), "max": float(comp.max()) if n else None},
                    "overruns": stats.overruns - o0, "missed_deadlines": stats.missed - m0})
 
 
