@@ -34,7 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     for name, help_, desc in (
             ("serve", "run the HTTP service (API + control loop + emulated robot by default)",
              "Run the service: the HTTP API on HOST:PORT, the control loop, and (unless --sim none) the emulated "
-             "robot in the same process.  Every option can also come from the environment (MRR_HIL_BUS, "
+             "robot (realtime: in a process of its own, over vcan0 where it is up, else the unixdgram bus; "
+             "lockstep: in this process).  Every option can also come from the environment (MRR_HIL_BUS, "
              "MRR_HIL_PORT, ...) or a TOML config file (--config / MRR_HIL_CONFIG); the command line wins, then "
              "the environment, then the file.  Default: python-can's virtual bus, the emulated robot in real "
              "time, 127.0.0.1:8000."),

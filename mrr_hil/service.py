@@ -131,6 +131,8 @@ class Service:
         if sys_.settings.sim.value == "none":
             raise Conflict("there is no emulated robot to reset (sim none)", error="no simulator")
         if self.tasks.active is not None:
+            await self.tasks.wait_idle(5.0)     # a task that just ended may still be making the robot safe
+        if self.tasks.active is not None:
             raise TaskBusy(f"task {self.tasks.active.id} is running; cancel it or wait for it first")
         if sys_.estop_latched:
             raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); POST /estop/reset first",

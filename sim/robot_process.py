@@ -29,6 +29,7 @@ answered from the pipe's thread instead.
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
 import signal
 import socket
@@ -71,6 +72,8 @@ class _Requests:
         self.emu = emu
         self._lock = threading.Lock()
         self._pending: list[tuple[str, threading.Event, list]] = []
+        self._last_sync = None
+        self.gaps: list[tuple[float, float]] = []     # (wall time, s between two SYNCs) over 10 ms, the last 50
 
     def answer(self, kind: str) -> Any:
         emu, plant = self.emu, self.emu.plant
@@ -81,10 +84,15 @@ class _Requests:
             return {"door_angle_rad": float(t.door_angle), "sim_time_s": float(plant.time),
                     "grasped": bool(plant.grasped), "knob_turned": bool(plant.knob_turned),
                     "stats": asdict(emu.stats), "last_error": emu.last_error, "realtime_set": emu.realtime_set,
+                    "sync_gaps": list(self.gaps),
                     "pid": os.getpid()}
         raise ValueError(f"unknown request {kind!r}")
 
     def probe(self, _plant) -> None:
+        now = time.time()
+        if self._last_sync is not None and now - self._last_sync > 0.01:
+            self.gaps = [*self.gaps[-49:], (round(now, 3), round(now - self._last_sync, 4))]
+        self._last_sync = now
         if not self._pending:
             return
         with self._lock:
@@ -148,6 +156,11 @@ def _child(conn) -> None:
             except (AttributeError, OSError):
                 pass
         locked = lock_memory() if params.get("realtime_priority") is not None else False
+        # Everything built so far (MuJoCo's bindings, the plant, numpy, pydantic) out of the collector's
+        # way: without this a full collection stalled the robot for ~50 ms now and then (feedback went
+        # stale, the modules' watchdogs tripped); with it, collections scan only what is new.
+        gc.collect()
+        gc.freeze()
         emu.start(realtime_priority=params.get("realtime_priority"))
         deadline = time.monotonic() + 5.0
         while emu._thread is not None and params.get("realtime_priority") is not None and not emu.realtime_set \

@@ -1,0 +1,77 @@
+"""The emulated robot in real time as a process of its own (sim.robot_process, System sim=realtime)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from firmware_interface.bus import BusConfig
+from mrr_hil.system import SimMode, System, SystemSettings
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _gone(pid: int, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        try:        # a zombie child of ours counts as gone
+            if os.waitpid(pid, os.WNOHANG)[0] == pid:
+                return True
+        except ChildProcessError:
+            pass
+        time.sleep(0.05)
+    return False
+
+
+def test_the_realtime_system_runs_its_robot_in_another_process_and_stops_it(virtual_channel):
+    system = System(SystemSettings(sim=SimMode.REALTIME, bus=BusConfig(channel=virtual_channel),
+                                   robot_transport="unix"))
+    system.start()
+    try:
+        rp = system.robot_process
+        assert rp.alive and rp.pid != os.getpid()
+        knob = system.plant.observe_knob()            # the task's "vision", answered by the robot's process
+        assert knob.shape == (3,) and np.all(np.isfinite(knob)) and 0.5 < knob[2] < 1.5
+        end = time.monotonic() + 5.0
+        while max(system.loop.snapshot().feedback_age) > 2 or system.owner.base.status is None:
+            assert time.monotonic() < end, "no feedback from the robot's process"
+            time.sleep(0.05)
+        st = system.robot_status()
+        assert st["alive"] and st["door_angle_rad"] == 0.0 and st["stats"]["syncs"] > 0
+        pid = rp.pid
+    finally:
+        system.stop()
+    assert _gone(pid)
+    assert rp.final is not None and rp.final["stats"]["syncs"] > 0
+
+
+HOST = textwrap.dedent("""
+    import sys, time
+    from firmware_interface.bus import BusConfig
+    from mrr_hil.system import System, SystemSettings
+    s = System(SystemSettings(bus=BusConfig(channel=sys.argv[1]), robot_transport="unix")).start()
+    print(s.robot_process.pid, flush=True)
+    time.sleep(60)
+""")
+
+
+def test_the_robot_dies_with_its_host(virtual_channel):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    host = subprocess.Popen([sys.executable, "-c", HOST, virtual_channel], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        robot = int(host.stdout.readline())
+        os.kill(host.pid, signal.SIGKILL)            # no clean stop: the robot must notice by itself
+        host.wait(5)
+        assert _gone(robot)
+    finally:
+        host.kill()
