@@ -4,7 +4,9 @@
     .venv/bin/python bench/api.py --seconds 5 --rate 100 --json
 
 The service runs in this process as it does in production: uvicorn on 127.0.0.1 (a free port), the
-control loop on its thread at its rate, the emulated robot in real time on python-can's virtual bus.
+control loop on its thread at its rate, the emulated robot in real time in a process of its own
+(sim.robot_process, over vcan0 or the unixdgram bus; the README's table predates that: the robot then
+shared this process' GIL).
 A separate process (so its own Python work does not compete for this process' GIL) sends
 GET /joints at a steady rate from --concurrency keep-alive connections, bounded by --seconds and
 --max-requests, loopback only.  Reported side by side: the loop's wake-up lateness (p50/p99/max),
