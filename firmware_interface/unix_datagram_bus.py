@@ -161,6 +161,32 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _prune_root(root: Path, keep: Path) -> None:
+    """Other channels' folders whose members all died (killed processes leave their sockets): removed."""
+    try:
+        channels = [root / c for c in os.listdir(root)]
+    except OSError:
+        return
+    for d in channels:
+        if d == keep or not d.is_dir():
+            continue
+        try:
+            names = os.listdir(d)
+            if all(_pid_of(n) is not None and not _pid_alive(_pid_of(n)) for n in names):
+                for n in names:
+                    os.unlink(d / n)
+                d.rmdir()
+        except OSError:
+            continue        # someone joined meanwhile, or not ours to remove
+
+
+def _pid_of(name: str) -> int | None:
+    try:
+        return int(name.split(".", 1)[0])
+    except ValueError:
+        return None
+
+
 class UnixDatagramBus(can.BusABC):
     """CAN between processes of one machine over Unix-domain datagram sockets (see the module's doc)."""
 
@@ -194,6 +220,7 @@ class UnixDatagramBus(can.BusABC):
             self._sock.close()
             raise can.CanInitializationError(f"cannot bind {self.path}: {exc}") from exc
         self._prune_dead()
+        _prune_root(self.directory.parent, keep=self.directory)
         self._sock.setblocking(False)
         self._fileno = self._sock.fileno()
         self._rxbuf = ctypes.create_string_buffer(CANFD_MTU + 1)

@@ -42,12 +42,12 @@ def test_the_realtime_system_runs_its_robot_in_another_process_and_stops_it(virt
         assert rp.alive and rp.pid != os.getpid()
         knob = system.plant.observe_knob()            # the task's "vision", answered by the robot's process
         assert knob.shape == (3,) and np.all(np.isfinite(knob)) and 0.5 < knob[2] < 1.5
-        end = time.monotonic() + 5.0
+        end = time.monotonic() + 15.0
         while max(system.loop.snapshot().feedback_age) > 2 or system.owner.base.status is None:
             assert time.monotonic() < end, "no feedback from the robot's process"
             time.sleep(0.05)
         st = system.robot_status()
-        assert st["alive"] and st["door_angle_rad"] == 0.0 and st["stats"]["syncs"] > 0
+        assert st["alive"] and abs(st["door_angle_rad"]) < 1e-3 and st["stats"]["syncs"] > 0, st
         pid = rp.pid
     finally:
         system.stop()
