@@ -5,7 +5,7 @@
 
 The service runs in this process as it does in production: uvicorn on 127.0.0.1 (a free port, the
 service's arrival-stamping HTTP protocol), the control loop on its thread at its rate, the emulated
-robot in real time on python-can's virtual bus.  Separate processes (so their Python work does not
+robot in real time in a process of its own (sim.robot_process, over vcan0 or the unixdgram bus).  Separate processes (so their Python work does not
 compete for this process' GIL), loopback only, every loop bounded in count and time:
 
 - the load: GET /joints at a steady --rate from --concurrency keep-alive connections, bounded by

@@ -34,7 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     for name, help_, desc in (
             ("serve", "run the HTTP service (API + control loop + emulated robot by default)",
              "Run the service: the HTTP API on HOST:PORT, the control loop, and (unless --sim none) the emulated "
-             "robot in the same process.  Every option can also come from the environment (MRR_HIL_BUS, "
+             "robot (realtime: in a process of its own, over vcan0 where it is up, else the unixdgram bus; "
+             "lockstep: in this process).  Every option can also come from the environment (MRR_HIL_BUS, "
              "MRR_HIL_PORT, ...) or a TOML config file (--config / MRR_HIL_CONFIG); the command line wins, then "
              "the environment, then the file.  Default: python-can's virtual bus, the emulated robot in real "
              "time, 127.0.0.1:8000."),
@@ -104,6 +105,8 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: bad settings: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if settings.realtime_priority is not None:
+        _raise_nice(SERVE_NICE)
     try:
         service = Service(settings)
     except Exception as exc:
@@ -131,6 +134,23 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: {exc}", file=sys.stderr)
         return 1
     return 0 if server.started else 1
+
+
+SERVE_NICE = -10
+
+
+def _raise_nice(nice: int) -> bool:
+    """Run the service's ordinary threads (HTTP, task, the robot's process) at a higher CFS weight where
+    permitted.  The control loop's thread is SCHED_FIFO, but it needs the GIL: when the thread holding it
+    (the HTTP server's, the task's) is a nice-0 thread on a machine busy with other work, the loop waited
+    for it 60-200 ms (module watchdogs tripped); at nice -10 such a thread gets the CPU back at once.
+    Threads and processes started after this inherit it."""
+    import os
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(nice, os.getpriority(os.PRIO_PROCESS, 0) + nice))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
 
 
 def _bus_load(args: argparse.Namespace) -> int:

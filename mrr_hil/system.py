@@ -1,8 +1,10 @@
 """The whole host on one bus: bus owner, hardware interface, control loop, and
 (optionally) the emulated robot in the same process.
 
-    sim="realtime": python-can's virtual bus (or vcan) with the emulated robot
-                    pacing itself by the wall clock; the loop paced in real time.
+    sim="realtime": the emulated robot in a process of its own (sim.robot_process), pacing
+                    itself by the wall clock, over vcan0 where it is up, else over the
+                    Unix-domain datagram bus (firmware_interface.unix_datagram_bus); the
+                    host's bus is the same transport; the loop paced in real time.
     sim="lockstep": the emulated robot advances one period per SYNC; the loop
                     runs free, as fast as the plant answers (tests, sweeps).  On the
                     default (virtual) bus the robot answers on the host's own thread
@@ -16,7 +18,8 @@ from __future__ import annotations
 import asyncio
 import enum
 import gc
-import math
+import itertools
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -54,6 +57,43 @@ class EstopStamp:
     latched_now: bool           # False: the e-stop was already latched (a repeat)
 
 
+def vcan0_up() -> bool:
+    try:
+        return int(Path("/sys/class/net/vcan0/flags").read_text(), 16) & 0x1 == 1   # IFF_UP
+    except (OSError, ValueError):
+        return False
+
+
+_robot_channels = itertools.count()
+
+
+def _split_cpus(robot_cpus: list[int] | None, pin: bool) -> tuple[list[int] | None, set[int] | None]:
+    """(the robot process' CPUs, the loop thread's CPUs): apart where there are two or more CPUs."""
+    try:
+        mine = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return robot_cpus, None
+    if robot_cpus is None:
+        if not pin or len(mine) < 2:
+            return None, None
+        robot_cpus = [mine[-1]]
+    rest = set(mine) - set(robot_cpus)
+    return list(robot_cpus), (rest or None)
+
+
+def robot_bus_config(bus: BusConfig, transport: str = "auto") -> BusConfig:
+    """The bus between the host and the robot's own process: python-can's virtual bus cannot leave the
+    process, so it becomes vcan0 (where it is up) or a private Unix-domain datagram channel; any other
+    interface (socketcan, unixdgram, ...) already crosses processes and is kept."""
+    if bus.interface != "virtual":
+        return bus
+    if transport == "vcan" or (transport == "auto" and vcan0_up()):
+        return bus.model_copy(update={"interface": "socketcan", "channel": "vcan0"})
+    from firmware_interface.unix_datagram_bus import INTERFACE_NAME
+    channel = f"{bus.channel}-{os.getpid()}-{next(_robot_channels)}"
+    return bus.model_copy(update={"interface": INTERFACE_NAME, "channel": channel})
+
+
 class SimMode(str, enum.Enum):
     REALTIME = "realtime"
     LOCKSTEP = "lockstep"
@@ -77,6 +117,15 @@ class SystemSettings(BaseModel):
     feedback_timeout_s: float = Field(0.25, gt=0, le=60, description="lockstep: wall time to wait for feedback")
     realtime_priority: int | None = Field(None, ge=11, le=98, description="SCHED_FIFO priority of the loop's "
                                           "thread where permitted (the embedded emulator's: 10 less)")
+    robot_transport: Literal["auto", "vcan", "unix"] = Field(
+        "auto", description="sim=realtime with an in-process bus (virtual): the bus between the host and the "
+                            "robot's process; auto: vcan0 where it is up, else the Unix-domain datagram bus")
+    robot_cpus: list[int] | None = Field(None, description="sim=realtime: CPUs the robot's process is pinned to "
+                                         "(default: the last CPU, the loop's thread on the others, where there "
+                                         "are two or more and pin_robot)")
+    pin_robot: bool = Field(True, description="sim=realtime: keep the robot's process and the loop's thread on "
+                                              "different CPUs (two SCHED_FIFO threads on one CPU trip the "
+                                              "kernel's RT throttling, which stalls both for tens of ms)")
 
 
 class System:
@@ -93,12 +142,16 @@ class System:
         self.plant = None
         self.emulator = None
         self.scenario = None
+        self.robot_process = None
+        self._loop_cpus: set[int] | None = None
         self._buses = []
         lockstep = s.sim is SimMode.LOCKSTEP if s.host_clock == "auto" else s.host_clock == "lockstep"
         self._lockstep = lockstep
         # Lockstep with the robot in this process: no thread hand-off per cycle (see the docstring).
         self._inprocess = lockstep and s.sim is SimMode.LOCKSTEP and s.bus.interface == "virtual"
-        if s.sim is not SimMode.NONE:
+        if s.sim is SimMode.REALTIME:
+            s = self._prepare_robot_process(scenario)      # replaces settings.bus by the cross-process one
+        elif s.sim is not SimMode.NONE:
             self._build_sim(scenario)
         host_bus = self._open_bus()
         self._buses.append(host_bus)
@@ -111,13 +164,8 @@ class System:
         if s.realtime_priority is not None and not lockstep:
             # (a free-running lockstep loop at SCHED_FIFO would take a whole core from everything else)
             loop_update["realtime_priority"] = s.realtime_priority
-        if s.sim is SimMode.REALTIME:
-            # The emulated modules share this interpreter and its CPU: a scheduling stall of their
-            # thread is not a dead module.  Feedback may pause up to the modules' own watchdog,
-            # which still protects the (emulated) robot; a real robot (sim none) keeps the tight limit.
-            watchdog_cycles = math.ceil(s.watchdog_s * s.rate_hz)
-            loop_update["stale_feedback_cycles"] = max(base_cfg.loop.stale_feedback_cycles, watchdog_cycles)
-            loop_update["stale_base_cycles"] = max(base_cfg.loop.stale_base_cycles, watchdog_cycles)
+        # (sim=realtime: the robot is its own process, as separate as real modules: the real robot's
+        # staleness limits hold for it too.)
         loop_cfg = base_cfg.loop.model_copy(update=loop_update)
         cfg = base_cfg.model_copy(update={"loop": loop_cfg})
         self.loop = ControlLoop(self.hardware, self.robot, cfg)
@@ -146,11 +194,48 @@ class System:
             return InProcessBus(self.settings.bus.channel, fd=self.settings.bus.fd)
         return make_bus(self.settings.bus)
 
+    # The emulated robot in real time: its own process (sim.robot_process) --------------
+    def _prepare_robot_process(self, scenario) -> SystemSettings:
+        from sim.robot_process import RobotProcess
+        from sim.scenario import load_scenario
+        s = self.settings
+        self.scenario = scenario if scenario is not None else load_scenario(s.scenario)
+        bus = robot_bus_config(s.bus, s.robot_transport)
+        self.settings = s = s.model_copy(update={"bus": bus})
+        prio = None if s.realtime_priority is None else s.realtime_priority - 10
+        robot_cpus, self._loop_cpus = _split_cpus(s.robot_cpus, s.pin_robot)
+        self.robot_process = RobotProcess(bus, self.robot, self.scenario, watchdog_s=s.watchdog_s,
+                                          base_divider=self.base_divider, realtime_priority=prio,
+                                          cpus=robot_cpus)
+        return s
+
+    def _pin_loop_thread(self) -> None:
+        tid = getattr(getattr(self.loop, "_thread", None), "native_id", None)
+        if tid and self._loop_cpus:
+            try:
+                os.sched_setaffinity(tid, self._loop_cpus)
+            except (AttributeError, OSError):
+                pass
+
+    def robot_status(self) -> dict[str, Any] | None:
+        """sim=realtime: the robot process' ground truth and figures (door angle, lag); None otherwise."""
+        rp = self.robot_process
+        if rp is None:
+            return None
+        try:
+            return {"pid": rp.pid, "alive": rp.alive, **rp.truth()}
+        except Exception as exc:   # reported, not raised: a probe of a simulator
+            return {"pid": rp.pid, "alive": rp.alive, "error": str(exc)}
+
     @property
     def lockstep(self) -> bool:
         return self._lockstep
 
     def _start_robot(self) -> None:
+        if self.robot_process is not None:
+            from sim.robot_process import RemotePlant
+            self.robot_process.start()         # returns once its nodes are on the bus
+            self.plant = RemotePlant(self.robot_process)
         if self.emulator is not None and not self.emulator.attach():
             # Below the loop, above everything else: its feedback is what the loop waits for.
             prio = self.settings.realtime_priority
@@ -183,6 +268,8 @@ class System:
     def start(self) -> "System":
         self._start_robot()
         self.loop.start()
+        if self.robot_process is not None:
+            self._pin_loop_thread()
         self.started_at = time.time()
         return self
 
@@ -194,6 +281,8 @@ class System:
     def _stop_robot(self) -> None:
         if self.emulator is not None:
             self.emulator.stop()
+        if self.robot_process is not None:
+            self.robot_process.stop()
         for b in self._buses:
             try:
                 b.shutdown()
