@@ -130,6 +130,9 @@ class Plant:
         self._weld_ref: tuple[np.ndarray, np.ndarray] | None = None
         self._closer = (scenario.door.closer_preload, scenario.door.closer_stiffness)
 
+        imp, pc = S.GRASP_IMPEDANCE, scenario.plant
+        self._grasp_solref_per_a = (-pc.grasp_stiffness * (1 - imp) / imp**2, -pc.grasp_damping * (1 - imp) / imp)
+        self._eq_solref = m.eq_solref
         # Views of the arrays the substep touches (each attribute access builds a new one).
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
@@ -409,16 +412,15 @@ class Plant:
         translational rows makes the grasp a spring-damper of the scenario's physical
         stiffness, whatever the arm's configuration.  Re-done at every plant step.
         """
-        d, m = self.data, self.model
         row = self._grasp_row()
         if row is None:
             return
-        diag = d.efc_diagA
+        diag = self.data.efc_diagA
         a = (float(diag[row]) + float(diag[row + 1]) + float(diag[row + 2])) / 3.0
-        imp = S.GRASP_IMPEDANCE
-        pc = self.scenario.plant
-        m.eq_solref[self._grasp_eq, 0] = -pc.grasp_stiffness * (1 - imp) * a / imp**2
-        m.eq_solref[self._grasp_eq, 1] = -pc.grasp_damping * (1 - imp) * a / imp
+        k_per_a, b_per_a = self._grasp_solref_per_a
+        solref = self._eq_solref
+        solref[self._grasp_eq, 0] = k_per_a * a
+        solref[self._grasp_eq, 1] = b_per_a * a
 
     def _grasp_row(self) -> int | None:
         """The grasp weld's first constraint row: equality rows come first, in equality order."""
