@@ -26,6 +26,7 @@ from firmware_interface.types import (
 
 ENABLED_MODES = frozenset({Mode.PASSIVE, Mode.ACTIVE, Mode.POST_ACTIVE})
 OVER_VELOCITY_FACTOR = 1.5
+_NO_REPLY: list = []          # shared, never appended to: what most frames are answered with
 HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
 HOMING_TIMEOUT = 30.0         # s
 
@@ -194,10 +195,16 @@ class JointFirmware(_Node):
         self._last_position = 0.0
         self._reaction_damped = False
         self._feedback_layout = codec.protocol.joint["FEEDBACK"]
+        self._feedback_range = {name: (sig.minimum, sig.maximum)
+                                for name, sig in self._feedback_layout.by_name.items()}
 
     # Frames in ---------------------------------------------------------------
     def receive(self, d: Decoded, now: float) -> list[can.Message]:
         """Handle one decoded frame addressed to this node or broadcast; return the replies."""
+        p = d.payload
+        if type(p) is JointCommand and d.node == self.node:     # the cycle's frame: straight to it
+            self._on_command(p, now)
+            return _NO_REPLY
         common = self._common(d, now)
         if common is not None:
             return common
@@ -378,11 +385,11 @@ class JointFirmware(_Node):
         return [self.codec.feedback(self.node, fb)]
 
     def _saturate(self, signal: str, value: float) -> float:
-        sig = self._feedback_layout.by_name[signal]
+        lo, hi = self._feedback_range[signal]
         if value != value:          # NaN from a broken sensor: report the fault, send a neutral value
             self._trip(Fault.ENCODER)
             return 0.0
-        return min(max(value, sig.minimum), sig.maximum)
+        return min(max(value, lo), hi)
 
     def status(self) -> JointStatus:
         return JointStatus(self.state, self.mode, self.faults, self.brake, self.homed, self.heartbeat_counter,
