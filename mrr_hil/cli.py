@@ -6,8 +6,20 @@ import sys
 from pathlib import Path
 
 
-def _parser() -> argparse.ArgumentParser:
-    from sim import command as sim_command
+COMMANDS = ("sim", "open-door", "bus-load", "serve", "run")
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The sub-command named in argv (the first word that is one), or None."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
+def _parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; given `command`, only that sub-command's arguments are built, so its heavy
+    imports are the only ones made (`mrr-hil sim` does not import the open-door task and SciPy:
+    seconds in the slow vcan guest, where the tests start it as a process)."""
+    def wanted(name: str) -> bool:
+        return command is None or command == name
 
     p = argparse.ArgumentParser(prog="mrr-hil", description=(
         "Hardware-in-the-loop service for the MRR door-opening robot: CAN joint modules "
@@ -15,14 +27,17 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     s = sub.add_parser("sim", help="run the emulated robot (MuJoCo plant + module firmware) on a CAN bus",
                        description="Run the emulated robot: one CAN node per joint module and one for the base.")
-    sim_command.add_arguments(s)
-    s.set_defaults(func=sim_command.main)
-    from mrr_hil import open_door_command
+    if wanted("sim"):
+        from sim import command as sim_command
+        sim_command.add_arguments(s)
+        s.set_defaults(func=sim_command.main)
     o = sub.add_parser("open-door", help="open the door in lockstep simulation through the bus",
                        description="Run the open-door task on the emulated robot (lockstep, through the CAN "
                                    "protocol on python-can's virtual bus) and report what the plant measured.")
-    open_door_command.add_arguments(o)
-    o.set_defaults(func=open_door_command.main)
+    if wanted("open-door"):
+        from mrr_hil import open_door_command
+        open_door_command.add_arguments(o)
+        o.set_defaults(func=open_door_command.main)
     b = sub.add_parser("bus-load", help="worst-case bus load of the control cycle at a rate",
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
     b.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
@@ -143,7 +158,7 @@ def _bus_load(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = _parser(_command_of(sys.argv[1:] if argv is None else argv)).parse_args(argv)
     return int(args.func(args) or 0)
 
 
