@@ -208,13 +208,20 @@ def boot_and_test(kernel: guest_image.Kernel, initrd: Path, results_root: Path, 
 
 
 def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[str]) -> int:
-    python = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
-    cmd = pytest_cmd(python, extra)
-    (results / "job.sh").write_text(shlex.join(cmd) + "\n")
+    cmd = pytest_cmd(guest_python(), extra)
+    (results / "job.sh").write_text(f"export PYTHONPATH={shlex.quote(guest_pythonpath())}\n"
+                                    + shlex.join(cmd) + "\n")
     timeout = int(os.environ.get("MRR_HIL_VCAN_TIMEOUT", "2400"))
     append = " ".join([
         "console=ttyS0", "panic=-1", "quiet", "loglevel=3",
+        # Under TCG the guest kernel would pick the HPET (every clock read an emulated MMIO access,
+        # and Python reads the clock in every lockstep wait) and turn on its CPU-bug mitigations
+        # (costly at each kernel entry under emulation). Measured in the guest: clock reads 3.9 ->
+        # 1.5 us, a CAN raw send+recv 146 -> 51 us, a pure-Python loop 2.8 -> 1.4 us per iteration,
+        # importing numpy 7.7 -> 2.7 s. The guest runs only this checkout's tests, off any network.
+        "clocksource=tsc", "tsc=reliable", "mitigations=off",
         f"mrr_stage2={STAGE2}", f"mrr_repo={REPO}", f"mrr_results={results}",
+        *os.environ.get("MRR_HIL_VCAN_KERNEL_ARGS", "").split(),
     ])
     qemu = [
         "timeout", "-k", "10", str(timeout),
@@ -263,6 +270,38 @@ def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[s
     return report_rc(rc, "QEMU guest")
 
 
+BYTECODE_DIRS = ("mrr_hil", "sim", "firmware_interface", "api", "tools")
+
+
+def guest_python() -> str:
+    """The interpreter the guest runs: the checkout's venv (what `make` builds), else this one."""
+    venv = REPO / ".venv" / "bin" / "python"
+    return str(venv) if venv.exists() else sys.executable
+
+
+def guest_pythonpath() -> str:
+    """The guest's PYTHONPATH: this checkout first (a venv whose editable install points at another
+    checkout must not supply the code under test), then the caller's."""
+    return os.pathsep.join([str(REPO), *([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])])
+
+
+def write_bytecode(python: str, extra: list[str]) -> None:
+    """Compile the checkout's modules, and let pytest write its rewritten test modules, here on the
+    host: the guest's root is read-only, so it would compile them again in every process it starts
+    at ~20x the host's cost. (The venv's packages have their bytecode from pip.) Best effort."""
+    env = dict(os.environ, PYTHONPATH=guest_pythonpath())
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    dirs = [d for d in BYTECODE_DIRS if (REPO / d).is_dir()]
+    res = subprocess.run([python, "-m", "compileall", "-q", "-j", "0", *dirs], cwd=REPO, env=env,
+                         capture_output=True, text=True)
+    if res.returncode != 0:
+        log(f"compileall exit {res.returncode} (the guest compiles what is missing): {res.stdout.strip()[-300:]}")
+    cmd = pytest_cmd(python, extra) + ["--collect-only", "-q"]
+    res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+    if res.returncode not in (0, 5):
+        log(f"pytest --collect-only exit {res.returncode} on the host (the guest will say more)")
+
+
 def run_guest(extra: list[str]) -> int:
     check_host()
     cache = Path(os.environ.get("MRR_HIL_VCAN_CACHE", REPO / ".cache" / "vcan")).resolve()
@@ -278,6 +317,8 @@ def run_guest(extra: list[str]) -> int:
                 initrd = guest_image.build_initramfs(cache, kernel)
             except guest_image.GuestImageError as e:
                 raise NotRunnable(str(e)) from e
+        with stage("bytecode", timings):
+            write_bytecode(guest_python(), extra)
         with stage("boot+tests", timings):
             rc = boot_and_test(kernel, initrd, cache / "results", extra)
     log("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
