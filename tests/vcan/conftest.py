@@ -8,6 +8,7 @@ Where vcan0 is absent the tests skip, unless ``MRR_HIL_REQUIRE_VCAN=1`` is set
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -15,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -35,6 +37,69 @@ def _vcan_problem(ifname: str) -> str | None:
     except OSError as e:
         return f"cannot bind an AF_CAN raw socket to {ifname}: {e}"
     return None
+
+
+def pytest_report_header(config):
+    import mrr_hil
+    return f"vcan: code under test from {Path(mrr_hil.__file__).resolve().parents[1]}"
+
+
+# --------------------------------------------------------------------------- where the time goes
+def _uptime() -> float | None:
+    try:
+        return float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class _Timing:
+    """Wall-clock figures of the run, printed at its end (the guest is slow: say where time goes)."""
+
+    def __init__(self) -> None:
+        self.t_configure = time.monotonic()
+        self.uptime_configure = _uptime()
+        self.t_collected: float | None = None
+        self.tests: list[tuple[str, float, float]] = []     # nodeid, start, finish
+        self._start: float | None = None
+        self.sim_starts: list[tuple[str, float]] = []       # (clock, start-up s)
+
+    def report(self, write) -> None:
+        now = time.monotonic()
+        up = f"{self.uptime_configure:.1f} s after boot" if self.uptime_configure is not None else "?"
+        coll = (self.t_collected or now) - self.t_configure
+        gaps = sum(max(0.0, b[1] - a[2]) for a, b in zip(self.tests, self.tests[1:]))
+        in_tests = sum(f - s for _, s, f in self.tests)
+        write(f"[vcan timing] pytest configured {up}; collection (test imports) {coll:.1f} s; "
+              f"{len(self.tests)} tests {in_tests:.1f} s (set-up + call + teardown); between tests {gaps:.1f} s; "
+              f"session {now - self.t_configure:.1f} s")
+        if ZYGOTE is not None:
+            write(f"[vcan timing] sim zygote: imports done {ZYGOTE.ready_s:.1f} s after collection"
+                  if ZYGOTE.ready_s is not None else "[vcan timing] sim zygote: never ready (plain processes)")
+        if self.sim_starts:
+            write("[vcan timing] mrr-hil sim start-ups (process start to every node's boot heartbeat): "
+                  + ", ".join(f"{c} {s:.1f} s" for c, s in self.sim_starts))
+
+
+TIMING = _Timing()
+
+
+def pytest_collection_finish(session):
+    TIMING.t_collected = time.monotonic()
+    # Any test needing a robot: let the zygote import while the kernel-only tests run.
+    if any(ROBOT_FIXTURES & set(getattr(item, "fixturenames", ())) for item in session.items):
+        _start_zygote()
+
+
+def pytest_runtest_logstart(nodeid, location):
+    TIMING._start = time.monotonic()
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    TIMING.tests.append((nodeid, TIMING._start or time.monotonic(), time.monotonic()))
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    TIMING.report(terminalreporter.write_line)
 
 
 @pytest.fixture(scope="session")
@@ -84,19 +149,133 @@ EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_open_door_vcan")   # need the b
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Run the modules that stop the shared robot last (stable otherwise)."""
+    """Run the tests that need no robot first (the sim zygote imports meanwhile), the modules
+    that stop the shared robot last (stable otherwise)."""
     def key(item):
         mod = getattr(item, "module", None)
         name = mod.__name__.rsplit(".", 1)[-1] if mod is not None else ""
-        return 1 if name in EXCLUSIVE_MODULES else 0
+        if name in EXCLUSIVE_MODULES:
+            return 2
+        return 1 if ROBOT_FIXTURES & set(getattr(item, "fixturenames", ())) else 0
     items.sort(key=key)
 
 
+REPO = Path(__file__).resolve().parents[2]
+
+
 def _sim_command() -> list[str]:
-    script = Path(sys.executable).with_name("mrr-hil")
-    if script.exists():
-        return [str(script), "sim"]
+    # `python -m` with this checkout first on PYTHONPATH (see _sim_env): the robot runs the code
+    # under test even where the venv's editable install points at another checkout.
     return [sys.executable, "-m", "mrr_hil.cli", "sim"]
+
+
+def _sim_env() -> dict[str, str]:
+    path = os.environ.get("PYTHONPATH", "")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), *([path] if path else [])])}
+
+
+class _ForkedProc:
+    """A robot forked by the zygote (tests/vcan/sim_zygote.py), with the parts of Popen SimProcess uses."""
+
+    def __init__(self, sock_path: str, argv: list[str]):
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        null = os.open(os.devnull, os.O_RDONLY)
+        self._conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            self._conn.connect(sock_path)
+            socket.send_fds(self._conn, [json.dumps(argv).encode()], [null, out_w, err_w])
+        finally:
+            for fd in (null, out_w, err_w):
+                os.close(fd)
+        self.stdout = open(out_r, "r")
+        self.stderr = open(err_r, "r")
+        self._reader = self._conn.makefile("r")
+        line = self._reader.readline()
+        if not line.strip():
+            raise RuntimeError("the sim zygote gave no pid")
+        self.pid = int(line)
+        self.returncode: int | None = None
+        self._done = threading.Event()
+        threading.Thread(target=self._wait_exit, daemon=True).start()
+
+    def _wait_exit(self) -> None:
+        line = self._reader.readline()
+        self.returncode = int(line) if line.strip() else -signal.SIGKILL
+        self._conn.close()
+        self._done.set()
+
+    def poll(self) -> int | None:
+        return self.returncode if self._done.is_set() else None
+
+    def wait(self, timeout: float | None = None) -> int:
+        if not self._done.wait(timeout):
+            raise subprocess.TimeoutExpired(f"sim pid {self.pid}", timeout)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if not self._done.is_set():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class SimZygote:
+    """tests/vcan/sim_zygote.py as a child of the session: it imports what a robot needs once, in
+    the background, and forks each `mrr-hil sim`. Falls back to a plain process if it fails."""
+
+    def __init__(self) -> None:
+        self.dir = tempfile.mkdtemp(prefix="mrr-sim-zygote-")
+        self.path = os.path.join(self.dir, "sock")
+        self.t0 = time.monotonic()
+        self.ready_s: float | None = None
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("sim_zygote.py")), self.path],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     env=_sim_env(), cwd=REPO)
+        self._ready = threading.Event()
+        threading.Thread(target=self._await_ready, daemon=True).start()
+
+    def _await_ready(self) -> None:
+        assert self.proc.stdout is not None
+        if self.proc.stdout.readline().strip() == "ready":
+            self.ready_s = time.monotonic() - self.t0
+            self._ready.set()
+
+    def spawn(self, argv: list[str], timeout: float) -> _ForkedProc | None:
+        """A forked robot, or None when the zygote is not usable (the caller starts a process)."""
+        if not self._ready.wait(timeout) or self.proc.poll() is not None:
+            return None
+        try:
+            return _ForkedProc(self.path, argv)
+        except (OSError, RuntimeError, ValueError) as e:
+            print(f"[vcan] sim zygote failed ({e}); starting a plain process")
+            return None
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=10)
+        if self.proc.poll() is None:
+            self.proc.kill()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+ZYGOTE: SimZygote | None = None
+ROBOT_FIXTURES = {"sim", "host", "sim_factory", "shared_sim_manager"}
+
+
+def _start_zygote() -> None:
+    global ZYGOTE
+    if ZYGOTE is None and os.environ.get("MRR_HIL_VCAN_NO_ZYGOTE") != "1":
+        ZYGOTE = SimZygote()
+
+
+def pytest_unconfigure(config):
+    if ZYGOTE is not None:
+        ZYGOTE.close()
 
 
 class SimProcess:
@@ -111,6 +290,7 @@ class SimProcess:
         self.stderr: list[str] = []
         self.final_stats: dict | None = None
         self.startup_s: float | None = None
+        self.forked = False
 
     def _pump(self, stream, sink: list[str]) -> None:
         for line in stream:
@@ -137,8 +317,11 @@ class SimProcess:
                         can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in heartbeat_ids])
         t0 = time.monotonic()
         try:
-            self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+            forked = ZYGOTE.spawn(self.cmd[self.cmd.index("sim"):], timeout) if ZYGOTE is not None else None
+            self.forked = forked is not None
+            self.proc = forked or subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                                   stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                                   env=_sim_env(), cwd=REPO)
             for stream, sink in ((self.proc.stdout, self.stdout), (self.proc.stderr, self.stderr)):
                 threading.Thread(target=self._pump, args=(stream, sink), daemon=True).start()
             seen: set[int] = set()
@@ -160,6 +343,7 @@ class SimProcess:
         finally:
             watch.shutdown()
         self.startup_s = time.monotonic() - t0
+        TIMING.sim_starts.append((self.clock + (" forked" if self.forked else ""), self.startup_s))
         print(f"[vcan] mrr-hil sim ({self.clock}) serving after {self.startup_s:.1f} s, pid {self.proc.pid}")
         return self
 

@@ -17,7 +17,8 @@ Usage (from the repository root)::
 Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
 ``MRR_HIL_VCAN_TIMEOUT`` (seconds for boot + tests, default 2400),
 ``MRR_HIL_VCAN_CACHE`` (cache folder, default ``<repo>/.cache/vcan``),
-``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively).
+``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively),
+``MRR_HIL_VCAN_KERNEL_ARGS`` (extra guest kernel command-line arguments).
 """
 
 from __future__ import annotations
