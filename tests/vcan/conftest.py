@@ -64,6 +64,8 @@ class _Timing:
         self.sim_starts: list[tuple[str, float]] = []       # (clock, start-up s)
 
     def report(self, write) -> None:
+        if not self.tests:
+            return
         now = time.monotonic()
         up = f"{self.uptime_configure:.1f} s after boot" if self.uptime_configure is not None else "?"
         coll = (self.t_collected or now) - self.t_configure
@@ -90,12 +92,17 @@ def pytest_collection_finish(session):
         _start_zygote()
 
 
+def _is_vcan(nodeid: str) -> bool:
+    return nodeid.replace("\\", "/").startswith("tests/vcan/")
+
+
 def pytest_runtest_logstart(nodeid, location):
     TIMING._start = time.monotonic()
 
 
 def pytest_runtest_logfinish(nodeid, location):
-    TIMING.tests.append((nodeid, TIMING._start or time.monotonic(), time.monotonic()))
+    if _is_vcan(nodeid):
+        TIMING.tests.append((nodeid, TIMING._start or time.monotonic(), time.monotonic()))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

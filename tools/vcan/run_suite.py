@@ -210,7 +210,9 @@ def boot_and_test(kernel: guest_image.Kernel, initrd: Path, results_root: Path, 
 
 def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[str]) -> int:
     cmd = pytest_cmd(guest_python(), extra)
-    (results / "job.sh").write_text(f"export PYTHONPATH={shlex.quote(guest_pythonpath())}\n"
+    env = {"PYTHONPATH": guest_pythonpath(),
+           **{k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}}
+    (results / "job.sh").write_text("".join(f"export {k}={shlex.quote(v)}\n" for k, v in env.items())
                                     + shlex.join(cmd) + "\n")
     timeout = int(os.environ.get("MRR_HIL_VCAN_TIMEOUT", "2400"))
     append = " ".join([
@@ -271,6 +273,7 @@ def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[s
     return report_rc(rc, "QEMU guest")
 
 
+FORWARDED_ENV = ("MRR_HIL_VCAN_NO_ZYGOTE",)   # passed on to the guest's tests when set here
 BYTECODE_DIRS = ("mrr_hil", "sim", "firmware_interface", "api", "tools")
 
 
