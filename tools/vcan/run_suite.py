@@ -286,7 +286,8 @@ def guest_python() -> str:
 def guest_pythonpath() -> str:
     """The guest's PYTHONPATH: this checkout first (a venv whose editable install points at another
     checkout must not supply the code under test), then the caller's."""
-    return os.pathsep.join([str(REPO), *([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])])
+    rest = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and Path(p).resolve() != REPO]
+    return os.pathsep.join([str(REPO), *rest])
 
 
 def write_bytecode(python: str, extra: list[str]) -> None:
