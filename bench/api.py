@@ -303,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     port = server.servers[0].sockets[0].getsockname()[1]
     url = f"http://127.0.0.1:{port}"
     loop = service.system.loop
+    bus_name = f"{service.system.settings.bus.interface}:{service.system.settings.bus.channel}"
     fifo = bool(loop._thread is not None and loop._thread.realtime_set)
     http_fifo = service.http_realtime
     switch_interval = sys.getswitchinterval()
@@ -351,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"API benchmark: loop at {a.loop_rate:g} Hz (emulated robot, real time, virtual bus), "
+    print(f"API benchmark: loop at {a.loop_rate:g} Hz (emulated robot, real time, in its own process over "
+          f"{bus_name}), "
           f"GET /joints at {a.rate:g} req/s from {a.concurrency} connections, {phase_s:g} s per phase, "
           f"{a.estops} e-stops per phase at {a.estop_rate:g}/s, {os.cpu_count()} CPUs, loop SCHED_FIFO "
           f"{settings.realtime_priority if result['loop_sched_fifo'] else 'off'}, "

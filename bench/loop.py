@@ -552,6 +552,8 @@ def bench(rates, seconds, hardware, spin_us, rt_priority=None, variants=("built"
         if len(names) > 1:
             res["variants"] = {n: m[n] for n in names}
         res["targets"] = {
+            # a loop that safe-stopped has no cycles to judge: that is a miss, not a pass
+            "ran_without_safe_stop": t["cycles"] > 0 and not t["safe_stops"],
             "p99_le_200us": t["lateness_us"]["p99"] <= 200.0,
             "p99_5x_better": res["p99_improvement"] >= 5.0,
             "no_overrun_over_one_period": t["longest_overrun_us"] <= period_us,
