@@ -387,6 +387,8 @@ class ControlLoop:
             self._running = False
             if safe_on_exit:
                 await self._exit_safely()
+                while self._timers:    # nobody waits forever on a clock that has stopped
+                    self._settle(heapq.heappop(self._timers)[2], exc=RuntimeError("the control loop stopped"))
             self._snapshot = self._make_snapshot(self.pacer.k, self.pacer.time)
             self._flush_settled()
 

@@ -426,3 +426,24 @@ def test_cycle_controller_failures_stop_the_base_and_are_reported():
             busy.result()
 
     asyncio.run(scenario())
+
+
+def test_after_resolves_in_loop_time_and_fails_when_the_loop_stops():
+    fake = FakeArm()
+    loop = make_loop(fake)
+    period = loop.period
+
+    async def scenario():
+        await cycles(loop, 3)
+        t0 = loop.snapshot().time
+        short, long = loop.after(10 * period), loop.after(1000.0)
+        await cycles(loop, 10)
+        assert not short.done()                   # queued at the next cycle, due 10 cycles later
+        await cycles(loop, 1)
+        assert short.done() and short.result() == pytest.approx(t0 + 10 * period)
+        assert not long.done()
+        await loop.run(cycles=1, safe_on_exit=True)
+        with pytest.raises(RuntimeError, match="stopped"):
+            long.result(timeout=0)
+
+    asyncio.run(scenario())
