@@ -28,6 +28,19 @@ def error_response(status: int, error: str, detail: Any, headers: dict[str, str]
                         status_code=status, headers=headers)
 
 
+async def send_error(exc: Exception, scope, receive, send) -> None:
+    """Answer an ApiError or a TaskError from plain ASGI code (the routes' handlers do it for routes)."""
+    headers = getattr(exc, "headers", None)
+    await error_response(exc.status_code, exc.error, exc.detail, headers, **exc.extra)(scope, receive, send)
+
+
+async def send_json(send, data: bytes, status: int = 200) -> None:
+    """A JSON body already serialised, from plain ASGI code."""
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]})
+    await send({"type": "http.response.body", "body": data})
+
+
 def _validation_detail(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for e in errors:

@@ -33,7 +33,7 @@ import time
 from typing import Any, Awaitable, Callable
 
 from api.auth import bearer_token, check_credentials
-from api.errors import ApiError, error_response
+from api.errors import ApiError, send_error, send_json
 from mrr_hil.tasks import TaskError
 
 ARRIVAL_KEY = "mrr_hil.arrival"     # scope["extensions"][ARRIVAL_KEY]: time.monotonic() of the socket read
@@ -150,13 +150,7 @@ class EstopFastPath:
             return
         try:
             body = await run_estop(self.service, scope, receive)
-        except ApiError as exc:
-            await error_response(exc.status_code, exc.error, exc.detail, exc.headers, **exc.extra)(scope, receive, send)
+        except (ApiError, TaskError) as exc:
+            await send_error(exc, scope, receive, send)
             return
-        except TaskError as exc:
-            await error_response(exc.status_code, exc.error, exc.detail, **exc.extra)(scope, receive, send)
-            return
-        data = json_bytes(body)
-        await send({"type": "http.response.start", "status": 200,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]})
-        await send({"type": "http.response.body", "body": data})
+        await send_json(send, json_bytes(body))

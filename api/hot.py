@@ -11,10 +11,9 @@ installed.  Anything else (another method, a query string, /joints/{id}) goes on
 from __future__ import annotations
 
 from api.auth import bearer_token, check_credentials
-from api.errors import ApiError, error_response
+from api.errors import ApiError, send_error, send_json
 from mrr_hil.tasks import TaskError
 
-_JSON = [(b"content-type", b"application/json")]
 
 
 class HotReads:
@@ -33,12 +32,7 @@ class HotReads:
                 auth = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
                 check_credentials(svc, bearer_token(auth))
             data = svc.joints_json()
-        except ApiError as exc:
-            await error_response(exc.status_code, exc.error, exc.detail, exc.headers, **exc.extra)(scope, receive, send)
+        except (ApiError, TaskError) as exc:
+            await send_error(exc, scope, receive, send)
             return
-        except TaskError as exc:
-            await error_response(exc.status_code, exc.error, exc.detail, **exc.extra)(scope, receive, send)
-            return
-        await send({"type": "http.response.start", "status": 200,
-                    "headers": [*_JSON, (b"content-length", str(len(data)).encode())]})
-        await send({"type": "http.response.body", "body": data})
+        await send_json(send, data)

@@ -93,7 +93,23 @@ class FakeHardware:
         self.modes[joint] = mode
 
 
-class RobotProcessHardware(CanHardware):
+class _FeedbackAge:
+    """Counts the longest run of cycles without new feedback from every joint (the bench's
+    staleness limits are wide, so this is reported instead of tripping)."""
+
+    async def read(self) -> HardwareState:
+        state = await super().read()
+        fresh = [r.feedback for r in state.joints]
+        if all(f is not p for f, p in zip(fresh, self._prev)):
+            self.age = 0
+        else:
+            self.age += 1
+            self.max_feedback_age = max(self.max_feedback_age, self.age)
+        self._prev = fresh
+        return state
+
+
+class RobotProcessHardware(_FeedbackAge, CanHardware):
     """The real thing as `mrr-hil serve` runs it in real time: the host's CanHardware over a BusOwner
     on a bus that crosses processes (vcan0 where it is up, else the Unix-domain datagram bus), and
     the emulated robot in a process of its own (sim.robot_process: SCHED_FIFO 40 where permitted,
@@ -125,16 +141,6 @@ class RobotProcessHardware(CanHardware):
         self._cpu0 = process_cpu_seconds(self.robot_process.pid)
         self.emulator_fifo = self.robot_process.info.get("realtime_set")
 
-    async def read(self) -> HardwareState:
-        state = await super().read()
-        fresh = [r.feedback for r in state.joints]
-        if all(f is not p for f, p in zip(fresh, self._prev)):
-            self.age = 0
-        else:
-            self.age += 1
-            self.max_feedback_age = max(self.max_feedback_age, self.age)
-        self._prev = fresh
-        return state
 
     def emulator_figures(self) -> dict:
         wall = time.perf_counter() - self._wall0
@@ -161,7 +167,7 @@ def process_cpu_seconds(pid: int | None) -> float:
         return float("nan")
 
 
-class VirtualHardware(CanHardware):
+class VirtualHardware(_FeedbackAge, CanHardware):
     """The old in-process set-up (`--hardware virtual-inproc`), for comparison: python-can's virtual
     bus, the host's CanHardware over a BusOwner, and the emulated robot (sim.emulator, firmware in
     front of the MuJoCo plant, Clock.REALTIME) answering from a thread of this process, sharing its
@@ -192,16 +198,6 @@ class VirtualHardware(CanHardware):
         self.emulator.start()
         self.emulator_fifo = set_emulator_priority(self.emulator._thread.native_id, EMULATOR_PRIORITY)
 
-    async def read(self) -> HardwareState:
-        state = await super().read()
-        fresh = [r.feedback for r in state.joints]
-        if all(f is not p for f, p in zip(fresh, self._prev)):
-            self.age = 0
-        else:
-            self.age += 1
-            self.max_feedback_age = max(self.max_feedback_age, self.age)
-        self._prev = fresh
-        return state
 
     def emulator_figures(self) -> dict:
         return emulator_figures(self.emulator, self.plant, self._wall0, self._sim0)
