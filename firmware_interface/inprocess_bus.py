@@ -52,6 +52,7 @@ class InProcessBus(can.BusABC):
         self._handler = handler
         self._queue: collections.deque[can.Message] = collections.deque()
         self._arrived = threading.Condition(threading.Lock())
+        self._waiting = 0
         self._open = True
         with _registry_lock:
             self._members = _channels.setdefault(self.channel, [])
@@ -85,9 +86,12 @@ class InProcessBus(can.BusABC):
             if self._matches_filters(msg):
                 self._handler(msg)
             return
-        with self._arrived:
-            self._queue.append(msg)
-            self._arrived.notify()
+        self._queue.append(msg)
+        # Only a receiver blocked in recv(timeout) needs waking (another thread's); it counts itself
+        # as waiting before it looks at the queue, so a frame appended first is seen either way.
+        if self._waiting:
+            with self._arrived:
+                self._arrived.notify()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         q = self._queue
@@ -97,8 +101,12 @@ class InProcessBus(can.BusABC):
             return None, False
         # Only another thread can add a frame now (a handler answers within the sender's send).
         with self._arrived:
-            if not q and not self._arrived.wait_for(lambda: q or not self._open, timeout):
-                return None, False
+            self._waiting += 1
+            try:
+                if not q and not self._arrived.wait_for(lambda: q or not self._open, timeout):
+                    return None, False
+            finally:
+                self._waiting -= 1
             return (q.popleft(), False) if q else (None, False)
 
     def shutdown(self) -> None:
