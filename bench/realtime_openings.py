@@ -56,20 +56,14 @@ class Service:
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT))
 
     def wait_ready(self, client, timeout: float = 90.0) -> dict:
-        end = time.monotonic() + timeout
-        last = None
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the service exited ({self.proc.returncode}): {self.log_tail()}")
-            try:
-                r = client.get(f"{self.url}/health")
-                last = r.json()
-                if r.status_code == 200 and last.get("ok"):
-                    return last
-            except Exception:
-                pass
-            time.sleep(0.25)
-        raise RuntimeError(f"the service did not become healthy within {timeout:g} s: {last}")
+        h = _wait_healthy(client, self.url, timeout, check=self._check_alive)
+        if not h.get("ok"):
+            raise RuntimeError(f"the service did not become healthy within {timeout:g} s: {h}")
+        return h
+
+    def _check_alive(self) -> None:
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"the service exited ({self.proc.returncode}): {self.log_tail()}")
 
     def log_tail(self, n: int = 20) -> str:
         try:
@@ -88,10 +82,13 @@ class Service:
         self._log.close()
 
 
-def _wait_healthy(client, url: str, timeout: float = 30.0) -> dict:
+def _wait_healthy(client, url: str, timeout: float = 30.0, check=None) -> dict:
+    """The first healthy /health answer within timeout, else the last answer; check() each try."""
     end = time.monotonic() + timeout
     h: dict = {}
     while time.monotonic() < end:
+        if check is not None:
+            check()
         try:
             r = client.get(f"{url}/health")
             h = r.json()
