@@ -14,6 +14,16 @@ import pytest
 from test_api import AUTH, LiveServer, assert_error_json
 
 
+
+def _recv_until(sock, marker: bytes) -> bytes:
+    """Read a raw HTTP answer until `marker` shows in it (fails if the server closes first)."""
+    resp = b""
+    while marker not in resp:
+        d = sock.recv(65536)
+        assert d, resp
+        resp += d
+    return resp
+
 def _wait(pred, timeout: float = 10.0, what: str = "condition"):
     deadline = time.monotonic() + timeout
     while not pred():
@@ -140,11 +150,7 @@ def test_the_stop_never_waits_for_the_body(srv):
         _wait(lambda: srv.service.system.estop_latched, what="the host latched before the body")
         _wait(lambda: _modules_latched(srv), what="every module in ESTOP before the body")
         s.sendall(body)
-        resp = b""
-        while b"late body" not in resp:
-            d = s.recv(65536)
-            assert d, resp
-            resp += d
+        resp = _recv_until(s, b"late body")
     assert resp.startswith(b"HTTP/1.1 200")
     assert srv.client.get("/health").json()["estop"]["reason"] == "late body"
     _reset(srv)
@@ -217,11 +223,7 @@ def test_a_task_stopped_before_the_reason_arrives_still_records_it(tmp_path):
             _wait(lambda: _modules_latched(s), what="every module in ESTOP before the body")
             time.sleep(0.3)                 # the task sees its stopped modules meanwhile
             c.sendall(body)
-            resp = b""
-            while b"held-back reason" not in resp:
-                d = c.recv(65536)
-                assert d, resp
-                resp += d
+            resp = _recv_until(c, b"held-back reason")
         assert resp.startswith(b"HTTP/1.1 200") and tid.encode() in resp
         t = s.wait(tid, done, timeout=20)
         assert t["status"] == "failed"
