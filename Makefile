@@ -20,7 +20,10 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(VENV)/bin/mrr-hil run
 
-test: test-unit test-vcan
+# The two suites side by side: the vcan suite is mostly a single-threaded QEMU guest, so the
+# unit suite takes the other core. -Otarget keeps each suite's output in one block.
+test: $(STAMP)
+	@$(MAKE) --no-print-directory -j2 -Otarget test-unit test-vcan
 
 test-unit: $(STAMP)
 	$(PY) -m pytest -q

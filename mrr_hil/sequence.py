@@ -176,6 +176,8 @@ class OpenDoor:
             await asyncio.wait((done, tick), return_when=asyncio.FIRST_COMPLETED)
             if not done.done():
                 report()
+            elif not tick.done():
+                tick.cancel()       # else the loop fails it when it stops, and nobody reads that
         return await self._await(fut, what)
 
     async def _wait(self, predicate, timeout_s: float, what: str):

@@ -43,10 +43,9 @@ class PlantPort(TypingProtocol):
     time: float
 
     def step(self, duration: float, before_substep: Callable[[float], None] | None = None) -> None: ...
-    def set_joint_torque(self, i: int, torque: float) -> None: ...
-    def set_brake(self, i: int, engaged: bool) -> None: ...
+    def actuate_joints(self, torques: list[float], brakes: list[bool]) -> None: ...
+    def all_joint_sensors(self) -> list[Any]: ...
     def set_base_velocity(self, speed: float, yaw_rate: float) -> None: ...
-    def joint_sensors(self, i: int) -> Any: ...
     def base_odometry(self) -> tuple[float, float, float]: ...
     def base_speeds(self) -> tuple[float, float]: ...
     grasped: bool
@@ -123,10 +122,8 @@ class Emulator:
     def _tick(self, t: float) -> None:
         """Every substep: each module's drive from its sensors, and the base's tracks."""
         plant = self.plant
-        for i, fw in enumerate(self.joints):
-            act = fw.actuate(t, plant.joint_sensors(i))
-            plant.set_joint_torque(i, act.torque)
-            plant.set_brake(i, act.brake)
+        acts = [fw.actuate(t, s) for fw, s in zip(self.joints, plant.all_joint_sensors())]
+        plant.actuate_joints([a.torque for a in acts], [a.brake for a in acts])
         plant.set_base_velocity(*self.base.actuate(t))
 
     def _apply_gripper(self) -> None:
@@ -200,8 +197,8 @@ class Emulator:
         speeds = BaseSpeeds(v - w * half, v + w * half, v, w)
         for f in self.base.on_sync(counter, now, self.plant.base_odometry(), speeds):
             self._send(f)
-        for i, fw in enumerate(self.joints):
-            for f in fw.on_sync(counter, now, self.plant.joint_sensors(i)):
+        for fw, sensors in zip(self.joints, self.plant.all_joint_sensors()):
+            for f in fw.on_sync(counter, now, sensors):
                 self._send(f)
         self._heartbeats()
 

@@ -49,7 +49,7 @@ from mrr_hil.robot_description import JointSpec
 BRAKE_FACTOR = 2.5
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)      # not frozen: ten are made every control period, and frozen costs 2.5x
 class JointSensors:
     position: float       # rad, quantised encoder position
     velocity: float       # rad/s, from quantised positions
@@ -102,8 +102,9 @@ class JointModules:
         self.rng = rng
         self.hold = BRAKE_FACTOR * self.max_torque
         self.brake_eq = np.asarray(brake_eq_ids, int)
-        self.brake = np.ones(self.n, bool)         # engaged (commanded)
-        self.locked = np.ones(self.n, bool)        # engaged and not slipping
+        # Plain lists of bools: read every substep, where numpy's any() on five elements costs more
+        self.brake = [True] * self.n               # engaged (commanded)
+        self.locked = [True] * self.n              # engaged and not slipping
         self._eq_lut = np.full(model.neq, -1, int)
         self._eq_lut[self.brake_eq] = np.arange(self.n)
         self._dof_lut = np.full(model.nv, -1, int)
@@ -114,17 +115,17 @@ class JointModules:
         self.window = max(1, int(velocity_window_steps))
         self._hist = np.zeros((self.window + 1, self.n))
         self._hist_i = 0
-        self._latched: list[JointSensors] = []
+        self.latched: list[JointSensors] = []     # the sensors after the last sample(), per joint
         self._torque = [0.0] * self.n
         self._inv_window = 1.0 / (self.window * model.opt.timestep)
         self._lower_switch = self.lower + limit_margin
         self._upper_switch = self.upper - limit_margin
         self._lower_switch_l, self._upper_switch_l = self._lower_switch.tolist(), self._upper_switch.tolist()
         self._max_torque = self.max_torque.tolist()
-        self._brake_list = [True] * self.n
+        self._hold = self.hold.tolist()
         self._bound: mujoco.MjData | None = None
         self._eq_dims = equality_rows(model)
-        self._any_slipping = False
+        self._update_slipping()
 
     # -- commands ------------------------------------------------------------------------
     def set_torque(self, i: int, torque: float) -> None:
@@ -134,11 +135,23 @@ class JointModules:
         tmax = self._max_torque[i]
         self.command[i] = min(max(t, -tmax), tmax)
 
+    def actuate(self, torques: list[float], brakes: list[bool], data: mujoco.MjData | None = None) -> None:
+        """Every joint's torque (saturated) and brake at once: the firmware tick's one call a substep."""
+        out = [0.0] * self.n
+        for i, (t, tmax) in enumerate(zip(torques, self._max_torque)):
+            t = float(t)
+            if not math.isfinite(t):
+                raise ValueError(f"joint {i + 1}: torque command {t!r} is not finite")
+            out[i] = min(max(t, -tmax), tmax)
+        self.command[:] = out
+        if brakes != self.brake:
+            for i, b in enumerate(brakes):
+                self.set_brake(i, b, data)
+
     def set_brake(self, i: int, engaged: bool, data: mujoco.MjData | None = None) -> None:
         engaged = bool(engaged)
-        if engaged == self._brake_list[i] and (engaged or not self.locked[i]):
+        if engaged == self.brake[i] and (engaged or not self.locked[i]):
             return      # unchanged (the common case, every substep)
-        self._brake_list[i] = engaged
         if engaged and not self.brake[i] and data is not None:
             self._lock(i, data)
         elif not engaged:
@@ -153,6 +166,7 @@ class JointModules:
         self.model.eq_data[self.brake_eq[i], 0] = data.qpos[self.qadr[i]] - self.model.qpos0[self.qadr[i]]
         data.eq_active[self.brake_eq[i]] = 1
         self.locked[i] = True
+        self._update_slipping()
 
     def relock_all(self, data: mujoco.MjData) -> None:
         """After a teleport: engaged brakes lock at the new angles."""
@@ -165,7 +179,9 @@ class JointModules:
 
     # -- per substep -----------------------------------------------------------------------
     def _update_slipping(self) -> None:
-        self._any_slipping = bool((self.brake & ~self.locked).any())
+        # called on every change of brake or locked, so that the substep reads one bool
+        self._slipping = [b and not lk for b, lk in zip(self.brake, self.locked)]
+        self._any_slipping = any(self._slipping)
 
     def _views(self, data: mujoco.MjData):
         # The bindings build a new numpy view at each attribute access (~0.6 us); these arrays
@@ -182,24 +198,24 @@ class JointModules:
         qdot = qvel[self.dof]
         dry = self.f_c + self.f_s * np.exp(-self.f_tau * qdot * qdot)
         if self._any_slipping:
-            dry = np.where(self.brake & ~self.locked, self.hold, dry)
+            dry = np.where(self._slipping, self.hold, dry)
         frictionloss[self.dof] = dry
         ctrl[self.act] = self.command
 
     def after_step(self, data: mujoco.MjData) -> None:
         """Brake slip / re-lock, then record the quantised position for the velocity estimate."""
         qpos, qvel, _, _, _, eq_active, _ = self._views(data)
-        if self.brake.any():
-            if self.locked.any():
-                for i, f in self._lock_forces(data, eq_active):
-                    if abs(f) > self.hold[i]:
-                        self.locked[i] = False
-                        eq_active[self.brake_eq[i]] = 0
-            slipping = self.brake & ~self.locked
-            if slipping.any():
-                for i in np.nonzero(slipping & (np.abs(qvel[self.dof]) < 1e-3))[0]:
+        if True in self.locked:
+            for i, f in self._lock_forces(data, eq_active):
+                if abs(f) > self._hold[i]:
+                    self.locked[i] = False
+                    eq_active[self.brake_eq[i]] = 0
+                    self._update_slipping()
+        if self._any_slipping:
+            speed = np.abs(qvel[self.dof]).tolist()
+            for i, slipping in enumerate(self._slipping):
+                if slipping and speed[i] < 1e-3:
                     self._lock(i, data)
-        self._update_slipping()
         self._hist_i = (self._hist_i + 1) % (self.window + 1)
         self._hist[self._hist_i] = self.quantised(qpos[self.qadr])
 
@@ -219,7 +235,7 @@ class JointModules:
         now = self._hist[self._hist_i].tolist()
         then = self._hist[(self._hist_i + 1) % (self.window + 1)].tolist()
         inv, home = self._inv_window, self.home_window
-        self._latched = [JointSensors(p, (p - p0) * inv, tau, qi <= lo, qi >= up, abs(qi) < home)
+        self.latched = [JointSensors(p, (p - p0) * inv, tau, qi <= lo, qi >= up, abs(qi) < home)
                          for p, p0, tau, qi, lo, up in zip(now, then, self._torque, q, self._lower_switch_l,
                                                            self._upper_switch_l)]
 
@@ -270,7 +286,7 @@ class JointModules:
                     force, typ, ids = data.efc_force, data.efc_type, data.efc_id
                 if typ[row] != _EQUALITY or ids[row] != e:     # not MuJoCo's order: the general way
                     f = self._brake_forces(data)
-                    return [(int(k), float(f[k])) for k in np.nonzero(self.locked)[0]]
+                    return [(k, float(f[k])) for k in range(self.n) if self.locked[k]]
                 out.append((int(i), float(force[row])))
             row += dim
         return out
@@ -293,4 +309,4 @@ class JointModules:
 
     def read(self, i: int, data: mujoco.MjData) -> JointSensors:
         """The module's sensors as latched by the last sample()."""
-        return self._latched[i]
+        return self.latched[i]

@@ -154,7 +154,7 @@ class Plant:
         """Advance by `duration` seconds: an integer number of substeps, else ValueError.
 
         before_substep(t), if given, runs before each substep with the sensors of the one before
-        (the module firmware's tick: it reads joint_sensors() and sets torques and brakes). The
+        (the module firmware's tick: it reads all_joint_sensors() and calls actuate_joints()). The
         encoders and switches are latched after every substep, the torque sensor (the costly
         one, and only reported in feedback) at the end of the step."""
         n = round(duration / self.timestep)
@@ -190,6 +190,16 @@ class Plant:
 
     def set_brake(self, i: int, engaged: bool) -> None:
         self.joints.set_brake(self._check(i), engaged, self.data)
+
+    def actuate_joints(self, torques: list[float], brakes: list[bool]) -> None:
+        """Every joint's motor torque (saturated) and brake in one call: the firmware's tick."""
+        if len(torques) != self.n_joints or len(brakes) != self.n_joints:
+            raise ValueError(f"expected {self.n_joints} torques and brakes, got {len(torques)} and {len(brakes)}")
+        self.joints.actuate(torques, brakes, self.data)
+
+    def all_joint_sensors(self) -> list[JointSensors]:
+        """Every joint's sensors as latched after the last substep (the list is the plant's: read only)."""
+        return self.joints.latched
 
     def brake_engaged(self, i: int) -> bool:
         return bool(self.joints.brake[self._check(i)])

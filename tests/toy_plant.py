@@ -61,6 +61,14 @@ class ToyPlant:
     def set_brake(self, i: int, engaged: bool) -> None:
         self.brake[i] = engaged
 
+    def actuate_joints(self, torques, brakes) -> None:
+        for i, (t, b) in enumerate(zip(torques, brakes)):
+            self.set_joint_torque(i, t)
+            self.set_brake(i, b)
+
+    def all_joint_sensors(self) -> list[ToySensors]:
+        return [self.joint_sensors(i) for i in range(len(self.q))]
+
     def set_base_velocity(self, speed: float, yaw_rate: float) -> None:
         self.v, self.w = speed, yaw_rate
 
