@@ -17,7 +17,7 @@ import asyncio
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Iterable
 
 import can
@@ -171,8 +171,9 @@ class JointModule(_Client):
         elif kind == "MODE_ACK":
             self.last_ack = p
             if self.status is not None:
-                # The ack is the module's word on its mode; don't wait for the next heartbeat.
-                self.status.mode = p.actual
+                # The ack is the module's word on its mode; don't wait for the next heartbeat. A new
+                # status, not a mutated one: the old one may already be in a loop snapshot.
+                self.status = replace(self.status, mode=p.actual)
         elif kind == "PARAM_VALUE":
             self._on_param(p)
         else:

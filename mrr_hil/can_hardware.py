@@ -9,7 +9,7 @@ cycle, in one batched call.
 from __future__ import annotations
 
 from firmware_interface.bus import BusOwner
-from firmware_interface.types import Mode
+from firmware_interface.types import Fault, GripperAction, Mode
 from mrr_hil.hardware import HardwareCommands, HardwareState, JointReading
 
 
@@ -63,3 +63,13 @@ class CanHardware:
 
     async def request_mode(self, joint: int, mode: Mode) -> None:
         self.owner.joints[joint].send_mode(mode)
+
+    async def gripper(self, action: GripperAction, angle: float = 0.0) -> None:
+        self.owner.base.gripper(action, angle)
+
+    async def reset_faults(self, mask: Fault = Fault(0xFFFF)) -> None:
+        """The e-stop latch off in every node, then every node's faults in `mask` cleared."""
+        self.owner.estop_clear()
+        for j in self.owner.joints:
+            j.clear_faults(mask)
+        self.owner.base.clear_faults(mask)

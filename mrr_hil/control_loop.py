@@ -39,7 +39,8 @@ from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
-from firmware_interface.types import BaseCommand, BaseOdometry, JointCommand, Mode
+from firmware_interface.types import (BaseCommand, BaseOdometry, BaseStatus, Fault, GripperAction, JointCommand,
+                                      JointStatus, Mode)
 from mrr_hil.config import ControlConfig
 from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law
 from mrr_hil.dynamics import ArmDynamics
@@ -145,6 +146,21 @@ class After:
 
 
 @dataclass(frozen=True, slots=True)
+class Gripper:
+    """A gripper action, sent by the loop's thread at the start of a cycle (the bus has one sender)."""
+
+    action: GripperAction
+    angle: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ResetFaults:
+    """Clear the e-stop latch and `mask`'s faults in every module (ESTOP_CLEAR, CLEAR_FAULTS frames)."""
+
+    mask: Fault = Fault(0xFFFF)
+
+
+@dataclass(frozen=True, slots=True)
 class SafeStop:
     reason: str
 
@@ -186,6 +202,10 @@ class LoopSnapshot:
     last_error: LoopError | None
     trajectory_end: tuple[float | None, ...]
     friction_estimate: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    # The modules' own word, as last heard (heartbeats, mode acks): never mutated once read.
+    joint_status: tuple[JointStatus | None, ...] = ()
+    status_age: tuple[int, ...] = ()   # cycles since each joint's status last changed (a heartbeat or an ack)
+    base_status: BaseStatus | None = None
 
 
 class ControlLoop:
@@ -232,6 +252,9 @@ class ControlLoop:
         self._seq: list[int | None] = [None] * n
         self._age = [0] * n
         self._have_fb = [False] * n
+        self._status: list[JointStatus | None] = [None] * n
+        self._status_age = [0] * n
+        self._base_status: BaseStatus | None = None
         self._base_seq: int | None = None
         self._base_age = 0
         self._have_base = False
@@ -327,6 +350,14 @@ class ControlLoop:
     def after(self, seconds: float) -> concurrent.futures.Future:
         """A future resolved once `seconds` of loop time have passed (simulated time in lockstep)."""
         return self.submit(After(float(seconds)))
+
+    def gripper(self, action: GripperAction, angle: float = 0.0) -> concurrent.futures.Future:
+        """Send a gripper action from the loop's thread; resolved once it is on the bus."""
+        return self.submit(Gripper(GripperAction(action), float(angle)))
+
+    def reset_faults(self, mask: Fault = Fault(0xFFFF)) -> concurrent.futures.Future:
+        """Clear the e-stop latch and the faults in every module; resolved once the frames are sent."""
+        return self.submit(ResetFaults(Fault(mask)))
 
     def safe_stop(self, reason: str) -> concurrent.futures.Future:
         return self.submit(SafeStop(reason))
@@ -560,6 +591,12 @@ class ControlLoop:
         if isinstance(req, CancelController):
             self._end_controller(exc=ControllerCancelled(req.reason))
             return None
+        if isinstance(req, Gripper):
+            await self._hardware_call("gripper", "a gripper")(req.action, req.angle)
+            return None
+        if isinstance(req, ResetFaults):
+            await self._hardware_call("reset_faults", "fault clearing")(req.mask)
+            return None
         if isinstance(req, SafeStop):
             self._trip(req.reason)
             return self.safe_stop_reason
@@ -576,6 +613,12 @@ class ControlLoop:
                 self._traj[j] = None
             return None
         raise ValueError(f"unknown request {req!r}")
+
+    def _hardware_call(self, name: str, what: str):
+        fn = getattr(self.hw, name, None)
+        if fn is None:
+            raise ValueError(f"this hardware ({type(self.hw).__name__}) has no {what}")
+        return fn
 
     def _plan_from_reference(self, goals: Mapping[int, float], duration, t: float):
         joints = sorted(goals)
@@ -616,6 +659,12 @@ class ControlLoop:
                 self.tau_meas[i] = fb.torque
             else:
                 self._age[i] += 1
+            if r.status is not self._status[i]:
+                self._status[i] = r.status
+                self._status_age[i] = 0
+            else:
+                self._status_age[i] += 1
+        self._base_status = state.base_status
         b = state.base
         if b is not None and (not self._have_base or b.seq != self._base_seq):
             self._base_seq = b.seq
@@ -825,7 +874,7 @@ class ControlLoop:
             tuple(self.tau_meas.tolist()), tuple(self.tau_cmd.tolist()), tuple(self.q_ref.tolist()),
             tuple(self.modes.modes), pend, tuple(self._age), self.base, self.base_cmd,
             self.safe_stop_reason is not None, self.safe_stop_reason, self.errors, self.last_error, ends,
-            self._friction_estimate(cycle))
+            self._friction_estimate(cycle), tuple(self._status), tuple(self._status_age), self._base_status)
 
 
 _DEFERRED = object()

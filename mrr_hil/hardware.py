@@ -19,6 +19,11 @@ Contract (what the loop relies on):
   `JointStatus.mode` of a later `read()`; a refusal shows as the mode staying
   what it was (and, if the bus reports it, `last_mode_result`).
 - The interface decides nothing about pacing: the loop calls it at its rate.
+- Optional, where the hardware has them: `gripper(action, angle)` and
+  `reset_faults(mask)` (e-stop latch and faults cleared in every module).
+  The loop calls them from its own thread, between cycles, when a task asks;
+  the loop is the only sender on the bus (the e-stop frame aside, which the
+  bus owner sends under a lock the loop's sends take too).
 """
 from __future__ import annotations
 

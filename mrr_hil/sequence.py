@@ -272,19 +272,23 @@ class OpenDoor:
         loop, sys_ = self.loop, self.system
         if getattr(sys_, "estop_latched", False):
             raise SequenceError("prepare", f"e-stop is latched ({sys_.estop_reason}): reset it first")
-        owner = sys_.owner
-        await self._wait(lambda lp: max(lp.snapshot().feedback_age) < 3 and lp.base is not None and
-                         all(j.status is not None for j in owner.joints) and owner.base.status is not None,
-                         5.0, "feedback and heartbeats from every joint and the base")
+
+        def heard(lp) -> bool:
+            snap = lp.snapshot()
+            return (max(snap.feedback_age) < 3 and snap.base is not None and snap.base_status is not None
+                    and all(st is not None for st in snap.joint_status))
+
+        await self._wait(heard, 5.0, "feedback and heartbeats from every joint and the base")
         snap = loop.snapshot()
         if snap.safe_stopped:
             raise SequenceError("prepare", f"the control loop is safe-stopped: {snap.safe_stop_reason}")
-        for j in sys_.owner.joints:
-            lv = j.liveness()
-            if not lv.alive or j.status is None:
-                raise SequenceError("prepare", f"{j.name} is not alive (heartbeat age {lv.heartbeat_age:.2f} s)")
-            if j.status.faults:
-                raise SequenceError("prepare", f"{j.name} reports faults {j.status.faults!r}: clear them first")
+        timeout = sys_.settings.liveness_timeout_s
+        for j, (st, age) in enumerate(zip(snap.joint_status, snap.status_age)):
+            silent = age * loop.period
+            if st is None or silent > timeout:
+                raise SequenceError("prepare", f"J{j + 1} is not alive (no heartbeat for {silent:.2f} s)")
+            if st.faults:
+                raise SequenceError("prepare", f"J{j + 1} reports faults {st.faults!r}: clear them first")
         modes = snap.modes
         to_hold = {j: Mode.POST_ACTIVE for j in ALL if modes[j] is not HostMode.POST_ACTIVE}
         if to_hold:
@@ -337,14 +341,12 @@ class OpenDoor:
 
     async def _grasp(self) -> None:
         self._enter("grasp")
-        base = self.system.owner.base
-        base.gripper(GripperAction.CLOSE)
-        await self._wait(lambda lp: base.status is not None and base.status.gripper_closed, 1.0,
-                         "the gripper closing on the knob")
+        await self._await(self.loop.gripper(GripperAction.CLOSE), "close the gripper")
+        await self._wait(lambda lp: _base_status(lp, "gripper_closed"), 1.0, "the gripper closing on the knob")
         self._report(0.5, "turning the knob")
-        base.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle)
-        await self._wait(lambda lp: base.status is not None and base.status.knob_turned, 5.0,
-                         "the knob turning")
+        await self._await(self.loop.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle),
+                          "turn the knob")
+        await self._wait(lambda lp: _base_status(lp, "knob_turned"), 5.0, "the knob turning")
 
     async def _estimate(self) -> None:
         self._enter("estimate")
@@ -353,7 +355,8 @@ class OpenDoor:
         samples = Samples()
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, self.robot.base.max_accel, self.kin, samples)
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
-        self.system.owner.base.gripper(GripperAction.RELEASE_KNOB)   # the door is off its latch by now
+        # the door is off its latch by now
+        await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
         points, yaws = samples.arrays()
         try:
             est = fit_door(points, yaws)
@@ -483,3 +486,8 @@ async def open_door(system, request: OpenDoorRequest | None = None,
                     on_progress: Callable[[Progress], None] | None = None) -> OpenDoorResult:
     """Run the open-door task on `system`; raises SequenceError (robot made safe) on failure."""
     return await OpenDoor(system, request or OpenDoorRequest(), on_progress).run()
+
+
+def _base_status(loop, flag: str) -> bool:
+    st = loop.snapshot().base_status
+    return st is not None and bool(getattr(st, flag))

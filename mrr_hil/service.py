@@ -246,7 +246,12 @@ class Service:
             await self.tasks.wait_idle(5.0)
             if self.tasks.active is not None:
                 raise Conflict(f"task {self.tasks.active.id} is still stopping; retry in a moment")
-        sys_.estop_reset()
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(sys_.estop_reset()), 2.0)
+        except RuntimeError as exc:
+            raise Conflict(str(exc), error="control loop not running")
+        except asyncio.TimeoutError:
+            raise Conflict("the control loop did not send the e-stop reset within 2 s; check GET /health")
         fut = sys_.loop.clear_safe_stop()
         try:
             await asyncio.wait_for(asyncio.wrap_future(fut), 2.0)

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import enum
 import gc
 import itertools
@@ -30,7 +31,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_interface.bus import BusConfig, BusOwner, make_bus, robot_cycle_load
 from firmware_interface.codec import Codec
-from firmware_interface.types import Fault
 from mrr_hil.can_hardware import CanHardware
 from mrr_hil.config import ControlConfig, LoopConfig
 from mrr_hil.control_loop import ControlLoop
@@ -314,14 +314,21 @@ class System:
         self.loop.safe_stop(f"e-stop: {reason}")
         return stamp
 
-    def estop_reset(self) -> None:
-        with self._estop_lock:
-            self.owner.estop_clear()
-            for j in self.owner.joints:
-                j.clear_faults(Fault(0xFFFF))
-            self.owner.base.clear_faults(Fault(0xFFFF))
-            self.estop_latched = False
-            self.estop_reason = None
+    def estop_reset(self) -> concurrent.futures.Future:
+        """Ask the loop to clear the e-stop latch and the faults in every module (its thread sends the
+        frames); the host's latch clears once they are on the bus. The loop must be running."""
+        if not self.loop.snapshot().running:
+            raise RuntimeError("the control loop is not running: nothing can clear the modules' e-stop")
+
+        def sent(fut: concurrent.futures.Future) -> None:
+            if not fut.cancelled() and fut.exception() is None:
+                with self._estop_lock:
+                    self.estop_latched = False
+                    self.estop_reason = None
+
+        fut = self.loop.reset_faults()
+        fut.add_done_callback(sent)
+        return fut
 
     def __enter__(self) -> "System":
         return self.start()
