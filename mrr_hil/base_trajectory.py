@@ -24,15 +24,10 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 
 from mrr_hil.robot_description import BaseSpec
+from mrr_hil.angles import wrap_angle
 
 #: Resample the path this finely (m) before building the speed profile.
 _DS = 0.005
-
-
-def _wrap(a: np.ndarray | float) -> np.ndarray | float:
-    if isinstance(a, float):
-        return (a + math.pi) % (2.0 * math.pi) - math.pi
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
@@ -253,7 +248,7 @@ def time_parametrise(base_xy: np.ndarray, base_yaw: np.ndarray, direction: np.nd
     if dt <= 0:
         raise ValueError(f"dt must be positive (s), got {dt}")
     parts: list[tuple[np.ndarray, ...]] = []
-    heading = yaw[0] if start_yaw is None else yaw[0] - float(_wrap(yaw[0] - start_yaw))
+    heading = yaw[0] if start_yaw is None else yaw[0] - float(wrap_angle(yaw[0] - start_yaw))
     for a, b in _split_pieces(yaw, direction, corner):
         if abs(yaw[a] - heading) > 1e-9:
             parts.append(_turn_part(xy[a, 0], xy[a, 1], heading, yaw[a], limits, dt))
@@ -304,7 +299,7 @@ def align_and_pull_trajectories(plan, limits: BaseLimits,
             parts.append(turn)
         align = _concatenate(parts, dt)
     else:
-        heading = yaw[0] - float(_wrap(yaw[0] - plan.start_yaw))
+        heading = yaw[0] - float(wrap_angle(yaw[0] - plan.start_yaw))
         align = None
         if abs(yaw[0] - heading) > 1e-9:
             align = BaseTrajectory(*_turn_part(xy[0, 0], xy[0, 1], heading, float(yaw[0]), limits, dt))
@@ -320,7 +315,7 @@ def tracking_error(pose: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Reference minus pose in the base's frame: (along, lateral, heading) in m, m, rad."""
     dx, dy = float(ref[0] - pose[0]), float(ref[1] - pose[1])
     c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.array([c * dx + s * dy, -s * dx + c * dy, float(_wrap(ref[2] - pose[2]))])
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(ref[2] - pose[2]))])
 
 
 def _clip(x: float, lo: float, hi: float) -> float:

@@ -15,12 +15,8 @@ import numpy as np
 from mrr_hil.base_trajectory import BaseTrajectory, TrackingController
 from mrr_hil.kinematics import ArmKinematics
 from mrr_hil.planning import OpeningGeometry, j5_position
+from mrr_hil.angles import wrap_angle
 
-TWO_PI = 2.0 * math.pi
-
-
-def wrap(a: float) -> float:
-    return (a + math.pi) % TWO_PI - math.pi
 
 
 def base_pose(loop) -> np.ndarray | None:
@@ -113,7 +109,7 @@ class DoorTracker:
     sign: float                  # +1: the bearing grows as the door opens
 
     def angle(self, p: np.ndarray) -> float:
-        return self.sign * wrap(math.atan2(p[1] - self.hinge[1], p[0] - self.hinge[0]) - self.closed_bearing)
+        return self.sign * wrap_angle(math.atan2(p[1] - self.hinge[1], p[0] - self.hinge[0]) - self.closed_bearing)
 
 
 class Pull:
@@ -219,7 +215,7 @@ class AllActiveIK:
         q3 = -math.acos(c3)
         q2 = math.atan2(self.z, r) - math.atan2(self.l3 * math.sin(q3), self.l2 + self.l3 * math.cos(q3))
         q4 = -(q2 + q3)
-        q5 = wrap(math.atan2(grip_o[1], grip_o[0]) - q1)
+        q5 = wrap_angle(math.atan2(grip_o[1], grip_o[0]) - q1)
         return np.array([q1, q2, q3, q4, q5])
 
     def stream(self, loop, pose_g: np.ndarray) -> None:

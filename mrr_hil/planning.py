@@ -35,6 +35,7 @@ import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from mrr_hil.robot_description import RobotDescription
+from mrr_hil.angles import wrap_angle
 
 PLANNERS = ("arc", "shortest", "ellipse")
 # The base can drive the door only while the rod (J1 to J5) has a component along J5's
@@ -69,11 +70,6 @@ class PlanError(ValueError):
         self.what = what
         self.phi = phi
         self.excess = excess
-
-
-def _wrap(a: np.ndarray | float) -> np.ndarray | float:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -150,7 +146,7 @@ class OpeningGeometry:
         """
         side = side or estimate.side
         nominal = -np.pi / 2 if side == "left" else np.pi / 2
-        door_yaw = float(_wrap(estimate.closed_bearing - nominal)) if align else 0.0
+        door_yaw = float(wrap_angle(estimate.closed_bearing - nominal)) if align else 0.0
         return cls.from_robot(robot, estimate.radius, estimate.knob_height, side, door_yaw)
 
     @property
@@ -369,7 +365,7 @@ def sweep_clearance(geometry: OpeningGeometry, phi: np.ndarray, base_xy: np.ndar
 def _feasible(geometry: OpeningGeometry, phi: float, j5: np.ndarray, cand: np.ndarray,
               q5_limit: float) -> np.ndarray:
     rod = _angle(j5 - cand)
-    q5 = _wrap(_gripper_angle(geometry, phi) - rod)
+    q5 = wrap_angle(_gripper_angle(geometry, phi) - rod)
     return (np.abs(q5) <= q5_limit) & (_leaf_clearance(geometry, phi, cand) >= 0.0)
 
 
@@ -465,7 +461,7 @@ def _best_line(geometry: OpeningGeometry, phi: np.ndarray, j1_start: np.ndarray,
     s, valid = _line_candidates(geometry, phi, j1_start, psi)
     length = np.sum(np.abs(np.diff(s, axis=1)), axis=1)
     # Either driving direction along the line: turn the short way to the nearer one.
-    turn = np.abs(_wrap(psi - start_yaw))
+    turn = np.abs(wrap_angle(psi - start_yaw))
     turn = np.minimum(turn, np.pi - turn)
     cost = np.where(valid, length + turn_weight * turn, np.inf)
     for i in np.argsort(cost):
@@ -474,8 +470,8 @@ def _best_line(geometry: OpeningGeometry, phi: np.ndarray, j1_start: np.ndarray,
         J1 = j1_start + s[i][:, None] * np.array([np.cos(psi[i]), np.sin(psi[i])])
         J1 = _on_circle(j5_position(geometry, phi), J1, geometry.d15)  # round-off only
         yaw, _ = base_headings(J1, _angle(j5_position(geometry, phi) - J1))
-        yaw = yaw - yaw[0] + start_yaw + _wrap(yaw[0] - start_yaw)
-        q1_start = float(_wrap(_angle(j5_position(geometry, phi[0]) - j1_start) - start_yaw))
+        yaw = yaw - yaw[0] + start_yaw + wrap_angle(yaw[0] - start_yaw)
+        q1_start = float(wrap_angle(_angle(j5_position(geometry, phi[0]) - j1_start) - start_yaw))
         if not _violations(geometry, phi, J1, yaw, q1_start, q1_limit, q5_limit):
             return J1
     return None
@@ -491,8 +487,8 @@ def _shortest(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray, star
 
     def cost(J1: np.ndarray) -> float:
         yaw, _ = base_headings(J1, _angle(J5 - J1))
-        turn0 = float(_wrap(yaw[0] - start_yaw))
-        q1_start = float(_wrap(_angle(J5[0] - j1_0) - start_yaw))
+        turn0 = float(wrap_angle(yaw[0] - start_yaw))
+        q1_start = float(wrap_angle(_angle(J5[0] - j1_0) - start_yaw))
         yaw = yaw - yaw[0] + start_yaw + turn0
         bad = _violations(geometry, phi, J1, yaw, q1_start, q1_lim, q5_lim)
         return (1e6 if bad else 0.0) + _plan_cost(J1, yaw, turn0, turn_weight)
@@ -533,13 +529,13 @@ def base_headings(xy: np.ndarray, rod_angle: np.ndarray,
     yaw = np.empty_like(tangent)
     fwd = tangent[0]
     ref = rod_angle[0] if prefer is None else prefer
-    yaw[0] = fwd if abs(_wrap(fwd - ref)) <= np.pi / 2 else fwd + np.pi
+    yaw[0] = fwd if abs(wrap_angle(fwd - ref)) <= np.pi / 2 else fwd + np.pi
     for k in range(1, len(tangent)):
-        delta = _wrap(tangent[k] - yaw[k - 1])
+        delta = wrap_angle(tangent[k] - yaw[k - 1])
         if abs(delta) > np.pi / 2:
-            delta = _wrap(delta + np.pi)
+            delta = wrap_angle(delta + np.pi)
         yaw[k] = yaw[k - 1] + delta
-    direction = np.where(np.abs(_wrap(yaw - tangent)) < np.pi / 2, 1.0, -1.0)
+    direction = np.where(np.abs(wrap_angle(yaw - tangent)) < np.pi / 2, 1.0, -1.0)
     return yaw, direction
 
 
@@ -553,8 +549,8 @@ def joint_angles(geometry: OpeningGeometry, phi: np.ndarray, base_xy: np.ndarray
     """
     J5 = j5_position(geometry, phi)
     rod = _angle(J5 - base_xy)
-    q1 = np.unwrap(_wrap(rod - base_yaw))
-    q5 = np.unwrap(_wrap(_gripper_angle(geometry, phi) - rod))
+    q1 = np.unwrap(wrap_angle(rod - base_yaw))
+    q5 = np.unwrap(wrap_angle(_gripper_angle(geometry, phi) - rod))
     q = np.zeros((len(phi), 5))
     q[:, 0] = q1
     q[:, 1] = geometry.q2d
@@ -672,7 +668,7 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
     else:
         yaw, direction = base_headings(J1, rod)
     # Turn in place to the path's heading, the short way, before pulling.
-    initial_turn = float(_wrap(yaw[0] - start_yaw))
+    initial_turn = float(wrap_angle(yaw[0] - start_yaw))
     yaw = yaw - yaw[0] + start_yaw + initial_turn
     q = joint_angles(geometry, phi, J1, yaw)
     clearance = _leaf_clearance(geometry, phi, J1)
@@ -685,7 +681,7 @@ def plan_opening(geometry: OpeningGeometry, start_base_xy: np.ndarray, start_yaw
         path_length=float(np.sum(np.linalg.norm(np.diff(J1, axis=0), axis=1))),
         total_turning=float(abs(initial_turn) + np.sum(np.abs(np.diff(yaw)))),
         ellipse=ellipse,
-        square_up=float(_wrap(rod[n_square] - rod[0])) if n_square else 0.0, n_square=n_square,
+        square_up=float(wrap_angle(rod[n_square] - rod[0])) if n_square else 0.0, n_square=n_square,
     )
 
 
@@ -698,7 +694,7 @@ def _square_up(geometry: OpeningGeometry, phi0: float, j1_0: np.ndarray) -> np.n
     j5 = j5_position(geometry, phi0)
     _, n = door_directions(geometry, phi0)
     normal = float(_angle(n))
-    delta = float(_wrap(_angle(j1_0 - j5) - normal))
+    delta = float(wrap_angle(_angle(j1_0 - j5) - normal))
     if abs(delta) < SQUARE_UP_MIN:
         return j1_0[None, :]
     m = int(np.ceil(abs(delta) / _SQUARE_UP_STEP)) + 1
@@ -725,7 +721,7 @@ def _swing_then_pull_headings(J1: np.ndarray, rod: np.ndarray, n_square: int) ->
     for flip in (0.0, np.pi):
         swing_yaw, swing_dir = base_headings(J1[:n_square + 1], rod[:n_square + 1], tangent + flip)
         end = float(swing_yaw[n_square - 1])
-        turn = float(_wrap(pull_yaw[0] - end))
+        turn = float(wrap_angle(pull_yaw[0] - end))
         if np.sign(turn) != steer:
             turn += steer * 2 * np.pi
         if best is None or abs(turn) < abs(best[0]):
@@ -746,7 +742,7 @@ def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray) -> n
     J5 = j5_position(geometry, phi)
     _, n = door_directions(geometry, phi)
     rod0 = _angle(j1_0 - J5[0])
-    delta0 = float(_wrap(rod0 - _angle(n[0])))
+    delta0 = float(wrap_angle(rod0 - _angle(n[0])))
     w = np.clip(1.0 - (phi - phi[0]) / ARC_BLEND, 0.0, 1.0)
     w = w * w * (3 - 2 * w)                       # smoothstep: no kink where the blend ends
     ang = _angle(n) + delta0 * w

@@ -38,7 +38,7 @@ from mrr_hil.estimation import DoorEstimate, fit_door
 from mrr_hil.joint_modes import HostMode
 from mrr_hil.kinematics import ArmKinematics, IKError
 from mrr_hil.opening_controllers import (
-    AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose, wrap,
+    AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
 )
 from mrr_hil.planning import OpeningGeometry, PlanError, check_plan, plan_opening
 

@@ -23,6 +23,7 @@ from . import scene as S
 from .joint_physics import JointModules, JointSensors, equality_rows
 from .probes import GroundTruth
 from .scenario import Scenario, opening_configuration
+from mrr_hil.angles import wrap_angle
 
 __all__ = ["Plant", "JointSensors", "perturbed_robot"]
 
@@ -58,10 +59,6 @@ def perturbed_robot(robot: RobotDescription, scenario: Scenario) -> tuple[RobotD
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class Plant:
@@ -261,7 +258,7 @@ class Plant:
         q3 = -math.acos(c3)
         q2 = math.atan2(z, r) - math.atan2(l3 * math.sin(q3), l2 + l3 * math.cos(q3))
         q4 = -(q2 + q3)
-        q5 = _wrap(math.atan2(-n_o[1], -n_o[0]) - q1)
+        q5 = wrap_angle(math.atan2(-n_o[1], -n_o[0]) - q1)
         return np.array([q1, q2, q3, q4, q5])
 
     # -- base -------------------------------------------------------------------------------
