@@ -385,31 +385,3 @@ class TrackingController:
             v, w = 0.0, 0.0  # no elapsed time yet: start from rest
         self._last = (t, v, w)
         return v, w
-
-
-def simulate_unicycle(controller: TrackingController, pose0: np.ndarray, duration: float,
-                      dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closed loop on an ideal unicycle (exact arc integration per step).
-
-    Returns t (M,) s, poses (M, 3) and commands (M, 2) (v, w).
-    """
-    n = int(np.ceil(duration / dt)) + 1
-    t = np.arange(n) * dt
-    poses = np.empty((n, 3))
-    cmds = np.empty((n, 2))
-    p = np.asarray(pose0, dtype=float).copy()
-    for k in range(n):
-        poses[k] = p
-        v, w = controller(p, t[k])
-        cmds[k] = v, w
-        p = _unicycle_step(p, v, w, dt)
-    return t, poses, cmds
-
-
-def _unicycle_step(p: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
-    th = p[2]
-    if abs(w) < 1e-9:
-        return np.array([p[0] + v * dt * np.cos(th), p[1] + v * dt * np.sin(th), th])
-    r = v / w
-    th1 = th + w * dt
-    return np.array([p[0] + r * (np.sin(th1) - np.sin(th)), p[1] - r * (np.cos(th1) - np.cos(th)), th1])

@@ -322,8 +322,7 @@ class LoopThread:
     """A dedicated thread running its own (precise) event loop.
 
     `run(coro_factory)` starts the thread and schedules coro_factory() on it;
-    `call_soon(fn, *args)` and `submit(coro)` are thread-safe; `stop()` cancels
-    the main task and joins.
+    `stop()` cancels the main task and joins.
 
     What the thread sets up for itself before the loop starts (each one's
     measured effect is in docs/control.md, "Timing"):
@@ -427,17 +426,6 @@ class LoopThread:
     @property
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
-
-    def call_soon(self, fn, *args) -> None:
-        if self.loop is None:
-            raise RuntimeError(f"{self.name}: not running")
-        self.loop.call_soon_threadsafe(fn, *args)
-
-    def submit(self, coro):
-        """Run a coroutine on the loop thread; returns a concurrent.futures.Future."""
-        if self.loop is None:
-            raise RuntimeError(f"{self.name}: not running")
-        return asyncio.run_coroutine_threadsafe(coro, self.loop)
 
     def stop(self, timeout: float = 5.0) -> None:
         if self.loop is not None and self._task is not None and not self.loop.is_closed():

@@ -19,7 +19,7 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import can
 
@@ -282,8 +282,3 @@ class TaskRecorder:
         if f is not None and isinstance(self._writer, can.ASCWriter):
             f.flush()
         self._tele.flush()
-
-
-def read_can_log(path: Path | str) -> Iterable[can.Message]:
-    """The frames of a task's CAN log (for tests and offline analysis)."""
-    return can.LogReader(str(path))

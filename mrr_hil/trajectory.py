@@ -89,20 +89,3 @@ def min_jerk(q0, q1, max_velocity, max_acceleration, v0=None, a0=None, t0: float
             return traj
         T *= 1.15
     return traj
-
-
-class Hold:
-    """A 'trajectory' that stays at q (used when an active joint has no goal)."""
-
-    def __init__(self, q, t0: float = 0.0):
-        self.q1 = np.asarray(q, float).copy()
-        self.t0 = t0
-        self.duration = 0.0
-
-    @property
-    def t_end(self) -> float:
-        return self.t0
-
-    def sample(self, t: float):
-        z = np.zeros_like(self.q1)
-        return self.q1.copy(), z, z.copy()

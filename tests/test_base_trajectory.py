@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrr_hil.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories, simulate_unicycle,
+from mrr_hil.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories,
                                      time_parametrise, tracking_error, trajectory_from_plan)
 from mrr_hil.planning import OpeningGeometry, j5_position, plan_opening
 from mrr_hil.robot_description import load_robot
@@ -144,3 +144,32 @@ def test_tracker_leaves_small_errors_alone_while_the_reference_rests():
     assert w < 0 and v == 0.0
     v, w = ctl(np.array([-0.5 + 0.02, 0.0, 0.0]), end + 1.0)
     assert v < 0
+
+
+# The ideal plant the tracking tests close the loop on (exact arc integration per step).
+def simulate_unicycle(controller: TrackingController, pose0: np.ndarray, duration: float,
+                      dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed loop on an ideal unicycle (exact arc integration per step).
+
+    Returns t (M,) s, poses (M, 3) and commands (M, 2) (v, w).
+    """
+    n = int(np.ceil(duration / dt)) + 1
+    t = np.arange(n) * dt
+    poses = np.empty((n, 3))
+    cmds = np.empty((n, 2))
+    p = np.asarray(pose0, dtype=float).copy()
+    for k in range(n):
+        poses[k] = p
+        v, w = controller(p, t[k])
+        cmds[k] = v, w
+        p = _unicycle_step(p, v, w, dt)
+    return t, poses, cmds
+
+
+def _unicycle_step(p: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
+    th = p[2]
+    if abs(w) < 1e-9:
+        return np.array([p[0] + v * dt * np.cos(th), p[1] + v * dt * np.sin(th), th])
+    r = v / w
+    th1 = th + w * dt
+    return np.array([p[0] + r * (np.sin(th1) - np.sin(th)), p[1] - r * (np.cos(th1) - np.cos(th)), th1])

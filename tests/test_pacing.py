@@ -117,7 +117,7 @@ def test_loop_thread_runs_and_stops():
             await asyncio.sleep(0.001)
 
     th.run(main)
-    fut = th.submit(asyncio.sleep(0, result=42))
+    fut = asyncio.run_coroutine_threadsafe(asyncio.sleep(0, result=42), th.loop)
     assert fut.result(2.0) == 42
     th.stop()
     assert not th.alive and seen
@@ -198,7 +198,7 @@ def test_loop_thread_gc_idle_mode_is_set_and_undone():
             await asyncio.sleep(0.001)
 
     th.run(main)
-    th.submit(asyncio.sleep(0)).result(2.0)
+    asyncio.run_coroutine_threadsafe(asyncio.sleep(0), th.loop).result(2.0)
     th.stop()
     assert seen["hook"] == th.collector.step and not seen["enabled"] and seen["frozen"] > 0
     assert seen["interval"] == pytest.approx(300e-6)
