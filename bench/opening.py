@@ -38,11 +38,18 @@ def _run(scenario, **req) -> dict:
 def _forces_run(e: float, strategy: str) -> dict:
     t0 = time.perf_counter()
     out = _run(load_scenario(), strategy=strategy, hinge_error_mm=e)
-    f, fa = out["grasp_force_n"], out["align_grasp_force_n"]
+    f = out["grasp_force_n"]
+    by_phase = {ph: v["radial_peak"] for ph, v in out["grasp_force_by_phase_n"].items()}
     return {"hinge_error_mm": e, "strategy": strategy, "success": out["success"],
             "final_door_angle_deg": out["final_door_angle_deg"], "true_door_angle_deg": out["true_door_angle_deg"],
-            **f, "align_radial_peak": fa["radial_peak"], "message": out["message"],
-            "wall_s": time.perf_counter() - t0}
+            **f, "phase_radial_peak": by_phase, "message": out["message"], "wall_s": time.perf_counter() - t0}
+
+
+GRASP_PHASES = ("grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
+
+
+def _phase_peaks(r: dict) -> str:
+    return " ".join(f"{ph} {r['phase_radial_peak'][ph]:.2f}" for ph in GRASP_PHASES if ph in r["phase_radial_peak"])
 
 
 def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
@@ -52,15 +59,16 @@ def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
         for fut in futures:
             r = fut.result()
             rows.append(r)
-            print(f"  {r['hinge_error_mm']:5.1f} mm {r['strategy']:<10} radial peak {r['radial_peak']:8.2f} N  "
-                  f"rms {r['radial_rms']:7.2f} N  (alignment {r['align_radial_peak']:6.2f} N)  "
-                  f"door {r['true_door_angle_deg']:5.1f} deg  ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+            print(f"  {r['hinge_error_mm']:5.1f} mm {r['strategy']:<10} whole-grasp radial peak "
+                  f"{r['radial_peak']:8.2f} N  rms {r['radial_rms']:7.2f} N  door {r['true_door_angle_deg']:5.1f} deg"
+                  f"  ({r['wall_s']:.0f} s)\n      by phase (N): {_phase_peaks(r)}", file=sys.stderr, flush=True)
     if as_json:
         print(json.dumps(rows))
         return
+    print("Over the whole grasp (every SYNC from the gripper closing on the knob to the end):")
     print("| hinge error (mm) | passive radial peak (N) | all-active radial peak (N) | ratio | passive radial rms (N) "
           "| all-active radial rms (N) | passive vertical peak (N) | all-active vertical peak (N) "
-          "| alignment radial peak, passive / all-active (N) | door, passive / all-active (deg) |")
+          "| pull radial peak, passive / all-active (N) | door, passive / all-active (deg) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|:---|:---|")
     for e in errors:
         p = next(r for r in rows if r["hinge_error_mm"] == e and r["strategy"] == "passive")
@@ -68,7 +76,8 @@ def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
         ratio = a["radial_peak"] / p["radial_peak"] if p["radial_peak"] > 0 else math.nan
         print(f"| {e:g} | {p['radial_peak']:.2f} | {a['radial_peak']:.2f} | {ratio:.1f}x | {p['radial_rms']:.2f} | "
               f"{a['radial_rms']:.2f} | {p['vertical_peak']:.2f} | {a['vertical_peak']:.2f} | "
-              f"{p['align_radial_peak']:.2f} / {a['align_radial_peak']:.2f} | "
+              f"{p['phase_radial_peak'].get('pull', math.nan):.2f} / "
+              f"{a['phase_radial_peak'].get('pull', math.nan):.2f} | "
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
@@ -79,7 +88,8 @@ def _robustness_run(seed: int, side: str | None = None) -> dict:
     return {"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
             "side": sc.door.side, "success": bool(out["success"] and abs(angle - 90.0) <= 2.0),
             "true_door_angle_deg": angle, "radial_peak_n": out["grasp_force_n"]["radial_peak"],
-            "align_radial_peak_n": out["align_grasp_force_n"]["radial_peak"], "message": out["message"]}
+            "align_radial_peak_n": out["grasp_force_by_phase_n"].get("align", {}).get("radial_peak", math.nan),
+            "message": out["message"]}
 
 
 def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1, side: str | None = None) -> None:

@@ -30,10 +30,10 @@ class Recording:
     rows: list[tuple] = field(default_factory=list)
     arm: list[np.ndarray] = field(default_factory=list)
     k: int = 0
-    # The grasp wrench over the pull at every SYNC: a 50 Hz subsample misses its spikes.
-    pull_forces: list[tuple[float, float, float]] = field(default_factory=list)
-    # ... and over the alignment before it (the door at rest, the base turning under the arm).
-    align_forces: list[tuple[float, float, float]] = field(default_factory=list)
+    # The grasp wrench (radial, vertical, tangential) at every SYNC while the gripper holds the knob,
+    # by the host's phase (a 50 Hz subsample misses the spikes): the whole grasp, from the gripper
+    # closing on the knob to the end (or its release).
+    grasp: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
 
     def probe(self, system):
         plant = system.plant
@@ -44,12 +44,15 @@ class Recording:
             self.k += 1
             t = plant.truth
             phase = system.phase
-            forces = self.pull_forces if phase == "pull" else self.align_forces if phase == "align" else None
+            held = plant.grasped
             row_due = self.k % PROBE_EVERY == 0
-            if forces is None and not row_due:
+            if not held and not row_due:
                 return
             w = t.grasp_wrench(torque=False)
-            if forces is not None:
+            if held:
+                forces = self.grasp.get(phase)
+                if forces is None:
+                    forces = self.grasp[phase] = []
                 forces.append((w.radial, w.vertical, w.tangential))
             if not row_due:
                 return
@@ -68,9 +71,10 @@ class Recording:
         return num, np.array([self.arm[i] for i in idx])
 
 
-def grasp_forces(rec: Recording, phase: str = "pull") -> dict[str, float]:
-    """Peak and RMS of the grasp's force components over the pull (or the alignment), from every SYNC."""
-    samples = rec.pull_forces if phase == "pull" else rec.align_forces
+def grasp_forces(rec: Recording, phase: str | None = None) -> dict[str, float]:
+    """Peak and RMS of the grasp's force components, from every SYNC: over the whole grasp, or one phase."""
+    samples = ([s for phase_samples in rec.grasp.values() for s in phase_samples] if phase is None
+               else rec.grasp.get(phase, []))
     if not samples:
         return {"radial_peak": math.nan, "radial_rms": math.nan, "vertical_peak": math.nan,
                 "tangential_peak": math.nan}
@@ -114,8 +118,9 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
     out["truth"] = {"radius_m": t.radius, "base_x_m": float(start[0]), "base_y_m": float(start[1]),
                     "knob_height_m": t.knob_height}
     out["true_door_angle_deg"] = true_angle
-    out["grasp_force_n"] = grasp_forces(rec)
-    out["align_grasp_force_n"] = grasp_forces(rec, "align")
+    out["grasp_force_n"] = grasp_forces(rec)         # the whole grasp: what the paper's claim is about
+    out["grasp_force_by_phase_n"] = {phase: grasp_forces(rec, phase) for phase in rec.grasp}
+    out["grasp_samples"] = sum(len(v) for v in rec.grasp.values())
     out["sim_time_s"] = sim_time
     out["wall_time_s"] = time.perf_counter() - wall0
     out["strategy"] = request.strategy
@@ -175,11 +180,11 @@ def main(args: argparse.Namespace) -> int:
             print(f"  estimate: r {e['radius_m']:.4f} m (true {t['radius_m']:.4f}), base ({e['base_x_m']:.4f}, "
                   f"{e['base_y_m']:.4f}) m (true ({t['base_x_m']:.4f}, {t['base_y_m']:.4f})), h "
                   f"{e['knob_height_m']:.4f} m (true {t['knob_height_m']:.4f})")
-        print(f"  grasp force while pulling: radial peak {f['radial_peak']:.2f} N (rms {f['radial_rms']:.2f}), "
-              f"vertical peak {f['vertical_peak']:.2f} N, tangential peak {f['tangential_peak']:.2f} N")
-        fa = out["align_grasp_force_n"]
-        print(f"  grasp force while aligning (door at rest): radial peak {fa['radial_peak']:.2f} N "
-              f"(rms {fa['radial_rms']:.2f})")
+        print(f"  grasp force over the whole grasp: radial peak {f['radial_peak']:.2f} N (rms "
+              f"{f['radial_rms']:.2f}), vertical peak {f['vertical_peak']:.2f} N, tangential peak "
+              f"{f['tangential_peak']:.2f} N")
+        for phase, fp in out["grasp_force_by_phase_n"].items():
+            print(f"    {phase:<9} radial peak {fp['radial_peak']:6.2f} N (rms {fp['radial_rms']:.2f})")
         for fig in out.get("figures", []):
             print(f"  wrote {fig}")
     return 0 if out["success"] else 1

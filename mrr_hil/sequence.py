@@ -47,6 +47,9 @@ PASSIVE_JOINTS = (0, 3, 4)      # J1 and the double universal joint J4, J5 (pape
 HELD_JOINTS = (1, 2)            # J2, J3 (post-active, step 4)
 
 PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
+HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
+HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
+HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by then fails the task
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
 ESTIMATION_SPEED = 0.05         # m/s
@@ -477,6 +480,9 @@ class OpenDoor:
         self._enter("hold")
         await self._wait(lambda lp: lp.base is not None and abs(lp.base_cmd.speed) < 1e-6, 2.0, "base stopped")
         await self._switch({j: Mode.POST_ACTIVE for j in ALL}, what="hold every joint")
+        # Done once the arm is still: the door was moving when the joints took hold, and braking
+        # (at the service's stop) an arm still swinging against the door is a jolt through the grasp.
+        await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the arm at rest, holding")
         self.phases[-1].ended_loop_s = self.loop.snapshot().time
         self.phases[-1].ended_wall = time.time()
         self._report(1.0, "done")
@@ -486,6 +492,16 @@ async def open_door(system, request: OpenDoorRequest | None = None,
                     on_progress: Callable[[Progress], None] | None = None) -> OpenDoorResult:
     """Run the open-door task on `system`; raises SequenceError (robot made safe) on failure."""
     return await OpenDoor(system, request or OpenDoorRequest(), on_progress).run()
+
+
+def _still(speed: float, cycles: int) -> Callable:
+    """A wait_until predicate: every joint slower than `speed` (rad/s) for `cycles` cycles in a row."""
+    count = [0]
+
+    def still(loop) -> bool:
+        count[0] = count[0] + 1 if float(np.max(np.abs(loop.qd))) < speed else 0
+        return count[0] >= cycles
+    return still
 
 
 def _base_status(loop, flag: str) -> bool:

@@ -27,8 +27,17 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert est["base_x_m"] == pytest.approx(truth["base_x_m"], abs=0.015)
     assert est["base_y_m"] == pytest.approx(truth["base_y_m"], abs=0.015)
     assert est["knob_height_m"] == pytest.approx(truth["knob_height_m"], abs=0.01)
-    # The passive arm is a rod free at both ends: the knob feels a few newtons, not hundreds.
+    # The passive arm is a rod free at both ends: the knob feels a few newtons, not hundreds,
+    # over the whole grasp (every SYNC from the gripper closing to the end), in every phase of it.
     assert out["grasp_force_n"]["radial_peak"] < 15.0
+    by_phase = out["grasp_force_by_phase_n"]
+    order = ["grasp", "estimate", "set-j2", "plan", "align", "pull", "hold"]   # plan takes no loop time
+    assert [p for p in order if p in by_phase] == list(by_phase)
+    assert {"grasp", "estimate", "set-j2", "align", "pull", "hold"} <= set(by_phase)
+    assert out["grasp_force_n"]["radial_peak"] == pytest.approx(max(f["radial_peak"] for f in by_phase.values()))
+    rec = out["_recording"]
+    assert out["grasp_samples"] == sum(len(v) for v in rec.grasp.values())
+    assert len(rec.grasp["pull"]) > 1000       # every SYNC of the pull, not a subsample
     assert [p["name"] for p in out["phases"]] == ["prepare", "approach", "grasp", "estimate", "set-j2",
                                                   "plan", "align", "pull", "hold"]
     # The alignment (turns in place, the arm swung square about J5) leaves the door about where it
@@ -37,7 +46,7 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert out["plan"]["square_up_deg"] != 0.0 and out["plan"]["align_duration_s"] > 0.0
     align, _ = out["_recording"].phase("align")
     assert len(align) > 10 and np.degrees(np.ptp(align[:, 1])) < 1.5
-    assert 0.0 < out["align_grasp_force_n"]["radial_peak"] < 15.0
+    assert 0.0 < by_phase["align"]["radial_peak"] < 15.0
 
 
 def test_a_plan_that_breaks_a_limit_is_refused_before_the_base_moves(virtual_channel):
@@ -104,13 +113,19 @@ def test_request_validation():
     assert OpenDoorRequest().strategy == "passive"
 
 
-def test_grasp_force_figures_use_every_sync_of_the_pull():
+def test_grasp_force_figures_use_every_sync_of_every_phase_of_the_grasp():
     from mrr_hil.open_door_command import Recording, grasp_forces
     rec = Recording()
     assert math.isnan(grasp_forces(rec)["radial_peak"])
     # One spike among 10 SYNCs: a 1-in-10 figure row could miss it, the force figures must not.
-    rec.pull_forces = [(0.5, -3.0, 1.0)] * 9 + [(-2.5, -3.0, 1.0)]
-    f = grasp_forces(rec)
+    rec.grasp["pull"] = [(0.5, -3.0, 1.0)] * 9 + [(-2.5, -3.0, 1.0)]
+    f = grasp_forces(rec, "pull")
     assert f["radial_peak"] == pytest.approx(2.5)
     assert f["radial_rms"] == pytest.approx(math.sqrt((9 * 0.25 + 6.25) / 10))
     assert f["vertical_peak"] == pytest.approx(3.0) and f["tangential_peak"] == pytest.approx(1.0)
+    # The whole grasp takes in the other phases: a spike while estimating is the grasp's peak too.
+    rec.grasp["estimate"] = [(0.1, 0.0, 0.0), (4.0, -1.0, 0.5)]
+    whole = grasp_forces(rec)
+    assert whole["radial_peak"] == pytest.approx(4.0) and whole["vertical_peak"] == pytest.approx(3.0)
+    assert grasp_forces(rec, "pull")["radial_peak"] == pytest.approx(2.5)
+    assert math.isnan(grasp_forces(rec, "hold")["radial_peak"])
