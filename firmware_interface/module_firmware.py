@@ -104,6 +104,9 @@ class _Node:
         self.state = ModuleState.FAULT if self.faults else ModuleState.READY
 
     def _trip(self, fault: Fault) -> None:
+        # Announced at once (the next poll), not at the next heartbeat slot up to 100 ms later:
+        # the host reacts to a module's fault from its heartbeat.
+        self._next_heartbeat = -math.inf
         self.faults |= fault
         if self.state is not ModuleState.ESTOP:
             self.state = ModuleState.FAULT

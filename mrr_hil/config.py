@@ -109,6 +109,9 @@ class LoopConfig(_Cfg):
     startup_grace_cycles: int = Field(50, ge=1)       # cycles allowed before the first feedback
     require_base: bool = True                         # base odometry staleness is a fault too
     stale_base_cycles: int = Field(25, ge=1)          # the base may report less often than the joints
+    stale_heartbeat_s: float = Field(0.5, gt=0)       # fault if a module's heartbeat (10 Hz) is older
+    feedback_jump_margin_rad: float = Field(0.002, ge=0)   # an encoder jump beyond 2 x max velocity + this
+    brake_slip_rad: float = Field(0.02, gt=0)         # a joint braked by its module that moved more: brake failed
     mode_ack_timeout_s: float = Field(0.25, gt=0)
     safe_stop_mode: Literal["BRAKED", "POST_ACTIVE"] = "BRAKED"
     max_consecutive_errors: int = Field(3, ge=1)      # exceptions in a row before a safe stop

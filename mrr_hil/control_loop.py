@@ -235,6 +235,17 @@ class ControlLoop:
         self._base_seq: int | None = None
         self._base_age = 0
         self._have_base = False
+        # Fault detection beyond staleness (docs/faults.md): heartbeats that stop while feedback
+        # goes on, encoder readings that jump further than the joint can move, braked joints that move.
+        self._status: list[Any] = [None] * n
+        self._hb_age = [0] * n
+        self._hb_limit = max(1, math.ceil(lc.stale_heartbeat_s / self.period))
+        self._jump_limit = (2.0 * self.robot.array("max_velocity") * self.period).tolist()
+        self._brake_ref: list[float | None] = [None] * n
+        self._brake_failed: set[int] = set()
+        self.feedback_jumps = 0       # implausible encoder jumps seen
+        self.brake_slips = 0          # braked joints seen moving
+        self.dropped_out = 0          # enabled joints that fell out of their mode unasked (a reboot)
         self.base: BaseOdometry | None = None
         self.base_cmd = BaseCommand(0.0, 0.0, True)
         self.constraint_torque: np.ndarray | None = None
@@ -451,8 +462,10 @@ class ControlLoop:
         await self._drain_requests(cycle, t)
         state = await self.hw.read()
         self._ingest(state)
-        self._handle_events(self.modes.update([r.status for r in state.joints], cycle), t)
+        before = list(self.modes.modes)
+        self._handle_events(self.modes.update([r.status for r in state.joints], cycle), t, before)
         self._check_staleness()
+        self._check_brakes(state)
         if self.safe_stop_reason is not None:
             self._end_controller(exc=ModeTransitionError(None, f"safe-stopped: {self.safe_stop_reason}"))
             await self._keep_safe_requests(cycle)
@@ -570,6 +583,7 @@ class ControlLoop:
             if stale:
                 raise ModeTransitionError(None, f"cannot clear the safe stop: {stale}")
             self.safe_stop_reason = None
+            self._brake_failed.clear()      # the operator cleared the cause
             self.base_cmd = BaseCommand(0.0, 0.0, True)
             for j in range(self.n):   # bumpless: every held joint keeps the angle it has
                 self.q_hold[j] = self.q[j]
@@ -605,9 +619,20 @@ class ControlLoop:
 
     # ----------------------------------------------------------- state
     def _ingest(self, state: HardwareState) -> None:
+        jumped = None
         for i, r in enumerate(state.joints):
+            st = r.status
+            if st is not self._status[i]:     # a new heartbeat (a MODE_ACK updates the old one in place)
+                self._status[i] = st
+                self._hb_age[i] = 0
+            else:
+                self._hb_age[i] += 1
             fb = r.feedback
             if fb is not None and (not self._have_fb[i] or fb.seq != self._seq[i]):
+                if self._have_fb[i]:
+                    dq = fb.position - self.q[i]
+                    if abs(dq) > self._jump_limit[i] * (self._age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
+                        jumped = (jumped or []) + [(i, dq, float(self.q[i]))]
                 self._seq[i] = fb.seq
                 self._have_fb[i] = True
                 self._age[i] = 0
@@ -624,6 +649,41 @@ class ControlLoop:
             self.base = b
         else:
             self._base_age += 1
+        if jumped:
+            for i, dq, q_before in jumped:
+                self.feedback_jumps += 1
+                if self.safe_stop_reason is None:
+                    self._trip(f"J{i + 1} encoder implausible: position jumped {dq:+.4f} rad in one reading "
+                               f"(beyond 2 x max velocity)")
+                    self._q_safe[i] = q_before      # hold where the joint was, not where the glitch says
+
+    def _check_brakes(self, state: HardwareState) -> None:
+        """A joint its module reports braked must not move: if it does, the brake failed; hold it by
+        its motor (POST_ACTIVE) in the safe stop instead of braking it again."""
+        modes = self.modes.modes
+        for j in range(self.n):
+            st = state.joints[j].status
+            # BRAKED always means the brake is asked (an ack says so before the next heartbeat does);
+            # DISABLED does too unless the brake was released by hand (then the heartbeat says so).
+            m = modes[j]
+            if (m is HostMode.BRAKED or m is HostMode.DISABLED and st is not None and st.brake_engaged) \
+                    and j not in self._brake_failed:
+                ref = self._brake_ref[j]
+                if ref is None:
+                    self._brake_ref[j] = float(self.q[j])
+                elif abs(self.q[j] - ref) > self.cfg.loop.brake_slip_rad:
+                    self.brake_slips += 1
+                    self._brake_failed.add(j)
+                    reason = (f"J{j + 1} brake failed: moved {self.q[j] - ref:+.4f} rad with its brake engaged; "
+                              f"held by its motor")
+                    if self.safe_stop_reason is None:
+                        self._trip(reason)
+                    else:
+                        self._log(ModeEvent(self.pacer.k, j, "fault", modes[j], reason))
+                    self._q_safe[j] = self.q[j]
+                    self._safe_retry_cycle = -1     # ask for the hold at once
+            else:
+                self._brake_ref[j] = None
 
     def _stale_reason(self) -> str | None:
         lc = self.cfg.loop
@@ -636,6 +696,10 @@ class ControlLoop:
             limit = lc.stale_base_cycles if self._have_base else lc.startup_grace_cycles
             if self._base_age > limit:
                 return f"base odometry stale: no new frame for {self._base_age} cycles (limit {limit})"
+        for i in range(self.n):
+            if self._status[i] is not None and self._hb_age[i] > self._hb_limit:
+                return (f"J{i + 1} heartbeat lost: none for {self._hb_age[i]} cycles (limit {self._hb_limit}); "
+                        f"its mode and faults are unknown")
         return None
 
     def _check_staleness(self) -> None:
@@ -644,11 +708,18 @@ class ControlLoop:
             if reason:
                 self._trip(reason)
 
-    def _handle_events(self, events: list[ModeEvent], t: float) -> None:
+    def _handle_events(self, events: list[ModeEvent], t: float, before: list[HostMode] | None = None) -> None:
         entering_active: dict[int | None, tuple[PreparedSwitch | None, list[int]]] = {}
         for ev in events:
             self._log(ev)
             j = ev.joint
+            if ev.kind == "entered" and ev.switch_id is None and before is not None and \
+                    before[j] in _HOLDABLE and ev.mode in _BRAKED:
+                # Nobody asked: the module dropped out of its mode (a reboot, a power glitch). The task
+                # cannot go on with a joint it no longer drives.
+                self.dropped_out += 1
+                if self.safe_stop_reason is None:
+                    self._trip(f"{ev.message} (the module rebooted or dropped out of its mode)")
             entry = self._switches.get(ev.switch_id) if ev.switch_id is not None else None
             if ev.kind == "entered":
                 if ev.mode == HostMode.POST_ACTIVE:
@@ -696,12 +767,14 @@ class ControlLoop:
         if cycle < self._safe_retry_cycle:
             return
         self._safe_retry_cycle = cycle + self.modes.ack_timeout_cycles
-        target = self.cfg.loop.safe_mode
+        safe_mode = self.cfg.loop.safe_mode
         for j in range(self.n):
+            target = Mode.POST_ACTIVE if j in self._brake_failed else safe_mode
             cur = self.modes.modes[j]
             if cur in (HostMode.of(target), HostMode.FAULT, HostMode.ESTOPPED):
                 continue
-            if target == Mode.POST_ACTIVE and cur in (HostMode.DISABLED, HostMode.BRAKED):
+            if target == Mode.POST_ACTIVE and cur in (HostMode.DISABLED, HostMode.BRAKED) \
+                    and j not in self._brake_failed:
                 continue   # already not moving; holding them is not needed
             p = self.modes.pending.get(j)
             if p is not None and p.target == target:
@@ -830,3 +903,4 @@ class ControlLoop:
 
 _DEFERRED = object()
 _HOLDABLE = (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)
+_BRAKED = (HostMode.BRAKED, HostMode.DISABLED)

@@ -23,7 +23,7 @@ from firmware_interface.types import Fault, Mode
 from mrr_hil.joint_modes import ModeTransitionError
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
 from mrr_hil.settings import ServiceSettings
-from mrr_hil.system import EstopStamp, System
+from mrr_hil.system import EstopStamp, NoSimulator, System
 from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
 
 log = logging.getLogger("mrr_hil.service")
@@ -38,6 +38,11 @@ class ServiceError(TaskError):
 class Conflict(ServiceError):
     status_code = 409
     error = "conflict"
+
+
+class NotFound(ServiceError):
+    status_code = 404
+    error = "not found"
 
 
 class NotReady(ServiceError):
@@ -161,6 +166,37 @@ class Service:
             self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
         return {"reset": True, "sim": self.system.settings.sim.value,
                 "bus": f"{self.system.settings.bus.interface}:{self.system.settings.bus.channel}"}
+
+    # Faults in the emulated robot (sim/faults.py, docs/faults.md) ------------------------------
+    async def add_fault(self, body: Any) -> dict[str, Any]:
+        """Schedule a fault: 409 with a real robot, 400 with what is wrong in the spec."""
+        sys_ = self._sys()
+        try:
+            return await asyncio.to_thread(sys_.add_fault, body)
+        except NoSimulator as exc:
+            raise Conflict(str(exc), error="no simulator") from None
+        except ValueError as exc:       # sim.faults.FaultError: names the field and the problem
+            raise ServiceError(str(exc), error="invalid fault") from None
+
+    async def faults(self) -> dict[str, Any]:
+        sys_ = self._sys()
+        try:
+            faults = await asyncio.to_thread(sys_.list_faults)
+        except NoSimulator as exc:
+            raise Conflict(str(exc), error="no simulator") from None
+        return {"faults": faults,
+                "active": [f["id"] for f in faults if f["state"] == "active"],
+                "scheduled": [f["id"] for f in faults if f["state"] == "scheduled"]}
+
+    async def remove_fault(self, fault_id: str) -> dict[str, Any]:
+        sys_ = self._sys()
+        try:
+            removed = await asyncio.to_thread(sys_.remove_fault, fault_id)
+        except NoSimulator as exc:
+            raise Conflict(str(exc), error="no simulator") from None
+        if not removed:
+            raise NotFound(f"no fault {fault_id!r}; GET /sim/faults lists them", error="no such fault")
+        return {"id": fault_id, "removed": True, "detail": "ends at the robot's next control cycle"}
 
     def _sys(self) -> System:
         if self.system is None or self.started_at is None:

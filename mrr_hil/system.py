@@ -94,6 +94,10 @@ def robot_bus_config(bus: BusConfig, transport: str = "auto") -> BusConfig:
     return bus.model_copy(update={"interface": INTERFACE_NAME, "channel": channel})
 
 
+class NoSimulator(RuntimeError):
+    """Asked of the emulated robot while the robot is real (sim none)."""
+
+
 class SimMode(str, enum.Enum):
     REALTIME = "realtime"
     LOCKSTEP = "lockstep"
@@ -157,8 +161,10 @@ class System:
         self._buses.append(host_bus)
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s)
         period = 1.0 / s.rate_hz
+        # In-process, the robot has answered a SYNC before `send` returns: waiting for a module that did
+        # not answer (a fault) would only cost wall time, 0.25 s a cycle.
         self.hardware = CanHardware(self.owner, period, lockstep=lockstep, base_divider=self.base_divider,
-                                    feedback_timeout=s.feedback_timeout_s)
+                                    feedback_timeout=0.0 if self._inprocess else s.feedback_timeout_s)
         base_cfg = s.control or ControlConfig()
         loop_update: dict[str, Any] = {"rate_hz": s.rate_hz, "pacing": "free" if lockstep else "realtime"}
         if s.realtime_priority is not None and not lockstep:
@@ -173,7 +179,52 @@ class System:
         self.estop_reason: str | None = None
         self._estop_lock = threading.Lock()
         self.started_at: float | None = None
+        self._forward_phase = any(f.at_phase for f in getattr(self.scenario, "faults", ()))
         self.phase = "idle"     # the running task's phase, for probes and telemetry
+
+    # The task's phase: also told to the emulated robot, for faults scheduled at a phase.
+    @property
+    def phase(self) -> str:
+        return self._phase
+
+    @phase.setter
+    def phase(self, value: str) -> None:
+        self._phase = value
+        if self.emulator is not None:
+            self.emulator.set_phase(value)
+        elif self.robot_process is not None and self._forward_phase and self.robot_process.alive:
+            self.robot_process.request(("set_phase", value))
+
+    # Faults in the emulated robot (sim/faults.py) ---------------------------------------
+    def _no_simulator(self) -> None:
+        if self.emulator is None and self.robot_process is None:
+            raise NoSimulator("the robot is real (sim none): there is no emulated robot to insert faults in")
+
+    def add_fault(self, spec: Any) -> dict[str, Any]:
+        """Schedule a fault in the emulated robot; its listing entry.  NoSimulator with a real robot,
+        sim.faults.FaultError if the spec is invalid."""
+        from sim.faults import parse_fault
+        self._no_simulator()
+        spec = parse_fault(spec)
+        if spec.at_phase is not None:
+            self._forward_phase = True
+        if self.emulator is not None:
+            fid = self.emulator.add_fault(spec)
+        else:
+            fid = self.robot_process.request(("add_fault", spec.model_dump(mode="json")))
+        return next((f for f in self.list_faults() if f["id"] == fid), {"id": fid, "state": "scheduled"})
+
+    def list_faults(self) -> list[dict[str, Any]]:
+        self._no_simulator()
+        if self.emulator is not None:
+            return self.emulator.list_faults()
+        return self.robot_process.request(("list_faults", None))
+
+    def remove_fault(self, fault_id: str) -> bool:
+        self._no_simulator()
+        if self.emulator is not None:
+            return self.emulator.remove_fault(fault_id)
+        return bool(self.robot_process.request(("remove_fault", fault_id)))
 
     def _build_sim(self, scenario) -> None:
         from sim.emulator import Clock, Emulator
@@ -186,7 +237,8 @@ class System:
         self._buses.append(sim_bus)
         clock = Clock.LOCKSTEP if s.sim is SimMode.LOCKSTEP else Clock.REALTIME
         self.emulator = Emulator(sim_bus, self.codec, self.robot, self.plant, clock,
-                                 watchdog_timeout=s.watchdog_s, base_feedback_divider=self.base_divider)
+                                 watchdog_timeout=s.watchdog_s, base_feedback_divider=self.base_divider,
+                                 faults=self.scenario.faults)
 
     def _open_bus(self):
         if self._inprocess:

@@ -19,7 +19,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol as TypingProtocol
+from typing import Any, Callable, Protocol as TypingProtocol, Sequence
 
 import can
 
@@ -29,6 +29,7 @@ from firmware_interface.filters import install_node_filters, node_of
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import BaseSpeeds, GripperAction, Sync
 from mrr_hil.robot_description import RobotDescription
+from sim.faults import FaultInjector, FaultSpec
 
 
 class Clock(str, enum.Enum):
@@ -78,21 +79,28 @@ class Emulator:
 
     def __init__(self, bus: can.BusABC, codec: Codec, robot: RobotDescription, plant: PlantPort,
                  clock: Clock = Clock.LOCKSTEP, *, watchdog_timeout: float = 0.05, heartbeat_rate: float = 10.0,
-                 base_feedback_divider: int = 10):
+                 base_feedback_divider: int = 10, faults: "Sequence[FaultSpec | dict]" = ()):
         self.bus = bus
         self.codec = codec
         self.robot = robot
         self.plant = plant
         self.clock = Clock(clock)
-        self.joints = [JointFirmware(node, spec, codec, watchdog_timeout=watchdog_timeout,
-                                     heartbeat_rate=heartbeat_rate)
-                       for node, spec in zip(codec.joint_nodes, robot.joints)]
-        b = robot.base
-        self.base = BaseFirmware(codec, max_speed=b.max_speed, max_yaw_rate=b.max_yaw_rate, max_accel=b.max_accel,
-                                 max_yaw_accel=b.max_yaw_accel, heartbeat_rate=heartbeat_rate,
-                                 feedback_divider=base_feedback_divider)
+        self._firmware_args = (watchdog_timeout, heartbeat_rate, base_feedback_divider)
+        self.joints = [self._joint_firmware(i) for i in range(len(codec.joint_nodes))]
+        self.base = self._base_firmware()
         self._by_node = {fw.node: fw for fw in self.joints}
         self._by_node[self.base.node] = self.base
+        # Fault insertion (sim.faults): None until a fault is scheduled; each hook None while no
+        # active fault needs it, so a robot without faults pays one None test per frame / substep.
+        self.faults: FaultInjector | None = None
+        self._drop_in: Callable[[int | None], bool] | None = None
+        self._drop_out: Callable[[can.Message], bool] | None = None
+        self._sensor_hook: Callable[[list], list] | None = None
+        self._brake_hook: Callable[[list], list] | None = None
+        self._odometry_hook: Callable[[tuple], tuple] | None = None
+        self._phase: str | None = None
+        for spec in faults:
+            self.add_fault(spec)
         self.stats = EmulatorStats()
         # Ground-truth probes: called with the plant after every SYNC, on the emulator's thread.
         self.probes: list[Callable[[Any], None]] = []
@@ -109,6 +117,52 @@ class Emulator:
     def now(self) -> float:
         return self.plant.time
 
+    def _joint_firmware(self, i: int) -> JointFirmware:
+        watchdog, heartbeat, _ = self._firmware_args
+        return JointFirmware(self.codec.joint_nodes[i], self.robot.joints[i], self.codec,
+                             watchdog_timeout=watchdog, heartbeat_rate=heartbeat)
+
+    def _base_firmware(self) -> BaseFirmware:
+        _, heartbeat, divider = self._firmware_args
+        b = self.robot.base
+        return BaseFirmware(self.codec, max_speed=b.max_speed, max_yaw_rate=b.max_yaw_rate, max_accel=b.max_accel,
+                            max_yaw_accel=b.max_yaw_accel, heartbeat_rate=heartbeat, feedback_divider=divider)
+
+    # Faults (sim.faults) ----------------------------------------------------------
+    def add_fault(self, spec: "FaultSpec | dict") -> str:
+        """Schedule a fault in this robot (any thread; it takes effect at the next SYNC)."""
+        if self.faults is None:
+            self.faults = FaultInjector(self)
+            self.faults.set_phase(self._phase)
+        return self.faults.add(spec)
+
+    def remove_fault(self, fault_id: str) -> bool:
+        return self.faults is not None and self.faults.remove(fault_id)
+
+    def list_faults(self) -> list[dict]:
+        return [] if self.faults is None else self.faults.listing()
+
+    def set_phase(self, phase: str) -> None:
+        """The host's task phase, for faults scheduled at a phase."""
+        self._phase = phase
+        if self.faults is not None:
+            self.faults.set_phase(phase)
+
+    def reboot_node(self, node: int) -> None:
+        """The node's firmware as after a power glitch: booting, every state and counter reset."""
+        if node == self.base.node:
+            self.base = fw = self._base_firmware()
+        else:
+            i = self.codec.joint_nodes.index(node)
+            self.joints[i] = fw = self._joint_firmware(i)
+        self._by_node[node] = fw
+
+    def send_raw(self, msg: can.Message) -> bool:
+        """A frame onto the bus as it is (the fault injector's floods); False if the send failed."""
+        n = self.stats.frames_out
+        self._send(msg)
+        return self.stats.frames_out > n
+
     # The plant under the firmware ----------------------------------------------
     def advance(self, duration: float) -> None:
         """Step the plant by `duration`, the firmware deciding each substep's torque."""
@@ -123,7 +177,10 @@ class Emulator:
         """Every substep: each module's drive from its sensors, and the base's tracks."""
         plant = self.plant
         acts = [fw.actuate(t, s) for fw, s in zip(self.joints, plant.all_joint_sensors())]
-        plant.actuate_joints([a.torque for a in acts], [a.brake for a in acts])
+        brakes = [a.brake for a in acts]
+        if self._brake_hook is not None:
+            brakes = self._brake_hook(brakes)
+        plant.actuate_joints([a.torque for a in acts], brakes)
         plant.set_base_velocity(*self.base.actuate(t))
 
     def _apply_gripper(self) -> None:
@@ -145,6 +202,8 @@ class Emulator:
 
     # Frames ----------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
+        if self._drop_out is not None and self._drop_out(msg):
+            return
         try:
             self.bus.send(msg)
             self.stats.frames_out += 1
@@ -172,11 +231,14 @@ class Emulator:
             return
         now = self.now
         if isinstance(d.payload, Sync):
-            self._on_sync(d.payload)
+            self._on_sync(d.payload)    # the simulation's clock: never lost (its answers may be)
             return
-        targets = self._by_node.values() if d.role == "broadcast" else [self._by_node.get(d.node)]
+        broadcast = d.role == "broadcast"
+        if self._drop_in is not None and self._drop_in(None if broadcast else d.node):
+            return
+        targets = self._by_node.values() if broadcast else [self._by_node.get(d.node)]
         for fw in targets:
-            if fw is None:
+            if fw is None or broadcast and self._drop_in is not None and self.faults.deaf(fw.node):
                 continue
             for reply in fw.receive(d, now):
                 self._send(reply)
@@ -185,6 +247,8 @@ class Emulator:
         self.stats.syncs += 1
         if self.clock is Clock.LOCKSTEP:
             self.advance(sync.period)
+        if self.faults is not None:
+            self.faults.on_sync(sync.period)
         self._emit_cycle(sync.counter)
         for probe in self.probes:
             probe(self.plant)
@@ -195,9 +259,15 @@ class Emulator:
         v, w = self.plant.base_speeds()
         half = self.robot.base.track_gauge / 2
         speeds = BaseSpeeds(v - w * half, v + w * half, v, w)
-        for f in self.base.on_sync(counter, now, self.plant.base_odometry(), speeds):
+        odometry = self.plant.base_odometry()
+        if self._odometry_hook is not None:
+            odometry = self._odometry_hook(odometry)
+        for f in self.base.on_sync(counter, now, odometry, speeds):
             self._send(f)
-        for fw, sensors in zip(self.joints, self.plant.all_joint_sensors()):
+        sensors_all = self.plant.all_joint_sensors()
+        if self._sensor_hook is not None:
+            sensors_all = self._sensor_hook(sensors_all)
+        for fw, sensors in zip(self.joints, sensors_all):
             for f in fw.on_sync(counter, now, sensors):
                 self._send(f)
         self._heartbeats()
@@ -251,6 +321,8 @@ class Emulator:
                 self.advance(chunk)
                 self.stats.max_lag_s = max(self.stats.max_lag_s, behind - chunk)
                 if self.stats.steps % 50 == 0:
+                    if self.faults is not None:
+                        self.faults.on_sync()     # faults end on time even while no SYNC gets through
                     self._heartbeats()
             else:
                 # Sleep until the next chunk is due, waking for frames.

@@ -75,8 +75,19 @@ class _Requests:
         self._last_sync = None
         self.gaps: list[tuple[float, float]] = []     # (wall time, s between two SYNCs) over 10 ms, the last 50
 
-    def answer(self, kind: str) -> Any:
+    def answer(self, kind: Any) -> Any:
         emu, plant = self.emu, self.emu.plant
+        if isinstance(kind, tuple):         # (request, argument): the fault injector's, and the task phase
+            name, arg = kind
+            if name == "add_fault":
+                return emu.add_fault(arg)
+            if name == "list_faults":
+                return emu.list_faults()
+            if name == "remove_fault":
+                return emu.remove_fault(arg)
+            if name == "set_phase":
+                return emu.set_phase(arg)
+            raise ValueError(f"unknown request {name!r}")
         if kind == "observe_knob":
             return [float(x) for x in plant.observe_knob()]
         if kind == "truth":
@@ -146,7 +157,7 @@ def _child(conn) -> None:
         bus = make_bus(cfg)
         codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id, fd=cfg.fd)
         emu = Emulator(bus, codec, robot, plant, Clock.REALTIME, watchdog_timeout=params["watchdog_s"],
-                       base_feedback_divider=params["base_divider"])
+                       base_feedback_divider=params["base_divider"], faults=scenario.faults)
         req = _Requests(emu)
         emu.probes.append(req.probe)
         cpus = params.get("cpus")

@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mrr_hil.robot_description import RobotDescription
+from sim.faults import FaultSpec
 
 JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5")
 
@@ -152,6 +153,8 @@ class Scenario(_Strict):
     sensors: SensorsConfig = SensorsConfig()
     odometry: OdometryConfig = OdometryConfig()
     plant: PlantConfig = PlantConfig()
+    faults: tuple[FaultSpec, ...] = Field((), description="[[faults]]: faults the emulated robot will have "
+                                                          "(sim/faults.py, docs/faults.md)")
 
     # -- geometry derived from the robot -------------------------------------------------
     def nominal_base_start(self, robot: RobotDescription) -> tuple[float, float, float]:
@@ -253,7 +256,7 @@ def _readable(exc: ValidationError, where: str) -> str:
         loc = tuple(err.get("loc", ()))
         name = ".".join(str(p) for p in loc) or "(scenario)"
         value = err.get("input")
-        msg = err.get("msg", "invalid")
+        msg = err.get("msg", "invalid").removeprefix("Value error, ")
         etype = err.get("type", "")
         info = _field_info(loc) if loc else None
         lo, hi = _bounds(info) if info is not None else (None, None)

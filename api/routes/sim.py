@@ -1,7 +1,9 @@
 """The emulated robot's world (only with sim realtime or lockstep)."""
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from typing import Any
+
+from fastapi import APIRouter, Body, Depends, Request
 
 from api.auth import require_token
 from api.schemas import ErrorBody
@@ -18,3 +20,32 @@ _ERR = {"model": ErrorBody}
                          "e-stop is latched.  The API answers 503 for the second or two it takes.")
 async def reset_sim(request: Request):
     return await request.app.state.service.reset_sim()
+
+
+_FAULT_EXAMPLE = {"kind": "silent", "target": "J2", "frames": "feedback", "cycles": 20}
+
+
+@router.post("/sim/faults", status_code=201, dependencies=[Depends(require_token)],
+             responses={400: _ERR, 401: _ERR, 403: _ERR, 409: _ERR},
+             summary="Insert a fault in the emulated robot (token needed)",
+             description="A fault as in a scenario's [[faults]] (docs/faults.md): kind, target (J1..J5, base, bus), "
+                         "when (at_s, at_phase or at_door_deg; none: at once), how long (cycles or seconds; "
+                         "none: for good) and the kind's parameters.  Answers its entry of GET /sim/faults.  "
+                         "400 naming the field if the fault is invalid; 409 with a real robot (sim none).")
+async def add_fault(request: Request, body: dict[str, Any] = Body(..., examples=[_FAULT_EXAMPLE])):
+    return await request.app.state.service.add_fault(body)
+
+
+@router.get("/sim/faults", responses={409: _ERR},
+            summary="The emulated robot's faults: scheduled, active and ended",
+            description="Each with its id, state, spec, start and end (simulated s) and the frames it dropped "
+                        "or sent.  409 with a real robot.")
+async def list_faults(request: Request):
+    return await request.app.state.service.faults()
+
+
+@router.delete("/sim/faults/{fault_id}", dependencies=[Depends(require_token)],
+               responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR},
+               summary="End an active fault or cancel a scheduled one (token needed)")
+async def remove_fault(request: Request, fault_id: str):
+    return await request.app.state.service.remove_fault(fault_id)
