@@ -667,7 +667,7 @@ class ControlLoop:
             # DISABLED does too unless the brake was released by hand (then the heartbeat says so).
             m = modes[j]
             if (m is HostMode.BRAKED or m is HostMode.DISABLED and st is not None and st.brake_engaged) \
-                    and j not in self._brake_failed:
+                    and self._have_fb[j] and j not in self._brake_failed:
                 ref = self._brake_ref[j]
                 if ref is None:
                     self._brake_ref[j] = float(self.q[j])

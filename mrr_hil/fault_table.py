@@ -27,7 +27,7 @@ from firmware_interface.bus import BusConfig
 from firmware_interface.types import Mode
 from mrr_hil.system import SimMode, System, SystemSettings
 
-FAULT_AT_S = 0.4          # the rigs' fault starts here (simulated s; the hold is settled by then)
+FAULT_AT_S = 0.3          # the rigs' fault starts here (simulated s; the hold is settled by then)
 _channels = itertools.count()
 
 Rig = Literal["hold", "passive", "brake", "drive", "opening"]
@@ -105,9 +105,11 @@ ROWS: tuple[Row, ...] = (
     _row("J2 encoder glitch +2000 counts, 1 cycle", "encoder_glitch", "J2", counts=2000, cycles=1,
          after_s=0.3, reaction="safe stop", detector="encoder implausible"),
     _row("J2 encoder glitch +100 counts, for good", "encoder_glitch", "J2", counts=100, after_s=0.3,
-         note="below the plausibility bound: the hold follows the glitch"),
+         note="below the plausibility bound: the host's angle is 1.2 mrad off, the hold's PD torque for it "
+              "is below J2's static friction"),
     _row("J1 torque bias +10 N m (J1 passive)", "torque_bias", "J1", bias_nm=10.0, rig="passive", after_s=1.0,
-         note="not detected: the passive law reads the bias as a push and J1 drifts"),
+         note="not detected: the passive law reads the bias as a push from outside and feeds it forward "
+              "(capped below J1's static friction, so J1 stays put at rest: a pull then feels it)"),
     _row("J1 no fault (J1 passive: the bias row's baseline)", "torque_bias", "J1", bias_nm=0.0, rig="passive",
          after_s=1.0),
     _row("J2 brake fails, then a safe stop", "brake_fails", "J2", rig="brake", after_s=0.8,
@@ -194,12 +196,14 @@ class _Probe:
     def __init__(self, system: System, joint: int | None):
         self.system, self.joint = system, joint
         self.q: list[float] = []
+        self.tau: list[float] = []        # the host's command to that joint (lockstep: the same thread)
         self.door: list[float] = []
         self.base: list[tuple[float, float, float]] = []
 
     def __call__(self, plant) -> None:
         if self.joint is not None:
             self.q.append(float(plant.arm_configuration()[self.joint]))
+            self.tau.append(float(self.system.loop.tau_cmd[self.joint]))
         self.door.append(float(plant.truth.door_angle))
         if self.system.phase == "idle":
             self.base.append(tuple(float(x) for x in plant.truth.base_pose_in_G()))
@@ -251,6 +255,7 @@ def _run_opening(system: System, row: Row):
 def _measure(system: System, row: Row, probe: _Probe, task, rec, recorder) -> RowResult:
     loop = system.loop
     period = loop.period
+    joint = _target_index(row)
     faults = system.emulator.list_faults()
     f = faults[-1]
     fault_cycle = None if f["started_s"] is None else round(f["started_s"] / period) - 1
@@ -299,6 +304,9 @@ def _measure(system: System, row: Row, probe: _Probe, task, rec, recorder) -> Ro
         out.task = task
     if recorder is not None:
         out.log = _read_back(recorder)
+    if joint is not None:
+        late = probe.tau[-150:-50]        # the last 0.2 s before the rig's end (and the loop's exit)
+        out.extra["tau_command_nm"] = sum(late) / len(late) if late else None
     if reason is not None and not reacted:
         out.extra["exit_reason"] = reason
     return out
