@@ -328,6 +328,13 @@ def test_restart_with_a_task_running_shows_interrupted(tmp_path):
         assert "stopped while the task was running" in t["errors"][-1]["detail"]
         assert s.client.get("/health").json()["interrupted_at_start"] == [tid]
         assert sum(1 for _ in itertools.islice(can.LogReader(t["can_log"]), 100)) == 100
+        # Readable to the last frame written: the whole log parses (a frame cut by the kill is the
+        # writer's last line at most), and the telemetry's complete lines are JSON.
+        frames = list(can.LogReader(t["can_log"]))
+        assert len(frames) > 100 and frames[-1].timestamp >= frames[0].timestamp
+        lines = (Path(t["can_log"]).parent / "telemetry.jsonl").read_text().splitlines()
+        complete = lines if not lines or lines[-1].endswith("}") else lines[:-1]
+        assert complete and all(isinstance(json.loads(x), dict) for x in complete)
         # and the service takes new work
         assert s.service.tasks.active is None
 
