@@ -26,6 +26,7 @@ test: $(STAMP)
 	@$(MAKE) --no-print-directory -j2 -Otarget test-unit test-vcan
 
 test-unit: $(STAMP)
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
 test-vcan: $(STAMP)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from firmware_interface.types import JointFeedback, JointStatus, Mode, ModuleState, Fault
-from mrr_hil.friction import (FrictionParams, fit_friction, friction_sweep, friction_torque, passive_torque,
+from mrr_hil.friction_identification import friction_sweep
+from mrr_hil.friction import (FrictionParams, fit_friction, friction_torque, passive_torque,
                               smooth_sign)
 from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
 from mrr_hil.robot_description import load_robot
