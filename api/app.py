@@ -15,6 +15,7 @@ from api.estop import EstopFastPath, early_estop
 from api.hot import HotReads
 from api.routes import joints, safety, sim, status, tasks
 from api import telemetry
+from mrr_hil import __version__
 
 DESCRIPTION = """
 Hardware-in-the-loop service of the MRR door-opening robot (tracked base + 5-joint arm of CAN modules).
@@ -42,7 +43,7 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
             if manage_service:
                 await service.stop()
 
-    app = FastAPI(title="mrr-hil", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+    app = FastAPI(title="mrr-hil", version=__version__, description=DESCRIPTION, lifespan=lifespan,
                   openapi_tags=[{"name": "tasks", "description": "motion tasks (one at a time)"},
                                 {"name": "safety", "description": "e-stop"},
                                 {"name": "joints"}, {"name": "status"}, {"name": "telemetry"},

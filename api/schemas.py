@@ -8,6 +8,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mrr_hil.sequence import OpenDoorRequest
+from mrr_hil.task_status import TaskStatus
 
 __all__ = ["OpenDoorRequest", "ErrorBody", "TaskView", "TaskList", "JointView", "JointModeBody", "EstopBody",
            "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES"]
@@ -36,7 +37,7 @@ class TaskView(BaseModel):
 
     id: str
     kind: str
-    status: Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
+    status: TaskStatus
     phase: str | None = None
     progress: float = 0.0
     door_angle_deg: float | None = None

@@ -23,6 +23,10 @@ from typing import Any, Callable
 
 import can
 
+from mrr_hil.task_status import TaskStatus
+
+_UNFINISHED = tuple(s.value for s in TaskStatus if not s.terminal)
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id              TEXT PRIMARY KEY,
@@ -133,7 +137,8 @@ class RecordStore:
         now = time.time()
         with self._lock:
             rows = self._db.execute(
-                "SELECT id, phase, errors FROM tasks WHERE status IN ('queued', 'running')").fetchall()
+                "SELECT id, phase, errors FROM tasks WHERE status IN (%s)" % ", ".join("?" * len(_UNFINISHED)),
+                _UNFINISHED).fetchall()
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 for r in rows:

@@ -22,13 +22,12 @@ from firmware_interface.bus_load import frame_time
 from firmware_interface.types import Fault, Mode
 from mrr_hil.joint_modes import ModeTransitionError
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
+from mrr_hil import __version__
 from mrr_hil.settings import ServiceSettings
 from mrr_hil.system import EstopStamp, NoSimulator, System
-from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
+from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager, TaskStatus
 
 log = logging.getLogger("mrr_hil.service")
-
-__version__ = "0.1.0"
 
 
 class ServiceError(TaskError):
@@ -482,8 +481,7 @@ class Service:
                [({"node": n["name"]}, n["counters"]["dropped"]) for n in nodes])
         counts = self.store.count_by_status()
         metric("mrr_hil_tasks", "gauge", "task records by status",
-               [({"status": s}, counts.get(s, 0)) for s in
-                ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")])
+               [({"status": s.value}, counts.get(s.value, 0)) for s in TaskStatus])
         metric("mrr_hil_estops_total", "counter", "e-stops since start", [({}, self.estop_count)])
         h = self.estop_latency
         name = "mrr_hil_estop_bus_latency_seconds"

@@ -14,7 +14,6 @@ cancellation that ends `failed` with the abort's reason.
 from __future__ import annotations
 
 import asyncio
-import enum
 import hashlib
 import json
 import logging
@@ -25,30 +24,11 @@ from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable
 
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
+from mrr_hil.task_status import TRANSITIONS, TaskStatus
 
 log = logging.getLogger("mrr_hil.tasks")
 
 
-class TaskStatus(str, enum.Enum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-    INTERRUPTED = "interrupted"
-
-    @property
-    def terminal(self) -> bool:
-        return self in TERMINAL
-
-
-TERMINAL = frozenset({TaskStatus.SUCCEEDED, TaskStatus.FAILED, TaskStatus.CANCELLED, TaskStatus.INTERRUPTED})
-TRANSITIONS: dict[TaskStatus, frozenset[TaskStatus]] = {
-    TaskStatus.QUEUED: frozenset({TaskStatus.RUNNING, TaskStatus.CANCELLED, TaskStatus.FAILED, TaskStatus.INTERRUPTED}),
-    TaskStatus.RUNNING: frozenset({TaskStatus.SUCCEEDED, TaskStatus.FAILED, TaskStatus.CANCELLED,
-                                   TaskStatus.INTERRUPTED}),
-    **{s: frozenset() for s in TERMINAL},
-}
 
 
 class TaskError(Exception):

@@ -7,10 +7,8 @@ from dataclasses import dataclass
 import pytest
 
 from mrr_hil.records import RecordStore
-from mrr_hil.tasks import (
-    TERMINAL, TRANSITIONS, IdempotencyConflict, IllegalTransition, Task, TaskBusy, TaskFinished, TaskManager,
-    TaskNotFound, TaskStatus,
-)
+from mrr_hil.task_status import TERMINAL, TRANSITIONS, TaskStatus
+from mrr_hil.tasks import IdempotencyConflict, IllegalTransition, Task, TaskBusy, TaskFinished, TaskManager, TaskNotFound
 
 
 @dataclass
