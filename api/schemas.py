@@ -50,6 +50,7 @@ class TaskView(BaseModel):
     can_log: str | None = Field(None, description="the task's CAN log (python-can ASC/BLF; replay with "
                                 "`python -m can.player`)")
     telemetry_file: str | None = Field(None, description="joint states sampled during the task (JSONL)")
+    recording_url: str | None = Field(None, description="the task's MCAP recording (Foxglove), once it has one")
     created_at: float
     started_at: float | None = None
     finished_at: float | None = None

@@ -79,8 +79,24 @@ def grasp_forces(rec: Recording, phase: str = "pull") -> dict[str, float]:
             "vertical_peak": float(np.max(np.abs(vertical))), "tangential_peak": float(np.max(np.abs(tangential)))}
 
 
-def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float = 500.0) -> dict[str, Any]:
-    """One lockstep run; returns the JSON-able result (success False with the reason on failure)."""
+def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
+    """The run's MCAP file, written as a service task's is (mrr_hil/mcap_recording.py): the recorder's
+    thread, fed by the bus tap, telemetry samples, progress and a ground-truth probe."""
+    from mrr_hil.mcap_recording import GraspWrenchProbe, McapSink, codec_and_names
+    from mrr_hil.records import TaskRecorder
+    from mrr_hil.telemetry_frame import telemetry_frame
+    path = Path(path)
+    sink = McapSink(path, *codec_and_names(system.owner))
+    rec = TaskRecorder(path.parent, lambda: telemetry_frame(system), telemetry_hz=sample_hz, sinks=[sink],
+                       can_log=False, telemetry_log=False)
+    rec.on_stop.append(GraspWrenchProbe(system, rec, round(system.settings.rate_hz / sample_hz)).attach().detach)
+    return rec.start(system.owner)
+
+
+def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float = 500.0,
+             mcap: Path | None = None) -> dict[str, Any]:
+    """One lockstep run; returns the JSON-able result (success False with the reason on failure).
+    mcap: also write the run's MCAP recording there."""
     from mrr_hil.system import System, SystemSettings, SimMode
     from firmware_interface.bus import BusConfig
     channel = f"open-door-{id(request)}-{time.monotonic_ns()}"
@@ -88,6 +104,15 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
                     scenario=scenario)
     rec = Recording()
     system.emulator.probes.append(rec.probe(system))
+    recorder = None if mcap is None else _mcap_recorder(system, mcap)
+    if recorder is not None:
+        user_progress = progress
+
+        def progress(p: Progress) -> None:
+            recorder.progress({"phase": p.phase, "progress": p.progress, "door_angle_deg": p.door_angle_deg,
+                               "estimate": p.estimate, "message": p.message})
+            if user_progress is not None:
+                user_progress(p)
     wall0 = time.perf_counter()
     out: dict[str, Any] = {}
     try:
@@ -105,6 +130,11 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
         truth = system.plant.truth
         true_angle = math.degrees(truth.door_angle)
         sim_time = system.plant.time
+        if recorder is not None:
+            ok = out.get("success", False)
+            recorder.note(f"task {'succeeded' if ok else 'failed'}: {out.get('message', 'interrupted')}",
+                          "info" if ok else "error")
+            recorder.stop()
         system.stop()
     t = system.plant.truth
     # (x1, y1) as the paper defines it: O's origin at the start in a frame parallel to O at the hinge.
@@ -137,6 +167,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed (sensor noise)")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures (paper Fig. 5, Fig. 6, grasp forces)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--mcap", type=Path, metavar="FILE", help="write the run's MCAP recording (joint states every "
+                   "cycle, base, phases, estimate, grasp wrench, CAN frames: open it in Foxglove)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -158,8 +190,10 @@ def main(args: argparse.Namespace) -> int:
             angle = "" if p.door_angle_deg is None else f" door {p.door_angle_deg:5.1f} deg"
             print(f"  {p.progress * 100:5.1f}%  {p.phase:<9}{angle}  {p.message}", file=sys.stderr, flush=True)
 
-    out = run_once(scenario, request, progress)
+    out = run_once(scenario, request, progress, mcap=args.mcap)
     rec = out.pop("_recording")
+    if args.mcap:
+        out["mcap"] = str(args.mcap)
     if args.plot:
         from mrr_hil.figures import write_figures
         out["figures"] = [str(f) for f in write_figures(rec, out, args.plot, request.side)]
@@ -180,6 +214,6 @@ def main(args: argparse.Namespace) -> int:
         fa = out["align_grasp_force_n"]
         print(f"  grasp force while aligning (door at rest): radial peak {fa['radial_peak']:.2f} N "
               f"(rms {fa['radial_rms']:.2f})")
-        for fig in out.get("figures", []):
+        for fig in [*out.get("figures", []), *([out["mcap"]] if args.mcap else [])]:
             print(f"  wrote {fig}")
     return 0 if out["success"] else 1

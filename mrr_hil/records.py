@@ -4,6 +4,8 @@
     <data_dir>/tasks/<id>/can.asc        every frame sent or received during the task (python-can ASC or BLF;
                                          replay with `python -m can.player <file>`)
     <data_dir>/tasks/<id>/telemetry.jsonl  joint states and task progress, sampled at a modest rate
+    <data_dir>/tasks/<id>/recording.mcap   all of it for Foxglove: joint states per cycle, base, phases,
+                                         estimate, CAN frames (mrr_hil/mcap_recording.py)
 
 Durability: each write is its own transaction (a commit per phase change), in WAL mode with
 synchronous=FULL, so whatever was committed survives kill -9 (and a power cut).  The CAN log and the
@@ -19,7 +21,7 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Protocol
 
 import can
 
@@ -48,6 +50,8 @@ CREATE TABLE IF NOT EXISTS tasks (
 );
 CREATE INDEX IF NOT EXISTS tasks_created ON tasks(created_at);
 """
+
+MCAP_NAME = "recording.mcap"      # a task's MCAP file in its directory (written by mrr_hil/mcap_recording.py)
 
 JSON_FIELDS = ("request", "estimate", "result", "errors", "phases")
 FIELDS = ("id", "kind", "status", "phase", "progress", "door_angle_deg", "message", "request", "estimate", "result",
@@ -192,35 +196,67 @@ class RecordStore:
         return d
 
 
-class TaskRecorder:
-    """A task's CAN log and telemetry file, written by one thread of its own.
+class RecorderSink(Protocol):
+    """What else the recorder's thread feeds (mcap_recording.McapSink): every frame, every telemetry
+    sample, every task event, then close()."""
 
-    `attach(taps)` adds a tap to the bus owner's list (called on the loop thread with every frame:
-    it only puts the frame on a queue); the thread drains the queue into a python-can writer,
-    samples `sample()` at `telemetry_hz` into JSONL, and flushes both every `flush_s`.
+    def frame(self, msg: can.Message) -> None: ...
+    def sample(self, s: dict[str, Any]) -> None: ...
+    def event(self, kind: str, t: float, data: Any) -> None: ...
+    def close(self) -> None: ...
+
+
+class TaskRecorder:
+    """A task's CAN log and telemetry file (and its sinks: the MCAP file), written by one thread of its own.
+
+    `start(owner)` adds a tap to the bus owner's list (called on the loop thread with every frame:
+    it only puts the frame on a queue); the thread drains the queue into a python-can writer and the
+    sinks, samples `sample()` at `telemetry_hz` into JSONL and the sinks, hands them the task's events
+    (`progress`, `ground_truth`, `note`: queued from any thread), and flushes every `flush_s`.
+    `can_log=False` / `telemetry_log=False`: no .asc / .jsonl file (the sinks alone).
     """
 
     def __init__(self, directory: Path, sample: Callable[[], dict[str, Any]], fmt: str = "asc",
-                 telemetry_hz: float = 20.0, flush_s: float = 0.5):
+                 telemetry_hz: float = 20.0, flush_s: float = 0.5, sinks: Iterable[RecorderSink] = (),
+                 can_log: bool = True, telemetry_log: bool = True):
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.can_path = self.dir / f"can.{fmt}"
-        self.telemetry_path = self.dir / "telemetry.jsonl"
+        self.can_path = self.dir / f"can.{fmt}" if can_log else None
+        self.telemetry_path = self.dir / "telemetry.jsonl" if telemetry_log else None
         self._sample = sample
         self._period = 1.0 / telemetry_hz
         self._flush_s = flush_s
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._writer = can.ASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path)
-        self._tele = open(self.telemetry_path, "a", buffering=1 << 16, encoding="utf-8")
+        self._events: queue.SimpleQueue = queue.SimpleQueue()
+        self.sinks: list[RecorderSink] = list(sinks)
+        self._writer = None if self.can_path is None else (
+            can.ASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path))
+        self._tele = None if self.telemetry_path is None else open(self.telemetry_path, "a", buffering=1 << 16,
+                                                                   encoding="utf-8")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mrr-task-recorder", daemon=True)
         self.frames = 0
         self.samples = 0
         self.error: str | None = None
         self._owner = None
+        self.on_stop: list[Callable[[], None]] = []
 
     def tap(self, msg: can.Message) -> None:     # the loop's thread: never blocks
         self._q.put(msg)
+
+    # Task events, from any thread (a queue put each) ---------------------------------
+    def progress(self, fields: dict[str, Any]) -> None:
+        """A progress report (phase, progress, door_angle_deg, estimate, message)."""
+        if self.sinks:
+            self._events.put(("progress", time.time(), fields))
+
+    def ground_truth(self, t: float, wrench: dict[str, Any]) -> None:
+        if self.sinks:
+            self._events.put(("truth", t, wrench))
+
+    def note(self, message: str, level: str = "info") -> None:
+        if self.sinks:
+            self._events.put(("log", time.time(), (level, message)))
 
     def start(self, owner: Any | None = None) -> "TaskRecorder":
         if owner is not None:
@@ -230,6 +266,9 @@ class TaskRecorder:
         return self
 
     def stop(self) -> None:
+        for undo in self.on_stop:          # e.g. a ground-truth probe leaves the simulator
+            undo()
+        self.on_stop = []
         if self._owner is not None:
             self._owner.taps = [t for t in self._owner.taps if t != self.tap]
             self._owner = None
@@ -239,14 +278,55 @@ class TaskRecorder:
 
     def _drain(self) -> None:
         get = self._q.get_nowait
-        write = self._writer.on_message_received
+        write = None if self._writer is None else self._writer.on_message_received
+        feeds = [s.frame for s in self.sinks]
         while True:
             try:
                 msg = get()
             except queue.Empty:
-                return
-            write(msg)
+                break
+            if write is not None:
+                write(msg)
+            try:
+                for feed in feeds:
+                    feed(msg)
+            except Exception as exc:
+                self._drop_sinks(exc)
+                feeds = []
             self.frames += 1
+        if self.sinks:
+            get = self._events.get_nowait
+            while True:
+                try:
+                    kind, t, data = get()
+                except queue.Empty:
+                    return
+                try:
+                    for s in self.sinks:
+                        s.event(kind, t, data)
+                except Exception as exc:
+                    self._drop_sinks(exc)
+
+    def _drop_sinks(self, exc: Exception) -> None:
+        """A sink that fails is closed and left out: the CAN log and the telemetry go on."""
+        self.error = f"recording sink failed: {exc!r}"
+        sinks, self.sinks = self.sinks, []
+        for s in sinks:
+            try:
+                s.close()
+            except Exception:
+                pass
+
+    def _record_sample(self) -> None:
+        sample = self._sample()
+        if self._tele is not None:
+            self._tele.write(dumps(sample) + "\n")
+        try:
+            for s in self.sinks:
+                s.sample(sample)
+        except Exception as exc:
+            self._drop_sinks(exc)
+        self.samples += 1
 
     def _run(self) -> None:
         next_sample = time.monotonic()
@@ -258,8 +338,7 @@ class TaskRecorder:
                 now = time.monotonic()
                 if now >= next_sample or stopping:
                     try:
-                        self._tele.write(dumps(self._sample()) + "\n")
-                        self.samples += 1
+                        self._record_sample()
                     except Exception as exc:      # a bad sample must not end the CAN log
                         self.error = f"telemetry sample failed: {exc}"
                     next_sample = max(next_sample + self._period, now)
@@ -271,17 +350,25 @@ class TaskRecorder:
         except Exception as exc:
             self.error = f"recorder failed: {exc!r}"
         finally:
-            self._drain()
             try:
-                self._writer.stop()
-            finally:
-                self._tele.close()
+                self._drain()
+            except Exception as exc:
+                self.error = f"recorder failed: {exc!r}"
+            for closing in [*(s.close for s in self.sinks), getattr(self._writer, "stop", None),
+                            getattr(self._tele, "close", None)]:
+                if closing is None:
+                    continue
+                try:
+                    closing()
+                except Exception as exc:      # each file is finished even if another one cannot be
+                    self.error = f"closing the records failed: {exc!r}"
 
     def _flush(self) -> None:
         f = getattr(self._writer, "file", None)
         if f is not None and isinstance(self._writer, can.ASCWriter):
             f.flush()
-        self._tele.flush()
+        if self._tele is not None:
+            self._tele.flush()
 
 
 def read_can_log(path: Path | str) -> Iterable[can.Message]:

@@ -24,6 +24,7 @@ from mrr_hil.joint_modes import ModeTransitionError
 from mrr_hil.records import RecordStore, TaskRecorder, _clean
 from mrr_hil.settings import ServiceSettings
 from mrr_hil.system import EstopStamp, System
+from mrr_hil.telemetry_frame import telemetry_frame
 from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager
 
 log = logging.getLogger("mrr_hil.service")
@@ -201,8 +202,18 @@ class Service:
 
     def _make_recorder(self, task: Task) -> TaskRecorder:
         sys_ = self._sys()
-        rec = TaskRecorder(self.store.task_dir(task.id), lambda: self.telemetry_frame(task),
-                           fmt=self.settings.can_log_format, telemetry_hz=self.settings.telemetry_record_hz)
+        d = self.store.task_dir(task.id)
+        sinks = []
+        if self.settings.record_mcap:
+            from mrr_hil.mcap_recording import MCAP_NAME, McapSink, codec_and_names
+            sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner)))
+        rec = TaskRecorder(d, lambda: self.telemetry_frame(task), fmt=self.settings.can_log_format,
+                           telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks)
+        if sinks and sys_.emulator is not None:
+            # The simulator is in this process: its ground truth, at the telemetry's rate.
+            from mrr_hil.mcap_recording import GraspWrenchProbe
+            every = round(sys_.settings.rate_hz / self.settings.telemetry_record_hz)
+            rec.on_stop.append(GraspWrenchProbe(sys_, rec, every).attach().detach)
         return rec.start(sys_.owner)
 
     # E-stop -------------------------------------------------------------------------
@@ -458,21 +469,7 @@ class Service:
 
     # Telemetry ------------------------------------------------------------------------
     def telemetry_frame(self, task: Task | None = None) -> dict[str, Any]:
-        sys_ = self._sys()
-        snap = sys_.loop.snapshot()
-        a = task if task is not None else self.tasks.active
-        b = snap.base
-        return _clean({
-            "t": time.time(), "cycle": snap.cycle, "loop_time": snap.time,
-            "joints": [{"id": i + 1, "mode": snap.modes[i].value, "q": snap.q[i], "qd": snap.qd[i],
-                        "tau": snap.tau_measured[i], "tau_cmd": snap.tau_command[i]} for i in range(len(snap.q))],
-            "base": None if b is None else {"x": b.x, "y": b.y, "yaw": b.yaw,
-                                            "speed_cmd": snap.base_command.speed,
-                                            "yaw_rate_cmd": snap.base_command.yaw_rate},
-            "safe_stopped": snap.safe_stopped, "estop": sys_.estop_latched,
-            "task": None if a is None else {"id": a.id, "status": a.status.value, "phase": a.phase,
-                                            "progress": a.progress, "door_angle_deg": a.door_angle_deg},
-        })
+        return telemetry_frame(self._sys(), task if task is not None else self.tasks.active)
 
 
 _FAULTS = [f for f in Fault if f]

@@ -81,6 +81,8 @@ class ServiceSettings(BaseSettings):
                                                   "`python -m can.player`")
     telemetry_record_hz: float = Field(20.0, gt=0, le=200, description="joint-state sampling rate of the task's "
                                        "telemetry file (JSONL)")
+    record_mcap: bool = Field(True, description="per-task MCAP file (recording.mcap, for Foxglove): joint states "
+                              "every cycle, base, phases, estimate, CAN frames; written by the recorder's thread")
     telemetry_max_hz: float = Field(100.0, gt=0, le=500, description="highest rate a /telemetry client may ask for")
     task_timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of one motion task")
 

@@ -24,7 +24,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable
 
-from mrr_hil.records import RecordStore, TaskRecorder, _clean
+from mrr_hil.records import MCAP_NAME, RecordStore, TaskRecorder, _clean
 
 log = logging.getLogger("mrr_hil.tasks")
 
@@ -166,6 +166,7 @@ class TaskManager:
         self._lock = threading.Lock()
         self._last_write = 0.0
         self.finished_counts: dict[str, int] = {}
+        self._recorder: TaskRecorder | None = None      # the active task's: progress goes to its MCAP too
 
     # Start-up ------------------------------------------------------------------------
     def recover(self) -> list[str]:
@@ -292,6 +293,8 @@ class TaskManager:
         d = t.record() if isinstance(t, Task) else dict(t)
         d.pop("request_hash", None)
         d["url"] = f"/tasks/{d['id']}"
+        d["recording_url"] = (f"/tasks/{d['id']}/recording.mcap"
+                              if (self.store.tasks_dir / d["id"] / MCAP_NAME).exists() else None)
         return d
 
     def get(self, task_id: str) -> dict[str, Any]:
@@ -338,6 +341,9 @@ class TaskManager:
         """The runner's progress callback (thread-safe)."""
         f = _progress_fields(p)
         now = time.time()
+        rec = self._recorder
+        if rec is not None:
+            rec.progress(f)
         with self._lock:
             phase_changed = f["phase"] is not None and f["phase"] != task.phase
             if phase_changed:
@@ -374,7 +380,9 @@ class TaskManager:
                     task.errors.append({"phase": None, "error": "recording failed", "detail": str(exc),
                                         "at": time.time()})
             if recorder is not None:
-                task.can_log, task.telemetry_file = str(recorder.can_path), str(recorder.telemetry_path)
+                task.can_log = None if recorder.can_path is None else str(recorder.can_path)
+                task.telemetry_file = None if recorder.telemetry_path is None else str(recorder.telemetry_path)
+                self._recorder = recorder
             self._transition(task, TaskStatus.RUNNING)
             result = await asyncio.wait_for(runner(task, lambda p: self.on_progress(task, p)), self.timeout_s)
             res = _clean(_result_dict(result))
@@ -419,7 +427,11 @@ class TaskManager:
                 log.exception("task %s failed", task.id)
             self._transition(task, TaskStatus.FAILED, errors=[*task.errors, err], message=err["detail"])
         finally:
+            self._recorder = None
             if recorder is not None:
+                ok = task.status is TaskStatus.SUCCEEDED
+                why = None if ok else (task.errors[-1]["detail"] if task.errors else task.message)
+                recorder.note(f"task {task.status.value}" + (f": {why}" if why else ""), "info" if ok else "error")
                 try:
                     await asyncio.shield(asyncio.to_thread(recorder.stop))
                 except asyncio.CancelledError:      # the task is ending anyway; the thread finishes the files

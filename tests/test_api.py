@@ -169,6 +169,13 @@ def test_open_door_end_to_end(server):
     assert len(frames) == 2000
     lines = Path(t["telemetry_file"]).read_text().splitlines()
     assert len(lines) > 10 and len(json.loads(lines[-1])["joints"]) == 5
+    # The MCAP recording: every channel, one joint-state message per cycle (tests/mcap_checks.py).
+    from mcap_checks import check_task_recording
+    rec = check_task_recording(Path(t["can_log"]).parent / "recording.mcap", t["can_log"], t["telemetry_file"],
+                               expect_estimate=True)
+    logged = [m.message.split(":")[0].removeprefix("phase ") for m in rec["messages"]["/task/log"]]
+    assert logged == [*names, "task succeeded"]
+    assert rec["messages"]["/estimate"][-1]["radius_m"] == pytest.approx(t["estimate"]["radius_m"])
     # Listing and metrics count it.
     assert c.get("/tasks").json()["tasks"][0]["id"] == tid
     assert 'mrr_hil_tasks{status="succeeded"} 1' in c.get("/metrics").text

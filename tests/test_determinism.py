@@ -27,13 +27,25 @@ def _without_wall_times(d: dict) -> dict:
 
 
 @pytest.mark.slow
-def test_two_lockstep_openings_give_the_same_json_to_the_last_digit():
+def test_two_lockstep_openings_give_the_same_json_to_the_last_digit(tmp_path):
     # Separate processes: nothing carried over between the runs but the scenario and the seed.
+    # The second one also writes its MCAP recording: recording must not change the run.
     a = _open_door_json("--target-angle", "20", "--seed", "7")
-    b = _open_door_json("--target-angle", "20", "--seed", "7")
+    mcap = tmp_path / "run.mcap"
+    b = _open_door_json("--target-angle", "20", "--seed", "7", "--mcap", str(mcap))
+    assert b.pop("mcap") == str(mcap)
     assert a["success"], a["message"]
     assert [p["name"] for p in a["phases"]][-3:] == ["align", "pull", "hold"]
     # Before the task ran on the loop's event loop, its requests raced the loop's thread and the
     # figures moved from run to run (e.g. 1.27 vs 1.45 N radial peak at 20 mm hinge error).
     assert a["grasp_force_n"]["radial_peak"] > 0 and a["estimate"]["radius_m"] > 0
     assert _without_wall_times(a) == _without_wall_times(b)
+
+    # `open-door --mcap`: the recording reads back with every channel (tests/mcap_checks.py).
+    from mcap_checks import check_task_recording
+    rec = check_task_recording(mcap, None, None, expect_estimate=True)
+    msgs = rec["messages"]
+    assert len(msgs["/joint_states"]) == sum(1 for m in msgs["/can/frames"] if m["name"] == "BROADCAST.SYNC")
+    assert [m.message.split(":")[0].removeprefix("phase ") for m in msgs["/task/log"]] == \
+        [*(p["name"] for p in b["phases"]), "task succeeded"]
+    assert msgs["/estimate"][-1]["radius_m"] == b["estimate"]["radius_m"]

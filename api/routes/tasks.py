@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.responses import FileResponse
 
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
+from mrr_hil.records import MCAP_NAME
 from api.schemas import read_json_body, OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
 
 router = APIRouter(tags=["tasks"])
@@ -59,6 +61,27 @@ async def get_task(request: Request, task_id: str):
         raise ApiError(405, "method not allowed", "POST /tasks/open-door starts an opening; GET /tasks lists the "
                                                   "tasks, GET /tasks/{id} shows one")
     return fast_json(request.app.state.service.tasks.get(task_id))
+
+
+@router.get("/tasks/{task_id}/recording.mcap", dependencies=[Depends(read_access)], response_class=FileResponse,
+            summary="The task's MCAP recording (open it in Foxglove)",
+            description="Joint states every control cycle, base odometry and command, phases as log messages, the "
+                        "estimate, the grasp wrench (simulator ground truth), every CAN frame.  404 if the task "
+                        "has none (recorded with record_mcap off, or before MCAP recording existed); 409 while the "
+                        "task runs (the file is finished when it ends).",
+            responses={200: {"content": {"application/octet-stream": {}}}, 404: _ERR, 409: _ERR})
+async def task_recording(request: Request, task_id: str):
+    svc = request.app.state.service
+    task = svc.tasks.get(task_id)          # 404 for an unknown task
+    if task["status"] in ("queued", "running"):
+        raise ApiError(409, "still recording", f"task {task_id} is {task['status']}; its recording is finished "
+                                               "when the task ends")
+    path = svc.store.tasks_dir / task_id / MCAP_NAME
+    if not path.is_file():
+        raise ApiError(404, "no recording", f"task {task_id} has no MCAP recording (record_mcap was off, or it "
+                                            "was recorded by an older version); its CAN log is "
+                                            f"{task.get('can_log')}")
+    return FileResponse(path, media_type="application/octet-stream", filename=f"mrr-hil-{task_id}.mcap")
 
 
 @router.post("/tasks/{task_id}/cancel", status_code=202, response_model=TaskView,

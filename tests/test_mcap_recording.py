@@ -1,0 +1,43 @@
+"""A task's MCAP recording (mrr_hil/mcap_recording.py): written off the loop from what the task recorder
+already sees, served at GET /tasks/{id}/recording.mcap, and written by `mrr-hil open-door --mcap`.
+
+The whole opening's recording is checked in tests/test_api.py::test_open_door_end_to_end (it runs one
+anyway); here a task cancelled after the grasp, which is quick."""
+from __future__ import annotations
+
+
+from mcap_checks import check_task_recording
+from test_api import AUTH, LiveServer, done
+
+
+def test_cancelled_task_has_a_complete_recording(tmp_path):
+    with LiveServer(tmp_path / "data") as srv:
+        c = srv.client
+        tid = srv.start_task()["id"]
+        assert c.get(f"/tasks/{tid}/recording.mcap").status_code == 409     # still being written
+        srv.wait(tid, lambda t: done(t) or t["phase"] == "grasp", timeout=60)
+        assert c.post(f"/tasks/{tid}/cancel", headers=AUTH).status_code == 202
+        t = srv.wait(tid, done, timeout=30)
+        assert t["status"] == "cancelled"
+        assert t["recording_url"] == f"/tasks/{tid}/recording.mcap"
+        r = c.get(t["recording_url"])
+        assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+        local = tmp_path / "data" / "tasks" / tid / "recording.mcap"
+        assert r.content == local.read_bytes()
+        rec = check_task_recording(local, t["can_log"], t["telemetry_file"],
+                                   expect_estimate=False)
+        logs = [m.message for m in rec["messages"]["/task/log"]]
+        assert [x.split(":")[0] for x in logs[:3]] == ["phase prepare", "phase approach", "phase grasp"]
+        assert logs[-1].startswith("task cancelled")
+        assert c.get("/tasks/nope/recording.mcap").status_code == 404
+
+
+def test_recording_off(tmp_path):
+    with LiveServer(tmp_path / "data", record_mcap=False) as srv:
+        tid = srv.start_task()["id"]
+        srv.wait(tid, lambda t: done(t) or t["phase"] == "approach", timeout=60)
+        srv.client.post(f"/tasks/{tid}/cancel", headers=AUTH)
+        t = srv.wait(tid, done, timeout=30)
+        assert t["recording_url"] is None
+        r = srv.client.get(f"/tasks/{tid}/recording.mcap")
+        assert r.status_code == 404 and r.json()["error"] == "no recording"
