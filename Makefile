@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-unit test-vcan bench clean venv
+.PHONY: run test test-unit test-vcan bench clean venv chromium
 
 venv: $(STAMP)
 
@@ -23,10 +23,15 @@ run: $(STAMP)
 test: test-unit test-vcan
 
 test-unit: $(STAMP)
+	@tools/ensure_chromium.sh
 	$(PY) -m pytest -q
 
 test-vcan: $(STAMP)
 	$(PY) -m tools.vcan.run_suite $(VCAN_ARGS)
+
+# the system's Chromium for the browser tests (apt where missing; one line where it cannot)
+chromium:
+	@tools/ensure_chromium.sh
 
 bench: $(STAMP)
 	$(PY) bench/codec.py

@@ -8,11 +8,13 @@ from __future__ import annotations
 import functools
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 
 from api.errors import install_error_handlers
 from api.estop import EstopFastPath, early_estop
 from api.hot import HotReads
+from api.offline_docs import install_offline_docs
+from api.operator_page import install_operator_page
 from api.routes import joints, safety, sim, status, tasks
 from api import telemetry
 
@@ -22,6 +24,8 @@ Hardware-in-the-loop service of the MRR door-opening robot (tracked base + 5-joi
 * **Start an opening**: `POST /tasks/open-door` with `{}` (token needed); poll `GET /tasks/{id}`.
 * **Stop**: `POST /tasks/{id}/cancel` (safe stop of the task) or **`POST /estop`** (no token needed; latched in
   every module until `POST /estop/reset`, which needs the token).
+* **Operator page**: open http://127.0.0.1:8000/ in a browser (live state, start/cancel, e-stop).
+* **Recordings**: `GET /tasks/{id}/recording.mcap` (MCAP, for Foxglove).
 * **Watch**: `GET /joints`, `GET /bus`, `GET /health`, `GET /metrics` (Prometheus), `GET /telemetry` (SSE).
 
 **Auth**: `Authorization: Bearer <token>` on everything that moves or changes anything (401 without, 403 wrong).
@@ -43,6 +47,7 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
                 await service.stop()
 
     app = FastAPI(title="mrr-hil", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None,     # served by api/offline_docs.py instead of from a CDN
                   openapi_tags=[{"name": "tasks", "description": "motion tasks (one at a time)"},
                                 {"name": "safety", "description": "e-stop"},
                                 {"name": "joints"}, {"name": "status"}, {"name": "telemetry"},
@@ -63,10 +68,6 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
     app.include_router(telemetry.router)
     app.include_router(sim.router)
 
-    @app.get("/", include_in_schema=False)
-    async def index(request: Request):
-        return {"service": "mrr-hil", "docs": "/docs", "openapi": "/openapi.json",
-                "endpoints": ["/tasks", "/tasks/open-door", "/joints", "/bus", "/health", "/metrics",
-                              "/telemetry", "/estop", "/estop/reset", "/sim/reset"]}
-
+    install_operator_page(app)         # GET /: the operator page (a browser) or the JSON index
+    install_offline_docs(app)          # /docs and /redoc without the internet
     return app
