@@ -15,7 +15,7 @@ from api.estop import EstopFastPath, early_estop
 from api.hot import HotReads
 from api.offline_docs import install_offline_docs
 from api.operator_page import install_operator_page
-from api.routes import joints, safety, sim, status, tasks
+from api.routes import joints, robot_model, safety, sim, status, tasks
 from api import telemetry
 
 DESCRIPTION = """
@@ -67,6 +67,7 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
     app.include_router(status.router)
     app.include_router(telemetry.router)
     app.include_router(sim.router)
+    app.include_router(robot_model.router)
 
     install_operator_page(app)         # GET /: the operator page (a browser) or the JSON index
     install_offline_docs(app)          # /docs and /redoc without the internet

@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 STATIC_DIR = Path(__file__).parent / "static"
 INDEX = {"service": "mrr-hil", "page": "/", "docs": "/docs", "openapi": "/openapi.json",
          "endpoints": ["/tasks", "/tasks/open-door", "/tasks/{id}/recording.mcap", "/joints", "/bus", "/health",
-                       "/metrics", "/telemetry", "/estop", "/estop/reset", "/sim/reset"]}
+                       "/metrics", "/telemetry", "/estop", "/estop/reset", "/sim/reset", "/robot.urdf"]}
 
 
 def install_operator_page(app: FastAPI) -> None:

@@ -96,6 +96,9 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
                    "the generated API token (default ~/.local/share/mrr-hil)  [MRR_HIL_DATA_DIR]")
     h.add_argument("--config", type=Path, metavar="FILE", help="TOML config file with the same settings "
                    "(lower-case names, e.g. port = 8080)  [MRR_HIL_CONFIG]")
+    h.add_argument("--foxglove-port", type=int, metavar="PORT", help="also run the Foxglove WebSocket server "
+                   "on 127.0.0.1:PORT (e.g. 8765): the robot live in Foxglove, with /tf for a 3D panel (URDF: "
+                   "GET /robot.urdf); off by default  [MRR_HIL_FOXGLOVE_PORT]")
     h.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
                    help="server log level (default info)")
 
@@ -113,7 +116,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority",
             "http_realtime_priority", "host",
-            "port", "data_dir")
+            "port", "data_dir", "foxglove_port")
     try:
         settings = ServiceSettings.load(args.config, **{k: getattr(args, k) for k in keys})
     except (ValidationError, FileNotFoundError, ValueError) as exc:
@@ -134,7 +137,9 @@ def _serve(args: argparse.Namespace) -> int:
     else:
         print(f"API token: from {tok.source}", file=sys.stderr, flush=True)
     print(f"mrr-hil: bus {settings.bus}:{settings.channel}, sim {settings.sim.value}, records in {settings.data_dir}; "
-          f"API on http://{settings.host}:{settings.port} (docs: /docs)", file=sys.stderr, flush=True)
+          f"operator page on http://{settings.host}:{settings.port}/ (API docs: /docs)"
+          + (f"; Foxglove on ws://{settings.foxglove_host}:{settings.foxglove_port}"
+             if settings.foxglove_port is not None else ""), file=sys.stderr, flush=True)
     try:
         service.build()            # the bus and the robot, before anything listens
     except Exception as exc:

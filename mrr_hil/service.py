@@ -100,6 +100,7 @@ class Service:
         self.estop_count = 0
         self.estop_latency = Histogram(ESTOP_LATENCY_BUCKETS_S)
         self.last_task: dict[str, Any] | None = None    # the last motion task's loop timing (and sim truth)
+        self.live = None                                # the live Foxglove server (--foxglove-port), if on
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -120,10 +121,17 @@ class Service:
         self.http_realtime = self._http_sched is not None
         self.started_at = time.time()
         self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
+        if self.settings.foxglove_port is not None:
+            from mrr_hil.live_foxglove import LiveFoxglove
+            self.live = LiveFoxglove(self, self.settings.foxglove_host, self.settings.foxglove_port).start()
+            log.info("Foxglove live server on ws://%s:%d", self.settings.foxglove_host, self.live.port)
         return self
 
     async def stop(self) -> None:
         await self.tasks.shutdown(timeout=10.0)
+        if self.live is not None:
+            await asyncio.to_thread(self.live.stop)
+            self.live = None
         self.started_at = None
         if self._sampler is not None:
             self._sampler.cancel()

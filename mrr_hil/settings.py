@@ -66,6 +66,13 @@ class ServiceSettings(BaseSettings):
     data_dir: Path = Field(default_factory=default_data_dir,
                            description="task records (SQLite), CAN logs, telemetry, the generated API token")
 
+    # Live view
+    foxglove_port: int | None = Field(None, ge=0, le=65535, description="run the Foxglove WebSocket server on "
+                                      "this port (live joint states, base, task, /tf; 0: any free port); "
+                                      "off by default")
+    foxglove_host: str = Field("127.0.0.1", description="address of the Foxglove server: loopback only (it has "
+                               "no authentication)")
+
     # Security
     api_token: SecretStr | None = Field(None, description="bearer token for every endpoint that moves or changes "
                                         "anything; if neither this nor api_token_file is set, one is generated "
@@ -85,6 +92,12 @@ class ServiceSettings(BaseSettings):
                               "every cycle, base, phases, estimate, CAN frames; written by the recorder's thread")
     telemetry_max_hz: float = Field(100.0, gt=0, le=500, description="highest rate a /telemetry client may ask for")
     task_timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of one motion task")
+
+    @field_validator("foxglove_host")
+    @classmethod
+    def _loopback(cls, v: str) -> str:
+        from mrr_hil.live_foxglove import check_loopback
+        return check_loopback(v)
 
     @field_validator("bus")
     @classmethod
