@@ -104,13 +104,13 @@ function showTask(t) {
   $("task-phase").textContent = t.phase || "–";
   $("task-door").textContent = t.door_angle_deg === null || t.door_angle_deg === undefined ? "–" : fmt(t.door_angle_deg, 1) + " deg";
   $("task-progress").value = t.progress || 0;
-  if (t.estimate) {
-    const e = t.estimate;
-    $("task-estimate").textContent = `r ${fmt(e.radius_m, 3)} m, h ${fmt(e.knob_height_m, 3)} m, base (${fmt(e.base_x_m, 3)}, ${fmt(e.base_y_m, 3)}) m`;
-  } else if (t.estimate === null) {
-    $("task-estimate").textContent = "–";
-  }
+  if (t.estimate !== undefined) showEstimate(t.estimate);    // (telemetry's task has none: kept)
   $("cancel").disabled = !token() || t.status === undefined || !["queued", "running"].includes(t.status);
+}
+
+function showEstimate(e) {
+  $("task-estimate").textContent = !e ? "–" :
+    `r ${fmt(e.radius_m, 3)} m, h ${fmt(e.knob_height_m, 3)} m, base (${fmt(e.base_x_m, 3)}, ${fmt(e.base_y_m, 3)}) m`;
 }
 
 function showTelemetry(f) {
@@ -185,6 +185,7 @@ async function refreshTasks() {
     // The shown task once it has ended (telemetry carries only the running one).
     const shown = d.tasks.find((t) => t.id === currentTask);
     if (shown && !["queued", "running"].includes(shown.status)) showTask(shown);
+    else if (shown) showEstimate(shown.estimate);       // the running task's estimate, once it has one
   } catch (e) { say(e.message); }
 }
 
