@@ -132,6 +132,7 @@ def one_opening(client, url: str, timeout: float = 300.0) -> dict:
     stats = robot.get("stats") or {}
     return {
         "id": tid, "outcome": task.get("status", "timeout"), "message": msg, "duration_s": round(duration, 1),
+        "mcap": None if tid is None else mcap_summary(client, url, tid),
         "door_true_deg": None if true_angle is None else round(true_angle * 180 / 3.141592653589793, 2),
         "door_host_deg": task.get("door_angle_deg"),
         "lateness_us": loop.get("lateness_us"), "compute_us": loop.get("compute_us"), "overruns": loop.get("overruns"),
@@ -140,6 +141,18 @@ def one_opening(client, url: str, timeout: float = 300.0) -> dict:
         "robot_max_lag_ms": None if "max_lag_s" not in stats else round(stats["max_lag_s"] * 1e3, 2),
         "robot_realtime_set": robot.get("realtime_set"),
     }
+
+
+def mcap_summary(client, url: str, tid: str) -> dict:
+    """The task's recording.mcap: its size and message count per topic (from the file's summary)."""
+    import io
+    from mcap.reader import make_reader
+    r = client.get(f"{url}/tasks/{tid}/recording.mcap")
+    if r.status_code != 200:
+        return {"error": f"{r.status_code}: {r.text[:200]}"}
+    s = make_reader(io.BytesIO(r.content)).get_summary()
+    return {"size_mb": round(len(r.content) / 1e6, 2),
+            "counts": {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}}
 
 
 def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = True, keep: Path | None = None) -> dict:

@@ -215,7 +215,20 @@ class Service:
         if self.settings.record_mcap:
             from mrr_hil.mcap_recording import MCAP_NAME, McapSink, codec_and_names
             sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner)))
-        rec = TaskRecorder(d, lambda: self.telemetry_frame(task), fmt=self.settings.can_log_format,
+        rp = sys_.robot_process if sinks else None
+
+        def sample() -> dict[str, Any]:
+            s = self.telemetry_frame(task)
+            if rp is not None:
+                # The simulator in its own process: its ground truth asked with each sample (on the recorder's
+                # thread; the robot answers after its next SYNC).
+                try:
+                    rec.ground_truth(time.time(), {**rp.grasp_wrench(), "phase": sys_.phase})
+                except Exception as exc:       # a simulator's probe: reported, never worth the telemetry
+                    rec.error = f"ground truth: {exc}"
+            return s
+
+        rec = TaskRecorder(d, sample, fmt=self.settings.can_log_format,
                            telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks)
         if sinks and sys_.emulator is not None:
             # The simulator is in this process: its ground truth, at the telemetry's rate.

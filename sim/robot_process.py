@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import math
 import os
 import signal
 import socket
@@ -86,6 +87,11 @@ class _Requests:
                     "stats": asdict(emu.stats), "last_error": emu.last_error, "realtime_set": emu.realtime_set,
                     "sync_gaps": list(self.gaps),
                     "pid": os.getpid()}
+        if kind == "grasp_wrench":           # the host's recordings' ground truth (mrr_hil/mcap_recording.py)
+            t = plant.truth
+            w = t.grasp_wrench(torque=False)
+            return {"radial_n": float(w.radial), "vertical_n": float(w.vertical), "tangential_n": float(w.tangential),
+                    "door_angle_deg": math.degrees(t.door_angle)}
         raise ValueError(f"unknown request {kind!r}")
 
     def probe(self, _plant) -> None:
@@ -269,6 +275,10 @@ class RobotProcess:
 
     def truth(self) -> dict[str, Any]:
         return self.request("truth")
+
+    def grasp_wrench(self) -> dict[str, Any]:
+        """The grasp's force on the knob (ground truth), N, and the true door angle, deg."""
+        return self.request("grasp_wrench")
 
     def stop(self, timeout: float = 3.0) -> None:
         p, conn = self._proc, self._conn

@@ -24,3 +24,8 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
     assert not o["module_faults"] and not o["stale_trip"], o
     assert o["outcome"] == "succeeded", o
     assert o["door_true_deg"] is not None and abs(o["door_true_deg"] - 90.0) < 5.0, o
+    # Its MCAP recording: one joint-state message per control cycle (the recorder starts a few cycles
+    # before the task's own window), and the ground truth asked of the robot's process.
+    counts = o["mcap"]["counts"]
+    assert 0 <= counts["/joint_states"] - o["cycles"] < 0.01 * o["cycles"], (counts, o["cycles"])
+    assert counts["/truth/grasp_wrench"] > 0 and counts["/task/log"] >= 10 and counts["/estimate"] >= 1, counts
