@@ -147,7 +147,12 @@ def mcap_summary(client, url: str, tid: str) -> dict:
     """The task's recording.mcap: its size and message count per topic (from the file's summary)."""
     import io
     from mcap.reader import make_reader
-    r = client.get(f"{url}/tasks/{tid}/recording.mcap")
+    deadline = time.monotonic() + 60.0
+    while True:             # 409 while the file is built, a few seconds after the task's end
+        r = client.get(f"{url}/tasks/{tid}/recording.mcap")
+        if r.status_code != 409 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     if r.status_code != 200:
         return {"error": f"{r.status_code}: {r.text[:200]}"}
     s = make_reader(io.BytesIO(r.content)).get_summary()

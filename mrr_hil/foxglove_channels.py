@@ -125,7 +125,7 @@ class RobotChannels:
         self._mode_cmd = [""] * n
         self._mode_ack = [""] * n
         self._index = {node: i for i, node in enumerate(codec.joint_nodes)}
-        self._routes: dict[int, tuple[str, str, int, Any]] = {}
+        self._routes: dict[int, tuple[str, bytes, int, Any]] = {}
         # The busiest two channels are logged through the SDK's base channel: its wrapper's checks cost
         # as much as the logging itself, and these messages are bytes already.
         self._log_can = self.can_frames.base.log
@@ -136,9 +136,13 @@ class RobotChannels:
         self.undecodable = 0
 
     # CAN frames --------------------------------------------------------------------
-    def _route(self, aid: int) -> tuple[str, str, int, Any]:
-        """(what the frame feeds, its name, joint index, layout) of an identifier: cached, as the frames of a
-        cycle are the same dozen identifiers again and again."""
+    def _route(self, aid: int) -> tuple[str, bytes, int, Any]:
+        """(what the frame feeds, the start of its /can/frames message, joint index, layout) of an
+        identifier: cached, as the frames of a cycle are the same dozen identifiers again and again."""
+        feed, name, index, layout = self._route_of(aid)
+        return feed, f'{{"id":{aid},"name":"{name}","dlc":'.encode(), index, layout
+
+    def _route_of(self, aid: int) -> tuple[str, str, int, Any]:
         node, cmd = split_id(aid)
         p = self.codec.protocol
         if node == BROADCAST_NODE:
@@ -161,16 +165,18 @@ class RobotChannels:
 
     def frame(self, msg: can.Message) -> None:
         """One frame from the bus: the raw frame, and what it says about the joints and the base."""
-        t = msg.timestamp if msg.timestamp > 1e9 else time.time()
+        self.frame_fields(msg.timestamp if msg.timestamp > 1e9 else time.time(), msg.arbitration_id,
+                          bytes(msg.data), msg.is_rx)
+
+    def frame_fields(self, t: float, aid: int, data: bytes, is_rx: bool) -> None:
+        """frame() from its fields: t wall-clock s, the identifier, the payload, received by the host."""
         ns = int(t * 1e9)
-        aid = msg.arbitration_id
         route = self._routes.get(aid)
         if route is None:
             route = self._routes[aid] = self._route(aid)
-        feed, name, i, layout = route
-        data = bytes(msg.data)
-        self._log_can(f'{{"id":{aid},"name":"{name}","dlc":{msg.dlc},"data":"{data.hex()}",'
-                      f'"rx":{"true" if msg.is_rx else "false"}}}'.encode(), ns, None)
+        feed, head, i, layout = route
+        self._log_can(b"".join((head, str(len(data)).encode(), b',"data":"', data.hex().encode(),
+                                b'","rx":true}' if is_rx else b'","rx":false}')), ns, None)
         self.counts["/can/frames"] += 1
         if not feed:
             return

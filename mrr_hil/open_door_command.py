@@ -90,7 +90,7 @@ def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
     rec = TaskRecorder(path.parent, lambda: telemetry_frame(system), telemetry_hz=sample_hz, sinks=[sink],
                        can_log=False, telemetry_log=False)
     rec.on_stop.append(GraspWrenchProbe(system, rec, round(system.settings.rate_hz / sample_hz)).attach().detach)
-    return rec.start(system.owner)
+    return rec.start(system.owner), sink
 
 
 def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float = 500.0,
@@ -104,7 +104,7 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
                     scenario=scenario)
     rec = Recording()
     system.emulator.probes.append(rec.probe(system))
-    recorder = None if mcap is None else _mcap_recorder(system, mcap)
+    recorder, sink = (None, None) if mcap is None else _mcap_recorder(system, mcap)
     if recorder is not None:
         user_progress = progress
 
@@ -136,6 +136,10 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float =
                           "info" if ok else "error")
             recorder.stop()
         system.stop()
+        if sink is not None:
+            sink.wait()                  # the file is built once the run has ended
+            if sink.error or recorder.error:
+                out["mcap_error"] = sink.error or recorder.error
     t = system.plant.truth
     # (x1, y1) as the paper defines it: O's origin at the start in a frame parallel to O at the hinge.
     start = -np.asarray(t.hinge_in_O_at_start, float)

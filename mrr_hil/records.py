@@ -196,6 +196,9 @@ class RecordStore:
         return d
 
 
+YIELD_EVERY = 16       # frames the recorder's thread handles between two hand-overs of the GIL
+
+
 class RecorderSink(Protocol):
     """What else the recorder's thread feeds (mcap_recording.McapSink): every frame, every telemetry
     sample, every task event, then close()."""
@@ -280,11 +283,17 @@ class TaskRecorder:
         get = self._q.get_nowait
         write = None if self._writer is None else self._writer.on_message_received
         feeds = [s.frame for s in self.sinks]
+        n = 0
         while True:
             try:
                 msg = get()
             except queue.Empty:
                 break
+            n += 1
+            if n % YIELD_EVERY == 0:
+                # Let the control loop's thread have the GIL: a 20 ms drain is ~120 frames, a few ms of
+                # Python that the loop would otherwise wait for (up to the 5 ms switch interval).
+                time.sleep(0)
             if write is not None:
                 write(msg)
             try:

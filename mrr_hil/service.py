@@ -138,6 +138,11 @@ class Service:
             self._sampler = None
         if self.system is not None:
             await asyncio.to_thread(self.system.stop)
+        if self.settings.record_mcap:
+            from mrr_hil.mcap_recording import wait_for_builds
+            unfinished = await asyncio.to_thread(wait_for_builds, 30.0)
+            if unfinished:
+                log.warning("MCAP recordings not finished at shutdown: %s", ", ".join(map(str, unfinished)))
         if self._http_sched is not None:
             _restore_thread_sched(self._http_sched)
             self._http_sched = None
@@ -214,7 +219,12 @@ class Service:
         sinks = []
         if self.settings.record_mcap:
             from mrr_hil.mcap_recording import MCAP_NAME, McapSink, codec_and_names
-            sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner)))
+            try:
+                sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner)))
+            except Exception as exc:     # the CAN log and the telemetry are still worth having
+                log.warning("task %s: no MCAP recording: %s", task.id, exc)
+                task.errors.append({"phase": None, "error": "recording failed", "detail": f"MCAP: {exc}",
+                                    "at": time.time()})
         rp = sys_.robot_process if sinks else None
 
         def sample() -> dict[str, Any]:
@@ -228,8 +238,13 @@ class Service:
                     rec.error = f"ground truth: {exc}"
             return s
 
-        rec = TaskRecorder(d, sample, fmt=self.settings.can_log_format,
-                           telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks)
+        try:
+            rec = TaskRecorder(d, sample, fmt=self.settings.can_log_format,
+                               telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks)
+        except BaseException:
+            for sink in sinks:               # finished (empty), not left waiting for a task that never ran
+                sink.close()
+            raise
         if sinks and sys_.emulator is not None:
             # The simulator is in this process: its ground truth, at the telemetry's rate.
             from mrr_hil.mcap_recording import GraspWrenchProbe

@@ -45,6 +45,18 @@ def read_mcap(path: Path | str) -> dict[str, Any]:
     return out
 
 
+def wait_for_recording(client, task_id: str, timeout: float = 60.0):
+    """GET /tasks/{id}/recording.mcap once it is written (409 while the task runs and while the file is
+    built after it); returns the 200 response."""
+    import time
+    deadline = time.monotonic() + timeout
+    while True:
+        r = client.get(f"/tasks/{task_id}/recording.mcap")
+        if r.status_code != 409 or time.monotonic() > deadline:
+            return r
+        time.sleep(0.2)
+
+
 def check_task_recording(path: Path | str, can_log: Path | str | None, telemetry_file: Path | str | None,
                          expect_estimate: bool) -> dict[str, Any]:
     """Every channel is there with the schema Foxglove knows, and the counts equal what the task's other

@@ -170,7 +170,8 @@ def test_open_door_end_to_end(server):
     lines = Path(t["telemetry_file"]).read_text().splitlines()
     assert len(lines) > 10 and len(json.loads(lines[-1])["joints"]) == 5
     # The MCAP recording: every channel, one joint-state message per cycle (tests/mcap_checks.py).
-    from mcap_checks import check_task_recording
+    from mcap_checks import check_task_recording, wait_for_recording
+    assert wait_for_recording(c, tid).status_code == 200
     rec = check_task_recording(Path(t["can_log"]).parent / "recording.mcap", t["can_log"], t["telemetry_file"],
                                expect_estimate=True)
     logged = [m.message.split(":")[0].removeprefix("phase ") for m in rec["messages"]["/task/log"]]

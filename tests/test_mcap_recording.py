@@ -6,7 +6,7 @@ anyway); here a task cancelled after the grasp, which is quick."""
 from __future__ import annotations
 
 
-from mcap_checks import check_task_recording
+from mcap_checks import check_task_recording, wait_for_recording
 from test_api import AUTH, LiveServer, done
 
 
@@ -19,11 +19,12 @@ def test_cancelled_task_has_a_complete_recording(tmp_path):
         assert c.post(f"/tasks/{tid}/cancel", headers=AUTH).status_code == 202
         t = srv.wait(tid, done, timeout=30)
         assert t["status"] == "cancelled"
-        assert t["recording_url"] == f"/tasks/{tid}/recording.mcap"
-        r = c.get(t["recording_url"])
+        r = wait_for_recording(c, tid)
         assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+        assert c.get(f"/tasks/{tid}").json()["recording_url"] == f"/tasks/{tid}/recording.mcap"
         local = tmp_path / "data" / "tasks" / tid / "recording.mcap"
         assert r.content == local.read_bytes()
+        assert sorted(p.name for p in local.parent.iterdir()) == ["can.asc", "recording.mcap", "telemetry.jsonl"]
         rec = check_task_recording(local, t["can_log"], t["telemetry_file"],
                                    expect_estimate=False)
         logs = [m.message for m in rec["messages"]["/task/log"]]
@@ -41,3 +42,36 @@ def test_recording_off(tmp_path):
         assert t["recording_url"] is None
         r = srv.client.get(f"/tasks/{tid}/recording.mcap")
         assert r.status_code == 404 and r.json()["error"] == "no recording"
+
+
+def test_a_failing_sink_never_costs_the_can_log(tmp_path):
+    """A recording sink that raises is dropped (and closed); the .asc log and the telemetry go on."""
+    import can
+
+    from mrr_hil.records import TaskRecorder, read_can_log
+
+    class Broken:
+        closed = False
+
+        def frame(self, msg):
+            raise OSError("disk full")
+
+        def sample(self, s):
+            pass
+
+        def event(self, kind, t, data):
+            pass
+
+        def close(self):
+            Broken.closed = True
+
+    sink = Broken()
+    rec = TaskRecorder(tmp_path, lambda: {"t": 1.0}, telemetry_hz=50, sinks=[sink]).start()
+    for i in range(100):
+        rec.tap(can.Message(arbitration_id=0x21, data=bytes([i, 0, 0, 0, 0, 0, 0]), is_extended_id=False,
+                            timestamp=1.8e9 + i))
+    rec.progress({"phase": "prepare"})
+    rec.stop()
+    assert sum(1 for _ in read_can_log(rec.can_path)) == 100
+    assert rec.samples >= 1 and rec.telemetry_path.read_text().count("\n") == rec.samples
+    assert sink.closed and rec.sinks == [] and "disk full" in rec.error

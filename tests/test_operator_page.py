@@ -84,7 +84,7 @@ def test_operator_page_starts_an_opening_and_the_estop_latches(tmp_path, offline
 
         # The task list links the finished task's recording, and the link serves it.
         link = page.locator(f"#task-list tr[data-id='{tid}'] a.recording")
-        expect(link).to_have_attribute("href", f"/tasks/{tid}/recording.mcap", timeout=10_000)
+        expect(link).to_have_attribute("href", f"/tasks/{tid}/recording.mcap", timeout=60_000)   # once built
         r = page.request.get(srv.url + link.get_attribute("href"))
         assert r.status == 200 and r.body()[:8] == b"\x89MCAP0\r\n"
 

@@ -7,6 +7,7 @@ from fastapi.responses import FileResponse
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
+from mrr_hil.mcap_recording import is_building
 from mrr_hil.records import MCAP_NAME
 from api.schemas import read_json_body, OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
 
@@ -68,7 +69,7 @@ async def get_task(request: Request, task_id: str):
             description="Joint states every control cycle, base odometry and command, phases as log messages, the "
                         "estimate, the grasp wrench (simulator ground truth), every CAN frame.  404 if the task "
                         "has none (recorded with record_mcap off, or before MCAP recording existed); 409 while the "
-                        "task runs (the file is finished when it ends).",
+                        "task runs and for the few seconds after it while the file is written.",
             responses={200: {"content": {"application/octet-stream": {}}}, 404: _ERR, 409: _ERR})
 async def task_recording(request: Request, task_id: str):
     svc = request.app.state.service
@@ -77,10 +78,13 @@ async def task_recording(request: Request, task_id: str):
         raise ApiError(409, "still recording", f"task {task_id} is {task['status']}; its recording is finished "
                                                "when the task ends")
     path = svc.store.tasks_dir / task_id / MCAP_NAME
+    if not path.is_file() and is_building(path):
+        raise ApiError(409, "still recording", f"task {task_id}'s recording is being written (a few seconds after "
+                                               "the task's end); retry", headers={"Retry-After": "2"})
     if not path.is_file():
-        raise ApiError(404, "no recording", f"task {task_id} has no MCAP recording (record_mcap was off, or it "
-                                            "was recorded by an older version); its CAN log is "
-                                            f"{task.get('can_log')}")
+        raise ApiError(404, "no recording", f"task {task_id} has no MCAP recording (record_mcap was off, the "
+                                            "service stopped before it was written, or an older version recorded "
+                                            f"the task); its CAN log is {task.get('can_log')}")
     return FileResponse(path, media_type="application/octet-stream", filename=f"mrr-hil-{task_id}.mcap")
 
 
