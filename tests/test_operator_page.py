@@ -49,7 +49,9 @@ def test_operator_page_starts_an_opening_and_the_estop_latches(tmp_path, offline
         expect(page.locator("#joints tbody tr")).to_have_count(5)
         # Without the token the opening cannot be started; the e-stop needs none.
         expect(page.locator("#open")).to_be_disabled()
-        expect(page.locator("#estop")).to_be_enabled()
+        page.click("#estop")
+        expect(page.locator("#estop-state")).to_have_text(re.compile("E-STOP LATCHED"), timeout=5_000)
+        assert srv.client.get("/health").json()["estop"]["latched"]
 
         # The token, typed once: kept in the session across a reload, never in the page's storage for good.
         page.fill("#token", TOKEN)
@@ -58,6 +60,9 @@ def test_operator_page_starts_an_opening_and_the_estop_latches(tmp_path, offline
         expect(page.locator("#open")).to_be_enabled()
         assert page.evaluate("sessionStorage.getItem('mrr-hil-token')") == TOKEN
         assert page.evaluate("localStorage.length") == 0
+        page.click("#estop-reset")
+        expect(page.locator("#estop-state")).to_have_text("e-stop not latched", timeout=10_000)
+        expect(page.locator("#health")).to_have_text("ok", timeout=10_000)
 
         page.fill("#target", "60")
         page.click("#open")

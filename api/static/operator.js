@@ -58,7 +58,8 @@ $("token-forget").addEventListener("click", () => { sessionStorage.removeItem(TO
 // Actions ----------------------------------------------------------------------------
 $("estop").addEventListener("click", async () => {
   try {
-    const r = await api("POST", "/estop", { reason: "operator page" }, false);
+    // No token needed; sent where the page has one (a service run with estop_requires_token wants it).
+    const r = await api("POST", "/estop", { reason: "operator page" }, true);
     showEstop(true, r.reason);
     say(r.aborted_task ? `e-stop latched; task ${r.aborted_task} aborted` : "e-stop latched", "info");
   } catch (e) { say("E-STOP FAILED: " + e.message); }
