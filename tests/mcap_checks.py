@@ -6,7 +6,6 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
-import can
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
@@ -21,9 +20,10 @@ def _protobuf_class(schema):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
 
 
-def read_mcap(path: Path | str) -> dict[str, Any]:
+def read_mcap(path: Path | str, raw: frozenset[str] = frozenset()) -> dict[str, Any]:
     """{"messages": {topic: [decoded, ...]}, "schemas": {topic: (name, encoding)}, "metadata": {topic: {...}},
-    "log_times": {topic: [ns, ...]}} of a file (JSON decoded to dicts, protobuf to messages)."""
+    "log_times": {topic: [ns, ...]}} of a file (JSON decoded to dicts, protobuf to messages; the topics in
+    `raw` left as bytes: decoding 200 000 CAN frames costs seconds)."""
     out: dict[str, Any] = {"messages": defaultdict(list), "schemas": {}, "metadata": {}, "log_times": defaultdict(list)}
     classes: dict[int, Any] = {}
     with open(path, "rb") as f:
@@ -32,7 +32,9 @@ def read_mcap(path: Path | str) -> dict[str, Any]:
             topic = channel.topic
             out["schemas"][topic] = (schema.name if schema else None, schema.encoding if schema else None)
             out["metadata"][topic] = dict(channel.metadata)
-            if channel.message_encoding == "json":
+            if topic in raw:
+                value = message.data
+            elif channel.message_encoding == "json":
                 value = json.loads(message.data)
             elif channel.message_encoding == "protobuf":
                 if schema.id not in classes:
@@ -57,12 +59,25 @@ def wait_for_recording(client, task_id: str, timeout: float = 60.0):
         time.sleep(0.2)
 
 
+def asc_counts(path: Path | str) -> tuple[int, int]:
+    """(frames, SYNC frames) of a python-can ASC log, by a plain scan of its lines (can.LogReader takes
+    ~40 us a line: 8 s for an opening).  tests/test_mcap_recording.py checks the scan against it."""
+    n = syncs = 0
+    with open(path, encoding="ascii", errors="replace") as f:
+        for line in f:
+            p = line.split(None, 4)
+            if len(p) > 3 and p[3] in ("Rx", "Tx"):
+                n += 1
+                syncs += p[2] == "1"
+    return n, syncs
+
+
 def check_task_recording(path: Path | str, can_log: Path | str | None, telemetry_file: Path | str | None,
                          expect_estimate: bool) -> dict[str, Any]:
     """Every channel is there with the schema Foxglove knows, and the counts equal what the task's other
     records hold: one joint-state message per SYNC frame of the CAN log, one CAN message per frame, one
     telemetry message per JSONL line.  Returns what read_mcap read."""
-    rec = read_mcap(path)
+    rec = read_mcap(path, raw=frozenset({"/can/frames"}))
     msgs = rec["messages"]
     wanted = set(TOPICS) - (set() if expect_estimate else {"/estimate"})
     assert wanted <= set(msgs), f"missing channels: {sorted(wanted - set(msgs))}"
@@ -71,15 +86,16 @@ def check_task_recording(path: Path | str, can_log: Path | str | None, telemetry
     assert rec["schemas"]["/joint_states"] == ("mrr_hil.JointStates", "jsonschema")
     assert rec["metadata"]["/truth/grasp_wrench"]["ground_truth"] == "true"
 
+    frames = msgs["/can/frames"]
+    kinds = Counter(json.loads(m)["name"] for m in frames[::50])       # a sample: every 50th frame
+    assert kinds["BROADCAST.SYNC"] > 0 and kinds["J1.FEEDBACK"] > 0 and kinds["J5.COMMAND"] > 0
+    assert len(msgs["/joint_states"]) == sum(1 for m in frames if b'"name":"BROADCAST.SYNC"' in m)
+    assert len(msgs["/base/odometry"]) == sum(1 for m in frames if b'"name":"BASE.ODOMETRY"' in m) > 0
+    assert len(msgs["/base/command"]) == sum(1 for m in frames if b'"name":"BASE.COMMAND"' in m) > 0
     if can_log is not None:
-        frames = list(can.LogReader(str(can_log)))
-        assert len(msgs["/can/frames"]) == len(frames)
-        syncs = sum(1 for m in frames if m.arbitration_id == 0x001)
+        n, syncs = asc_counts(can_log)
+        assert len(frames) == n
         assert syncs > 0 and len(msgs["/joint_states"]) == syncs
-        kinds = Counter(m["name"] for m in msgs["/can/frames"])
-        assert kinds["BROADCAST.SYNC"] == syncs and kinds["J1.FEEDBACK"] > 0 and kinds["J5.COMMAND"] > 0
-        assert len(msgs["/base/odometry"]) == kinds["BASE.ODOMETRY"] > 0
-        assert len(msgs["/base/command"]) == kinds["BASE.COMMAND"] > 0
     if telemetry_file is not None:
         lines = Path(telemetry_file).read_text().splitlines()
         assert len(msgs["/telemetry"]) == len(lines) > 0

@@ -2,11 +2,13 @@
 already sees, served at GET /tasks/{id}/recording.mcap, and written by `mrr-hil open-door --mcap`.
 
 The whole opening's recording is checked in tests/test_api.py::test_open_door_end_to_end (it runs one
-anyway); here a task cancelled after the grasp, which is quick."""
+anyway); here a task cancelled as the base approaches the door, which is quick."""
 from __future__ import annotations
 
 
-from mcap_checks import check_task_recording, wait_for_recording
+import can
+
+from mcap_checks import asc_counts, check_task_recording, wait_for_recording
 from test_api import AUTH, LiveServer, done
 
 
@@ -15,7 +17,10 @@ def test_cancelled_task_has_a_complete_recording(tmp_path):
         c = srv.client
         tid = srv.start_task()["id"]
         assert c.get(f"/tasks/{tid}/recording.mcap").status_code == 409     # still being written
-        srv.wait(tid, lambda t: done(t) or t["phase"] == "grasp", timeout=60)
+        srv.wait(tid, lambda t: done(t) or t["phase"] == "approach", timeout=60)
+        loop = srv.service.system.loop
+        c0 = loop.snapshot().cycle           # 200 cycles of the approach: ground-truth samples every 25th
+        srv.wait(tid, lambda t: done(t) or loop.snapshot().cycle >= c0 + 200, timeout=60)
         assert c.post(f"/tasks/{tid}/cancel", headers=AUTH).status_code == 202
         t = srv.wait(tid, done, timeout=30)
         assert t["status"] == "cancelled"
@@ -27,8 +32,10 @@ def test_cancelled_task_has_a_complete_recording(tmp_path):
         assert sorted(p.name for p in local.parent.iterdir()) == ["can.asc", "recording.mcap", "telemetry.jsonl"]
         rec = check_task_recording(local, t["can_log"], t["telemetry_file"],
                                    expect_estimate=False)
+        frames = list(can.LogReader(t["can_log"]))                     # the scan counts as python-can reads
+        assert asc_counts(t["can_log"]) == (len(frames), sum(1 for m in frames if m.arbitration_id == 0x001))
         logs = [m.message for m in rec["messages"]["/task/log"]]
-        assert [x.split(":")[0] for x in logs[:3]] == ["phase prepare", "phase approach", "phase grasp"]
+        assert [x.split(":")[0] for x in logs[:2]] == ["phase prepare", "phase approach"]
         assert logs[-1].startswith("task cancelled")
         assert c.get("/tasks/nope/recording.mcap").status_code == 404
 
@@ -37,6 +44,9 @@ def test_recording_off(tmp_path):
     with LiveServer(tmp_path / "data", record_mcap=False) as srv:
         tid = srv.start_task()["id"]
         srv.wait(tid, lambda t: done(t) or t["phase"] == "approach", timeout=60)
+        loop = srv.service.system.loop
+        c0 = loop.snapshot().cycle           # 200 cycles of the approach: ground-truth samples every 25th
+        srv.wait(tid, lambda t: done(t) or loop.snapshot().cycle >= c0 + 200, timeout=60)
         srv.client.post(f"/tasks/{tid}/cancel", headers=AUTH)
         t = srv.wait(tid, done, timeout=30)
         assert t["recording_url"] is None
