@@ -41,8 +41,12 @@ class McapSink:
     Decoding the frames during the task instead doubled the loop's wake-up lateness p99 of a real-time
     opening on this 2-core machine (docs/api.md, "Records")."""
 
-    def __init__(self, path: Path | str, codec: Codec, joint_names: list[str] | None = None):
+    def __init__(self, path: Path | str, codec: Codec, joint_names: list[str] | None = None,
+                 yield_gil: bool = True):
+        """yield_gil: the builder hands the GIL over every 64 frames, for a loop paced in real time (a
+        free-running lockstep loop always wants it: the build would take ten times longer)."""
         self.path = Path(path)
+        self._yield_every = 64 if yield_gil else 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.part = self.path.with_name(self.path.name + ".part")
         self.spill_path = self.path.with_name(self.path.name + ".frames")
@@ -135,7 +139,7 @@ class McapSink:
         if size == 0:
             return
         head, feed = _FRAME_HEAD, ch.frame_fields
-        n_head = head.size
+        n_head, every = head.size, self._yield_every
         with open(self.spill_path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
             off, n = 0, 0
             while off < size:
@@ -144,7 +148,7 @@ class McapSink:
                 feed(t, aid, buf[off:off + length], rx)
                 off += length
                 n += 1
-                if n % 64 == 0:
+                if every and n % every == 0:
                     time.sleep(0)        # the GIL to the control loop's thread, which keeps running
 
 

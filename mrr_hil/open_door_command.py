@@ -86,9 +86,9 @@ def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
     from mrr_hil.records import TaskRecorder
     from mrr_hil.telemetry_frame import telemetry_frame
     path = Path(path)
-    sink = McapSink(path, *codec_and_names(system.owner))
+    sink = McapSink(path, *codec_and_names(system.owner), yield_gil=False)    # (lockstep: the loop runs free)
     rec = TaskRecorder(path.parent, lambda: telemetry_frame(system), telemetry_hz=sample_hz, sinks=[sink],
-                       can_log=False, telemetry_log=False)
+                       can_log=False, telemetry_log=False, yield_gil=False)
     rec.on_stop.append(GraspWrenchProbe(system, rec, round(system.settings.rate_hz / sample_hz)).attach().detach)
     return rec.start(system.owner), sink
 

@@ -217,11 +217,13 @@ class TaskRecorder:
     sinks, samples `sample()` at `telemetry_hz` into JSONL and the sinks, hands them the task's events
     (`progress`, `ground_truth`, `note`: queued from any thread), and flushes every `flush_s`.
     `can_log=False` / `telemetry_log=False`: no .asc / .jsonl file (the sinks alone).
+    `yield_gil`: hand the GIL over every YIELD_EVERY frames (for a loop paced in real time, which waits
+    for it; a free-running lockstep loop always wants it, and would starve the recorder).
     """
 
     def __init__(self, directory: Path, sample: Callable[[], dict[str, Any]], fmt: str = "asc",
                  telemetry_hz: float = 20.0, flush_s: float = 0.5, sinks: Iterable[RecorderSink] = (),
-                 can_log: bool = True, telemetry_log: bool = True):
+                 can_log: bool = True, telemetry_log: bool = True, yield_gil: bool = True):
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.can_path = self.dir / f"can.{fmt}" if can_log else None
@@ -232,6 +234,7 @@ class TaskRecorder:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self.sinks: list[RecorderSink] = list(sinks)
+        self._yield_every = YIELD_EVERY if yield_gil else 0
         self._writer = None if self.can_path is None else (
             can.ASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path))
         self._tele = None if self.telemetry_path is None else open(self.telemetry_path, "a", buffering=1 << 16,
@@ -283,14 +286,14 @@ class TaskRecorder:
         get = self._q.get_nowait
         write = None if self._writer is None else self._writer.on_message_received
         feeds = [s.frame for s in self.sinks]
-        n = 0
+        n, every = 0, self._yield_every
         while True:
             try:
                 msg = get()
             except queue.Empty:
                 break
             n += 1
-            if n % YIELD_EVERY == 0:
+            if every and n % every == 0:
                 # Let the control loop's thread have the GIL: a 20 ms drain is ~120 frames, a few ms of
                 # Python that the loop would otherwise wait for (up to the 5 ms switch interval).
                 time.sleep(0)

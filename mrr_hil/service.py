@@ -220,7 +220,7 @@ class Service:
         if self.settings.record_mcap:
             from mrr_hil.mcap_recording import MCAP_NAME, McapSink, codec_and_names
             try:
-                sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner)))
+                sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner), yield_gil=not sys_.lockstep))
             except Exception as exc:     # the CAN log and the telemetry are still worth having
                 log.warning("task %s: no MCAP recording: %s", task.id, exc)
                 task.errors.append({"phase": None, "error": "recording failed", "detail": f"MCAP: {exc}",
@@ -240,7 +240,8 @@ class Service:
 
         try:
             rec = TaskRecorder(d, sample, fmt=self.settings.can_log_format,
-                               telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks)
+                               telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks,
+                               yield_gil=not sys_.lockstep)
         except BaseException:
             for sink in sinks:               # finished (empty), not left waiting for a task that never ran
                 sink.close()

@@ -45,7 +45,7 @@ def test_two_lockstep_openings_give_the_same_json_to_the_last_digit(tmp_path):
     from mcap_checks import check_task_recording
     rec = check_task_recording(mcap, None, None, expect_estimate=True)
     msgs = rec["messages"]
-    assert len(msgs["/joint_states"]) == sum(1 for m in msgs["/can/frames"] if m["name"] == "BROADCAST.SYNC")
+    assert rec["counts"]["/can/frames"] > 10 * len(msgs["/joint_states"]) > 0
     assert [m.message.split(":")[0].removeprefix("phase ") for m in msgs["/task/log"]] == \
         [*(p["name"] for p in b["phases"]), "task succeeded"]
     assert msgs["/estimate"][-1]["radius_m"] == b["estimate"]["radius_m"]

@@ -6,9 +6,11 @@ anyway); here a task cancelled as the base approaches the door, which is quick."
 from __future__ import annotations
 
 
+from collections import Counter
+
 import can
 
-from mcap_checks import asc_counts, check_task_recording, wait_for_recording
+from mcap_checks import asc_counts, check_task_recording, read_mcap, wait_for_recording
 from test_api import AUTH, LiveServer, done
 
 
@@ -33,7 +35,14 @@ def test_cancelled_task_has_a_complete_recording(tmp_path):
         rec = check_task_recording(local, t["can_log"], t["telemetry_file"],
                                    expect_estimate=False)
         frames = list(can.LogReader(t["can_log"]))                     # the scan counts as python-can reads
-        assert asc_counts(t["can_log"]) == (len(frames), sum(1 for m in frames if m.arbitration_id == 0x001))
+        assert asc_counts(t["can_log"]) == Counter(m.arbitration_id for m in frames)
+        # Read with the mcap reader, every message: the same as the chunk scan the long recordings use.
+        full = read_mcap(local)
+        assert len(full["messages"]["/can/frames"]) == rec["counts"]["/can/frames"]
+        same = (lambda v: v.SerializeToString() if hasattr(v, "SerializeToString") else v)   # (protobuf)
+        for topic, values in rec["messages"].items():
+            assert list(map(same, full["messages"][topic])) == list(map(same, values)), topic
+            assert full["log_times"][topic] == rec["log_times"][topic], topic
         logs = [m.message for m in rec["messages"]["/task/log"]]
         assert [x.split(":")[0] for x in logs[:2]] == ["phase prepare", "phase approach"]
         assert logs[-1].startswith("task cancelled")
