@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-unit test-vcan bench clean venv
+.PHONY: run test test-unit test-vcan bench clean venv chromium
 
 venv: $(STAMP)
 
@@ -26,11 +26,16 @@ test: $(STAMP)
 	@$(MAKE) --no-print-directory -j2 -Otarget test-unit test-vcan
 
 test-unit: $(STAMP)
+	@tools/ensure_chromium.sh
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
 test-vcan: $(STAMP)
 	$(PY) -m tools.vcan.run_suite $(VCAN_ARGS)
+
+# the system's Chromium for the browser tests (apt where missing; one line where it cannot)
+chromium:
+	@tools/ensure_chromium.sh
 
 bench: $(STAMP)
 	$(PY) bench/codec.py

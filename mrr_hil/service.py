@@ -26,6 +26,7 @@ from mrr_hil import __version__
 from mrr_hil.settings import ServiceSettings
 from mrr_hil.system import EstopStamp, NoSimulator, System
 from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager, TaskStatus
+from mrr_hil.telemetry_frame import telemetry_frame
 
 log = logging.getLogger("mrr_hil.service")
 
@@ -103,6 +104,7 @@ class Service:
         self.estop_count = 0
         self.estop_latency = Histogram(ESTOP_LATENCY_BUCKETS_S)
         self.last_task: dict[str, Any] | None = None    # the last motion task's loop timing (and sim truth)
+        self.live = None                                # the live Foxglove server (--foxglove-port), if on
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -123,16 +125,28 @@ class Service:
         self.http_realtime = self._http_sched is not None
         self.started_at = time.time()
         self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
+        if self.settings.foxglove_port is not None:
+            from mrr_hil.live_foxglove import LiveFoxglove
+            self.live = LiveFoxglove(self, self.settings.foxglove_host, self.settings.foxglove_port).start()
+            log.info("Foxglove live server on ws://%s:%d", self.settings.foxglove_host, self.live.port)
         return self
 
     async def stop(self) -> None:
         await self.tasks.shutdown(timeout=10.0)
+        if self.live is not None:
+            await asyncio.to_thread(self.live.stop)
+            self.live = None
         self.started_at = None
         if self._sampler is not None:
             self._sampler.cancel()
             self._sampler = None
         if self.system is not None:
             await asyncio.to_thread(self.system.stop)
+        if self.settings.record_mcap:
+            from mrr_hil.mcap_recording import wait_for_builds
+            unfinished = await asyncio.to_thread(wait_for_builds, 30.0)
+            if unfinished:
+                log.warning("MCAP recordings not finished at shutdown: %s", ", ".join(map(str, unfinished)))
         if self._http_sched is not None:
             _restore_thread_sched(self._http_sched)
             self._http_sched = None
@@ -236,8 +250,42 @@ class Service:
 
     def _make_recorder(self, task: Task) -> TaskRecorder:
         sys_ = self._sys()
-        rec = TaskRecorder(self.store.task_dir(task.id), lambda: self.telemetry_frame(task),
-                           fmt=self.settings.can_log_format, telemetry_hz=self.settings.telemetry_record_hz)
+        d = self.store.task_dir(task.id)
+        sinks = []
+        if self.settings.record_mcap:
+            from mrr_hil.mcap_recording import MCAP_NAME, McapSink, codec_and_names
+            try:
+                sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner), yield_gil=not sys_.lockstep))
+            except Exception as exc:     # the CAN log and the telemetry are still worth having
+                log.warning("task %s: no MCAP recording: %s", task.id, exc)
+                task.errors.append({"phase": None, "error": "recording failed", "detail": f"MCAP: {exc}",
+                                    "at": time.time()})
+        rp = sys_.robot_process if sinks else None
+
+        def sample() -> dict[str, Any]:
+            s = self.telemetry_frame(task)
+            if rp is not None:
+                # The simulator in its own process: its ground truth asked with each sample (on the recorder's
+                # thread; the robot answers after its next SYNC).
+                try:
+                    rec.ground_truth(time.time(), {**rp.grasp_wrench(), "phase": sys_.phase})
+                except Exception as exc:       # a simulator's probe: reported, never worth the telemetry
+                    rec.error = f"ground truth: {exc}"
+            return s
+
+        try:
+            rec = TaskRecorder(d, sample, fmt=self.settings.can_log_format,
+                               telemetry_hz=self.settings.telemetry_record_hz, sinks=sinks,
+                               yield_gil=not sys_.lockstep)
+        except BaseException:
+            for sink in sinks:               # finished (empty), not left waiting for a task that never ran
+                sink.close()
+            raise
+        if sinks and sys_.emulator is not None:
+            # The simulator is in this process: its ground truth, at the telemetry's rate.
+            from mrr_hil.mcap_recording import GraspWrenchProbe
+            every = round(sys_.settings.rate_hz / self.settings.telemetry_record_hz)
+            rec.on_stop.append(GraspWrenchProbe(sys_, rec, every).attach().detach)
         return rec.start(sys_.owner)
 
     # E-stop -------------------------------------------------------------------------
@@ -497,21 +545,7 @@ class Service:
 
     # Telemetry ------------------------------------------------------------------------
     def telemetry_frame(self, task: Task | None = None) -> dict[str, Any]:
-        sys_ = self._sys()
-        snap = sys_.loop.snapshot()
-        a = task if task is not None else self.tasks.active
-        b = snap.base
-        return _clean({
-            "t": time.time(), "cycle": snap.cycle, "loop_time": snap.time,
-            "joints": [{"id": i + 1, "mode": snap.modes[i].value, "q": snap.q[i], "qd": snap.qd[i],
-                        "tau": snap.tau_measured[i], "tau_cmd": snap.tau_command[i]} for i in range(len(snap.q))],
-            "base": None if b is None else {"x": b.x, "y": b.y, "yaw": b.yaw,
-                                            "speed_cmd": snap.base_command.speed,
-                                            "yaw_rate_cmd": snap.base_command.yaw_rate},
-            "safe_stopped": snap.safe_stopped, "estop": sys_.estop_latched,
-            "task": None if a is None else {"id": a.id, "status": a.status.value, "phase": a.phase,
-                                            "progress": a.progress, "door_angle_deg": a.door_angle_deg},
-        })
+        return telemetry_frame(self._sys(), task if task is not None else self.tasks.active)
 
 
 _FAULTS = [f for f in Fault if f]
