@@ -9,6 +9,9 @@ done
 [ -n "${MRR_HIL_CHROMIUM:-}" ] && [ -x "${MRR_HIL_CHROMIUM}" ] && exit 0
 if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "browser tests: installing Debian's chromium package (apt-get)" >&2
+    # `make test` runs the vcan suite's set-up beside this one: one apt-get at a time (tools/vcan/run_suite.py)
+    exec 9>/tmp/mrr-hil-apt.lock
+    flock 9
     if (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1; then
         exit 0
     fi

@@ -132,9 +132,14 @@ def _installed(pkg: str) -> bool:
     return res.returncode == 0 and res.stdout.strip() == "install ok installed"
 
 
+APT_LOCK = "/tmp/mrr-hil-apt.lock"   # shared with tools/ensure_chromium.sh: `make test` runs both at once
+
+
 def _apt(args: list[str]) -> subprocess.CompletedProcess:
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    return subprocess.run(["apt-get", *args], capture_output=True, text=True, env=env)
+    with open(APT_LOCK, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)     # one apt-get at a time, else dpkg's own lock refuses the second
+        return subprocess.run(["apt-get", *args], capture_output=True, text=True, env=env)
 
 
 def apt_update() -> None:
