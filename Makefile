@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-unit test-vcan bench clean venv chromium
+.PHONY: run test test-unit test-vcan test-realtime bench clean venv chromium
 
 venv: $(STAMP)
 
@@ -20,15 +20,20 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(VENV)/bin/mrr-hil run
 
-# The two suites side by side: the vcan suite is mostly a single-threaded QEMU guest, so the
-# unit suite takes the other core. -Otarget keeps each suite's output in one block.
+# The unit and vcan suites side by side (the vcan suite is mostly a QEMU guest, niced: the unit suite
+# takes the other core; -Otarget keeps each one's output in one block), then the tests that keep the
+# wall clock, alone on the machine: a real-time robot must not share its cores with a TCG guest.
 test: $(STAMP)
 	@$(MAKE) --no-print-directory -j2 -Otarget test-unit test-vcan
+	@$(MAKE) --no-print-directory test-realtime
 
 test-unit: $(STAMP)
 	@tools/ensure_chromium.sh
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not vcan and not realtime"
+
+test-realtime: $(STAMP)
+	$(PY) -m pytest -q -m realtime
 
 test-vcan: $(STAMP)
 	$(PY) -m tools.vcan.run_suite $(VCAN_ARGS)

@@ -13,7 +13,7 @@ _bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_bench)
 run_mode = _bench.run_mode
 
-pytestmark = pytest.mark.timeout(400)
+pytestmark = [pytest.mark.timeout(400), pytest.mark.realtime]
 
 
 def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_trip():

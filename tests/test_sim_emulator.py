@@ -108,6 +108,7 @@ def test_idle_lockstep_runs_faster_than_real_time(virtual_channel):
             b.shutdown()
 
 
+@pytest.mark.realtime
 def test_realtime_clock_keeps_real_time(virtual_channel):
     """The realtime plant paces itself by the wall clock: real-time factor 1.00 +- 0.02 over 10 s."""
     plant, codec, emu, host, buses = _rig(virtual_channel, Clock.REALTIME)
