@@ -10,11 +10,12 @@ STAMP := $(VENV)/.installed
 
 venv: $(STAMP)
 
-# Re-install whenever pyproject.toml changes; the stamp records the last install.
+# Re-install whenever pyproject.toml changes; the stamp records the last install.  The `ray` extra is
+# optional for users (mrr-hil sweep --engine ray) but the suite tests that engine, so it is installed here.
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,ray]'
 	@touch $(STAMP)
 
 run: $(STAMP)

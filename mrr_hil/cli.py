@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 
-COMMANDS = ("sim", "open-door", "bus-load", "serve", "run")
+COMMANDS = ("sim", "open-door", "sweep", "bus-load", "serve", "run")
 
 
 def _command_of(argv: list[str]) -> str | None:
@@ -38,6 +38,14 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
         from mrr_hil import open_door_command
         open_door_command.add_arguments(o)
         o.set_defaults(func=open_door_command.main)
+    w = sub.add_parser("sweep", help="open many seeded random doors (local process pool or Ray), results in Parquet",
+                       description="Open seeded random doors, each one lockstep opening through the bus as "
+                                   "open-door does it, on a process pool (default) or a Ray cluster; one Parquet "
+                                   "row per seed, resumable; a summary and figures at the end (docs/sweeps.md).")
+    if wanted("sweep"):
+        from mrr_hil.sweep import command as sweep_command
+        sweep_command.add_arguments(w)
+        w.set_defaults(func=sweep_command.main)
     b = sub.add_parser("bus-load", help="worst-case bus load of the control cycle at a rate",
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
     b.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")

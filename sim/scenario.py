@@ -304,14 +304,15 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
 def random_scenario(seed: int, *, radius_range: tuple[float, float] = (0.70, 0.95),
                     knob_height_range: tuple[float, float] = (0.85, 1.10),
                     start_error_xy_m: float = 0.05, start_error_yaw_rad: float = math.radians(5.0),
-                    friction_spread: float = 0.30, side: str | None = None,
+                    friction_scale_range: tuple[float, float] = (0.70, 1.30), side: str | None = None,
                     base: Scenario | None = None) -> Scenario:
-    """A scenario of the robustness sweep, drawn from numpy Generator(seed).
+    """A scenario of the robustness sweep (`mrr-hil sweep`), drawn from numpy Generator(seed).
 
     Door radius and knob height uniform in their ranges, start error uniform
     within +-start_error_xy_m (x and y) and +-start_error_yaw_rad, each joint's
-    friction parameters (b_m, f_c, f_s) scaled by uniform(1 - spread, 1 + spread).
-    The scenario's own seed (sensor noise) is `seed` too.
+    friction parameters (b_m, f_c, f_s) scaled by uniform(*friction_scale_range),
+    independently.  The scenario's own seed (sensor noise) is `seed` too.
+    The order of the draws is part of the contract: a seed names one door.
     """
     rng = np.random.default_rng(seed)
     base = base or Scenario()
@@ -325,7 +326,7 @@ def random_scenario(seed: int, *, radius_range: tuple[float, float] = (0.70, 0.9
                      dyaw_rad=float(rng.uniform(-start_error_yaw_rad, start_error_yaw_rad)))
     joints = {}
     for name in JOINT_NAMES:
-        s = rng.uniform(1 - friction_spread, 1 + friction_spread, size=3)
+        s = rng.uniform(*friction_scale_range, size=3)
         joints[name] = getattr(base.joints, name).model_copy(
             update={"b_m_scale": float(s[0]), "f_c_scale": float(s[1]), "f_s_scale": float(s[2])})
     data = base.model_dump()
