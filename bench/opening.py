@@ -1,15 +1,17 @@
 """The opening task's figures: internal forces against hinge error, and robustness.
 
     python bench/opening.py forces [--errors 0 5 20 50] [--jobs 2] [--json]
-    python bench/opening.py robustness [--n 100] [--jobs 2] [--side left|right] [--json]
+    python bench/opening.py robustness [--n 100] [--jobs 2] [--side left|right] [--json] [mrr-hil sweep options]
 
 forces: the default scenario at each believed-hinge error, with the passive
 method and the all-active baseline side by side in one run: peak and RMS
 radial grasp force over the pull, vertical peak, the radial peak over the
 alignment before it (door at rest), final door angle.
-robustness: seeded random scenarios (door radius 0.70-0.95 m, knob height
-0.85-1.10 m, base start error up to 5 cm and 5 deg, joint friction +-30%),
-passive method; the share that opens to 90 +- 2 deg, failures with reasons.
+robustness: `mrr-hil sweep` with its defaults, the robustness space (seeded
+random doors: radius 0.70-0.95 m, knob height 0.85-1.10 m, base start error up
+to 5 cm and 5 deg, joint friction +-30%), passive method; results in
+robustness-<side>-<first>-<last>.parquet (resumable), the share that opens to
+90 +- 2 deg, force and estimate-error percentiles, failures by cause, figures.
 Each run is a lockstep simulation through the CAN protocol (mrr-hil open-door).
 """
 from __future__ import annotations
@@ -26,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mrr_hil.open_door_command import run_once  # noqa: E402
 from mrr_hil.sequence import OpenDoorRequest  # noqa: E402
-from sim.scenario import load_scenario, random_scenario  # noqa: E402
+from sim.scenario import load_scenario  # noqa: E402
 
 
 def _run(scenario, **req) -> dict:
@@ -72,53 +74,15 @@ def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
-def _robustness_run(seed: int, side: str | None = None) -> dict:
-    sc = random_scenario(seed, side=side)
-    out = _run(sc)
-    angle = out["true_door_angle_deg"]
-    return {"seed": seed, "radius_m": sc.door.radius_m, "knob_height_m": sc.door.knob_height_m,
-            "side": sc.door.side, "success": bool(out["success"] and abs(angle - 90.0) <= 2.0),
-            "true_door_angle_deg": angle, "radial_peak_n": out["grasp_force_n"]["radial_peak"],
-            "align_radial_peak_n": out["align_grasp_force_n"]["radial_peak"], "message": out["message"]}
-
-
-def robustness(n: int, as_json: bool, first_seed: int = 0, jobs: int = 1, side: str | None = None) -> None:
-    rows = []
-    ok = 0
-    t_start = time.perf_counter()
-    # Each run is its own lockstep simulation, independent of the others: they spread over processes.
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_robustness_run, s, side) for s in range(first_seed, first_seed + n)]
-        for k, fut in enumerate(concurrent.futures.as_completed(futures)):
-            r = fut.result()
-            rows.append(r)
-            ok += r["success"]
-            el = time.perf_counter() - t_start
-            print(f"  [{k + 1:3d}/{n}] seed {r['seed']:3d} r {r['radius_m']:.3f} h {r['knob_height_m']:.3f} "
-                  f"{r['side']:<5} -> {'ok  ' if r['success'] else 'FAIL'} {r['true_door_angle_deg']:5.1f} deg  "
-                  f"({ok}/{k + 1} ok, {el / (k + 1):.0f} s/run, ~{el / (k + 1) * (n - k - 1) / 60:.0f} min left)"
-                  + ("" if r["success"] else f"  {r['message']}"), file=sys.stderr, flush=True)
-    rows.sort(key=lambda r: r["seed"])
-    if as_json:
-        print(json.dumps({"n": n, "succeeded": ok, "rows": rows}))
-        return
-    print(f"\n{ok}/{n} scenarios opened to 90 +- 2 deg ({100.0 * ok / n:.0f}%).")
-    peaks = sorted(r["radial_peak_n"] for r in rows if r["success"])
-    if peaks:
-        print(f"Peak radial grasp force over those: median {peaks[len(peaks) // 2]:.2f} N, "
-              f"90th percentile {peaks[int(0.9 * (len(peaks) - 1))]:.2f} N, max {peaks[-1]:.2f} N.")
-        worst = sorted((r for r in rows if r["success"]), key=lambda r: -r["radial_peak_n"])[:5]
-        print("Highest: " + ", ".join(f"seed {r['seed']} {r['radial_peak_n']:.2f} N" for r in worst) + ".")
-        align = sorted(r["align_radial_peak_n"] for r in rows if r["success"])
-        print(f"Over the alignment before the pull (door at rest): median {align[len(align) // 2]:.2f} N, "
-              f"max {align[-1]:.2f} N.")
-    fails = [r for r in rows if not r["success"]]
-    if fails:
-        print("\n| seed | radius (m) | knob height (m) | side | door (deg) | reason |")
-        print("|---:|---:|---:|:---|---:|:---|")
-        for r in fails:
-            print(f"| {r['seed']} | {r['radius_m']:.3f} | {r['knob_height_m']:.3f} | {r['side']} | "
-                  f"{r['true_door_angle_deg']:.1f} | {r['message']} |")
+def robustness(n: int, first_seed: int, jobs: int | None, side: str | None, as_json: bool,
+               sweep_args: list[str]) -> int:
+    """`mrr-hil sweep` over the robustness space (its defaults); further sweep options pass through."""
+    from mrr_hil.cli import main as mrr_hil
+    out = f"robustness-{side or 'left'}-{first_seed}-{first_seed + n - 1}.parquet"
+    argv = ["sweep", "--count", str(n), "--first-seed", str(first_seed)]
+    argv += (["--jobs", str(jobs)] if jobs else []) + (["--side", side] if side else [])
+    argv += (["--json"] if as_json else []) + ([] if {"-o", "--out"} & set(sweep_args) else ["--out", out])
+    return mrr_hil(argv + sweep_args)
 
 
 def main() -> None:
@@ -128,17 +92,20 @@ def main() -> None:
     f.add_argument("--errors", type=float, nargs="+", default=[0.0, 5.0, 20.0, 50.0])
     f.add_argument("--json", action="store_true")
     f.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
-    r = sub.add_parser("robustness")
+    r = sub.add_parser("robustness", help="mrr-hil sweep over the robustness space; other mrr-hil sweep "
+                       "options (--engine ray, --out, --radius ...) pass through")
     r.add_argument("--n", type=int, default=100)
     r.add_argument("--first-seed", type=int, default=0)
     r.add_argument("--json", action="store_true")
-    r.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    r.add_argument("--jobs", type=int, help="runs in parallel (processes; default: the machine's cores)")
     r.add_argument("--side", choices=["left", "right"], help="every door this side (default: the scenario's)")
-    a = ap.parse_args()
+    a, rest = ap.parse_known_args()
     if a.what == "forces":
+        if rest:
+            ap.error(f"unrecognized arguments: {' '.join(rest)}")
         forces(a.errors, a.json, a.jobs)
     else:
-        robustness(a.n, a.json, a.first_seed, a.jobs, a.side)
+        sys.exit(robustness(a.n, a.first_seed, a.jobs, a.side, a.json, rest))
 
 
 if __name__ == "__main__":

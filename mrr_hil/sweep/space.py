@@ -28,6 +28,7 @@ the knob heights against the arm's reach)::
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -96,7 +97,7 @@ class SweepSpace(BaseModel):
                                      start_error_yaw_rad=self.start_error_yaw_rad, base=self.base)
             except ScenarioError as exc:
                 raise ValueError(f"the {('low', 'high')[corner]} end of the ranges makes an invalid door: "
-                                 f"{str(exc).split(':', 1)[-1].strip()}") from None
+                                 f"{_sweep_terms(str(exc))}") from None
             try:
                 nominal_base_start(robot, sc.door.radius_m, sc.door.knob_height_m, sc.door.side)
             except ValueError as exc:
@@ -136,6 +137,20 @@ class SweepSpace(BaseModel):
     def identity(self) -> dict[str, Any]:
         """Everything that decides a seed's row: a file's rows belong to one identity (the seeds aside)."""
         return self.model_dump(mode="json", exclude={"first_seed", "count"})
+
+
+#: The scenario's field names in a scenario error, as the sweep's keys that set them.
+_SCENARIO_TO_SWEEP = ((r"joints\.J\d\.(b_m|f_c|f_s)_scale", "friction_scale (x)"), (r"door\.radius_m", "radius_m"),
+                      (r"door\.knob_height_m", "knob_height_m"))
+
+
+def _sweep_terms(scenario_error: str) -> str:
+    """A ScenarioError's first complaint, named by the sweep key that caused it."""
+    lines = [ln.strip() for ln in scenario_error.splitlines()[1:] if ln.strip()] or [scenario_error]
+    first = lines[0]
+    for pattern, key in _SCENARIO_TO_SWEEP:
+        first = re.sub(pattern, key, first)
+    return first
 
 
 def _readable(exc: ValidationError, where: str) -> str:
