@@ -70,9 +70,10 @@ def _columns() -> list[Column]:
         where = "the pull" if phase == "pull" else "the alignment before the pull (door at rest)"
         for fig in FORCE_FIGURES:
             comp, stat = fig.split("_")
-            cols.append(Column(f"{phase}_{fig}_n", f, f"{'peak |' if stat == 'peak' else 'RMS of '}{comp} "
-                                                      f"grasp force{'|' if stat == 'peak' else ''} over {where}, "
-                                                      f"every SYNC (N); null if never reached"))
+            what = "largest magnitude" if stat == "peak" else "RMS"
+            cols.append(Column(f"{phase}_{fig}_n", f, f"{what} of the {comp} grasp force (the plant's wrench on "
+                                                      f"the knob) over {where}, every SYNC (N); null if the run "
+                                                      f"never got there"))
     cols += [
         Column("estimate_method", s, "the estimator the task used (pose, geometric, kasa); null before the "
                                      "estimate"),
