@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from mrr_hil.sweep.engines import Engine
 from mrr_hil.sweep.results import ResultStore
@@ -35,18 +36,19 @@ def run_sweep(space: SweepSpace, out: Path, engine: Engine, *, progress: bool = 
     ok = 0
     bar = tqdm(total=len(todo), desc=f"sweep ({engine.name}, {engine.workers()} workers)", unit="door",
                disable=not progress or not todo, file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+    rows = engine.map(space, todo)
     try:
-        for row in engine.map(space, todo):
+        for row in rows:
             store.add(row)
             ok += bool(row["success"])
             bar.update(1)
             bar.set_postfix_str(f"{ok}/{bar.n} opened, last seed {row['seed']}", refresh=False)
     finally:
+        rows.close()                   # the engine drops its queued seeds now, not at garbage collection
         bar.close()
         table = store.close()          # also on Ctrl-C: what finished is kept, a resume runs the rest
     wall = time.perf_counter() - t0
     wanted = pa.array(list(space.seeds), pa.int64())
-    import pyarrow.compute as pc
     mine = table.filter(pc.is_in(table.column("seed"), value_set=wanted))
     return SweepRun(mine, ran=len(todo), skipped=space.count - len(todo), wall_s=wall, engine=engine.name,
                     workers=engine.workers())

@@ -12,7 +12,7 @@ import contextlib
 import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Iterable, Iterator, Protocol
+from typing import Any, Generator, Iterable, Iterator, Protocol
 
 from mrr_hil.sweep.row import WORKER_ENV, run_seed
 from mrr_hil.sweep.space import SweepSpace
@@ -30,7 +30,7 @@ class Engine(Protocol):
 
     def workers(self) -> int: ...
 
-    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Iterator[dict[str, Any]]: ...
+    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Generator[dict[str, Any], None, None]: ...
 
     def close(self) -> None: ...
 
@@ -58,17 +58,18 @@ class LocalEngine:
     def workers(self) -> int:
         return self.jobs
 
-    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Iterator[dict[str, Any]]:
+    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Generator[dict[str, Any], None, None]:
         seeds = list(seeds)
         if not seeds:
             return
         # spawn, not fork: the parent has threads (the progress bar's, pyarrow's) and a fork copies
         # their locks mid-use; a fresh interpreter per worker is also what a Ray worker is.
         ctx = multiprocessing.get_context("spawn")
-        with _worker_environment():
-            pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(seeds)), mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(seeds)), mp_context=ctx)
         try:
-            pending = {pool.submit(run_seed, space, s) for s in seeds}
+            # The pool starts its processes as work is submitted: they inherit the environment then.
+            with _worker_environment():
+                pending = {pool.submit(run_seed, space, s) for s in seeds}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -104,14 +105,15 @@ class RayEngine:
                 else:
                     ray.init(num_cpus=num_cpus or os.cpu_count(), runtime_env=env, include_dashboard=False,
                              log_to_driver=False)
-            except ConnectionError as exc:
-                raise EngineUnavailable(f"no Ray cluster at {address!r}: {exc}") from None
+            except Exception as exc:      # ConnectionError, or the Ray Client's own errors for ray://
+                where = f"the Ray cluster at {address!r}" if address else "a local Ray"
+                raise EngineUnavailable(f"cannot start or reach {where}: {type(exc).__name__}: {exc}") from None
             self._started = True
 
     def workers(self) -> int:
         return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
 
-    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Iterator[dict[str, Any]]:
+    def map(self, space: SweepSpace, seeds: Iterable[int]) -> Generator[dict[str, Any], None, None]:
         ray = self._ray
         task = ray.remote(num_cpus=1)(run_seed)
         space_ref = ray.put(space)
