@@ -19,7 +19,7 @@ Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
 ``MRR_HIL_VCAN_CACHE`` (cache folder, default ``<repo>/.cache/vcan``),
 ``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively),
 ``MRR_HIL_VCAN_KERNEL_ARGS`` (extra guest kernel command-line arguments).
-``MRR_HIL_VCAN_NICE`` (the guest's niceness, default 10: the unit suite runs beside it).
+``MRR_HIL_VCAN_NICE`` (the guest's niceness, default 0).
 """
 
 from __future__ import annotations
@@ -232,10 +232,10 @@ def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[s
         f"mrr_stage2={STAGE2}", f"mrr_repo={REPO}", f"mrr_results={results}",
         *os.environ.get("MRR_HIL_VCAN_KERNEL_ARGS", "").split(),
     ])
-    # `make test` runs the unit suite beside the guest: niced, the guest takes what the unit suite's
-    # wall-clock tests (a real-time opening, the emulator's real-time clock) leave, never their share.
+    # `make test` runs the unit suite beside the guest, both at the same niceness: niced (10), the guest
+    # took 1,118 s instead of ~420 (the wall-clock tests, which it could disturb, run after both suites).
     qemu = [
-        "nice", "-n", os.environ.get("MRR_HIL_VCAN_NICE", "10"),
+        "nice", "-n", os.environ.get("MRR_HIL_VCAN_NICE", "0"),
         "timeout", "-k", "10", str(timeout),
         "qemu-system-x86_64", "-accel", "tcg,thread=multi", "-cpu", "max",
         "-m", "2048", "-smp", "2",
