@@ -85,6 +85,20 @@ def resolve_token(settings: ServiceSettings) -> TokenInfo:
     return TokenInfo(v, str(p), True, p)
 
 
+ROBOT_AFTER_HOST_FILE = "robot-after-host.json"
+
+
+def read_robot_report(path: Path) -> dict[str, Any] | None:
+    """The emulated robot's report of its last host's death, or None if there is none (or it is unreadable:
+    then a dict saying so, since an unreadable report is itself worth seeing)."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        return {"error": f"{path}: {exc}"}
+
+
 class Service:
     def __init__(self, settings: ServiceSettings | None = None, system: System | None = None):
         self.settings = s = settings or ServiceSettings()
@@ -94,6 +108,8 @@ class Service:
         self.tasks = TaskManager(self.store, self._make_recorder, timeout_s=s.task_timeout_s)
         self.system: System | None = system
         self.interrupted_at_start: list[str] = []
+        # What the emulated robot did after the previous service on this data directory died (sim.robot_process)
+        self.robot_after_last_host: dict[str, Any] | None = None
         self.started_at: float | None = None
         self._sampler: asyncio.Task | None = None
         self._joints_cache: tuple[Any, bytes] | None = None
@@ -111,10 +127,13 @@ class Service:
         """Open the bus and build the robot (raises with a plain message if the bus cannot be opened)."""
         if self.system is None:
             self.system = System(self.settings.system_settings())
+        if self.system.robot_process is not None:
+            self.system.robot_process.report_path = self.data_dir / ROBOT_AFTER_HOST_FILE
         return self
 
     async def start(self) -> "Service":
         self.interrupted_at_start = self.tasks.recover()
+        self.robot_after_last_host = read_robot_report(self.data_dir / ROBOT_AFTER_HOST_FILE)
         # The task's modules (scipy.optimize among them) before the loop runs: importing an extension
         # module holds the GIL for its whole load, and the first opening's import of them kept the
         # loop's thread from its cycles for 130 ms (every module's watchdog tripped).
@@ -481,6 +500,7 @@ class Service:
             "nodes_dead": dead, "active_task": None if a is None else {"id": a.id, "url": f"/tasks/{a.id}",
                                                                         "status": a.status.value, "phase": a.phase},
             "interrupted_at_start": self.interrupted_at_start,
+            "robot_after_last_host": self.robot_after_last_host,
             "robot_process": None if sys_.robot_process is None else sys_.robot_status(),
             "last_task": self.last_task,
         })

@@ -21,6 +21,13 @@ parent three ways: PR_SET_PDEATHSIG (Linux), the control socket reaching
 EOF, and a check that its parent's pid is still its parent.  `stop()` asks it
 to stop, then waits, then terminates, then kills.
 
+After its host dies (a `kill -9` of the service, a crash) a real robot stays
+powered and its modules' watchdogs are what leaves it safe.  So does this
+one: orphaned, it runs on for AFTER_HOST_S with nobody commanding it, watching
+each node go safe (brake engaged, or the base stopped), then writes what it saw
+to `report_path` (JSON, see `after_host_report`) and exits.  The next service
+on the same data directory shows that report in /health.
+
 Side channel: requests on the pipe are answered on the emulator's own thread
 (as a probe, after the next SYNC), so they never race the plant's stepping;
 if no SYNC comes within 0.2 s (the host's loop is not running) they are
@@ -30,6 +37,7 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import json
 import math
 import os
 import signal
@@ -45,15 +53,72 @@ from typing import Any
 
 READY_TIMEOUT_S = 60.0
 REQUEST_TIMEOUT_S = 2.0
+AFTER_HOST_S = 1.0          # watched after the host's death: 20 watchdog periods of 50 ms
+SAFE_SPEED = 0.01           # rad/s: a braked joint "at rest" (the door may still swing the base)
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(on_death: Any) -> None:
+    """SIGHUP when the parent dies (the handler is installed first: PDEATHSIG's default would kill us)."""
+    signal.signal(signal.SIGHUP, on_death)
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGHUP, 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+def _fault_names(faults: int) -> list[str]:
+    from firmware_interface.types import Fault
+    return [f.name for f in Fault if f and f & faults]
+
+
+def _node_safety(emu) -> dict[str, dict[str, Any]]:
+    """Every node's state as the robot itself sees it: mode, faults, brake; joint speeds from the plant."""
+    speeds = [abs(s.velocity) for s in emu.plant.all_joint_sensors()]
+    out: dict[str, dict[str, Any]] = {}
+    for i, fw in enumerate(emu.joints):
+        st = fw.status()
+        out[f"J{i + 1}"] = {"state": st.state.name, "mode": st.mode.name, "faults": _fault_names(st.faults),
+                            "brake": bool(st.brake_engaged), "speed_rad_s": float(speeds[i]),
+                            "safe": bool(st.brake_engaged)}
+    b = emu.base
+    out["base"] = {"state": b.state.name, "faults": _fault_names(b.faults), "speed_m_s": float(b.speed),
+                   "yaw_rate_rad_s": float(b.yaw_rate), "safe": b.speed == 0.0 and b.yaw_rate == 0.0}
+    return out
+
+
+def after_host_report(emu, watch_s: float = AFTER_HOST_S, poll_s: float = 0.002) -> dict[str, Any]:
+    """Watch the robot, left alone, for `watch_s`: when each node went safe (ms after the host was seen
+    to die), the state at that moment and at the end.  `safe` in the end: every brake engaged, every
+    joint at rest and the base stopped."""
+    t0 = time.monotonic()
+    sim0 = emu.plant.time
+    at_death = _node_safety(emu)
+    safe_after: dict[str, float | None] = {n: (0.0 if v["safe"] else None) for n, v in at_death.items()}
+    while (elapsed := time.monotonic() - t0) < watch_s:
+        for name, v in _node_safety(emu).items():
+            if safe_after[name] is None and v["safe"]:
+                safe_after[name] = round(elapsed * 1e3, 1)
+        time.sleep(poll_s)
+    emu.stop()          # the plant stands still from here: the last state read is consistent
+    final = _node_safety(emu)
+    at_rest = all(v["speed_rad_s"] < SAFE_SPEED for n, v in final.items() if n != "base")
+    return {"host_died_at": time.time() - (time.monotonic() - t0), "watched_s": watch_s,
+            "sim_time_watched_s": round(emu.plant.time - sim0, 4),
+            "watchdog_s": emu.joints[0].params["watchdog_timeout"] if emu.joints else None,
+            "safe": all(v["safe"] for v in final.values()) and at_rest,
+            "safe_after_ms": safe_after, "at_host_death": at_death, "final": final,
+            "door_angle_deg": math.degrees(float(emu.plant.truth.door_angle)), "pid": os.getpid()}
+
+
+def _write_report(path: str, report: dict[str, Any]) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(report, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)       # whole or absent: the next service never reads half a report
 
 
 def lock_memory() -> bool:
@@ -139,8 +204,16 @@ class _Requests:
 
 
 def _child(conn) -> None:
-    """The robot process: build the plant and nodes, serve the bus, answer the pipe until told to stop."""
-    _die_with_parent()
+    """The robot process: build the plant and nodes, serve the bus, answer the pipe until told to stop
+    (or, orphaned, watch itself go safe and report it)."""
+    # A plain flag: a lock-taking Event.set() in a signal handler deadlocks if the signal lands while
+    # this thread is inside set() itself
+    orphaned = [False]
+
+    def on_parent_death(*_) -> None:
+        orphaned[0] = True
+
+    _die_with_parent(on_parent_death)
     parent = os.getppid()
     if not conn.poll(10.0):
         return
@@ -192,19 +265,23 @@ def _child(conn) -> None:
             if bus is not None:
                 bus.shutdown()
         return
+    stopped = False
     try:
-        while True:
+        while not orphaned[0]:
             if not conn.poll(0.25):
                 if os.getppid() != parent:
-                    break           # orphaned (PDEATHSIG unavailable): the host is gone
+                    break           # PDEATHSIG unavailable: the host is gone all the same
                 continue
             try:
                 kind = conn.recv()
             except (EOFError, OSError):
-                break               # the host closed the pipe or died
+                break               # the host's end closed: it died (stop() says "stop" first)
             if kind == "stop":
+                stopped = True
                 break
             conn.send(req.ask(kind))
+        if not stopped and params.get("report_path"):
+            _write_report(params["report_path"], after_host_report(emu))
     finally:
         emu.stop()
         stats = asdict(emu.stats)
@@ -223,10 +300,23 @@ class RobotProcess:
     """Host-side handle of the emulated robot's process (see the module's doc)."""
 
     def __init__(self, bus: Any, robot: Any, scenario: Any, *, watchdog_s: float = 0.05, base_divider: int = 10,
-                 realtime_priority: int | None = None, cpus: list[int] | None = None):
+                 realtime_priority: int | None = None, cpus: list[int] | None = None,
+                 report_path: str | Path | None = None):
         self.params = {"bus": bus.model_dump(mode="json"), "robot": robot.model_dump_json(),
                        "scenario": scenario.model_dump_json(), "watchdog_s": watchdog_s,
-                       "base_divider": base_divider, "realtime_priority": realtime_priority, "cpus": cpus}
+                       "base_divider": base_divider, "realtime_priority": realtime_priority, "cpus": cpus,
+                       "report_path": None}
+        self.report_path = report_path
+
+    @property
+    def report_path(self) -> Path | None:
+        """Where the process writes `after_host_report` if its host dies without stopping it."""
+        p = self.params["report_path"]
+        return None if p is None else Path(p)
+
+    @report_path.setter
+    def report_path(self, path: str | Path | None) -> None:
+        self.params["report_path"] = None if path is None else str(path)
         self._proc = None
         self._conn = None
         self._lock = threading.Lock()
