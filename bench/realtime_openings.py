@@ -100,10 +100,10 @@ def _wait_healthy(client, url: str, timeout: float = 30.0, check=None) -> dict:
     return h
 
 
-def one_opening(client, url: str, timeout: float = 300.0) -> dict:
+def one_opening(client, url: str, timeout: float = 300.0, body: dict | None = None) -> dict:
     auth = {"Authorization": f"Bearer {TOKEN}"}
     t0 = time.monotonic()
-    r = client.post(f"{url}/tasks/open-door", json={}, headers=auth)
+    r = client.post(f"{url}/tasks/open-door", json=body or {}, headers=auth)
     tid, task = None, {}
     if r.status_code != 202:
         task = {"status": "refused", "message": f"{r.status_code}: {r.text[:300]}"}

@@ -56,7 +56,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"mrr-hil sim: {exc}", file=sys.stderr)
         return 2
     codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id, fd=args.fd)
-    emu = Emulator(bus, codec, robot, plant, Clock(args.clock), watchdog_timeout=args.watchdog)
+    emu = Emulator(bus, codec, robot, plant, Clock(args.clock), watchdog_timeout=args.watchdog,
+                   faults=scenario.faults)
     try:
         if args.clock == Clock.LOCKSTEP.value and args.bus == "virtual" and args.duration:
             # Nobody else can be on an in-process bus: run idle, as fast as the plant goes.
@@ -69,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
            "real_time_factor": stats.real_time_factor, "steps": stats.steps, "syncs": stats.syncs,
            "frames_in": stats.frames_in, "frames_out": stats.frames_out, "malformed": stats.malformed,
            "error_frames": stats.error_frames, "unknown_ids": stats.unknown_ids, "tx_errors": stats.tx_errors,
-           "max_lag_s": stats.max_lag_s, "clock": args.clock, "scenario": scenario.name}
+           "rx_errors": stats.rx_errors, "faults": emu.list_faults(), "max_lag_s": stats.max_lag_s, "clock": args.clock, "scenario": scenario.name}
     if args.json:
         print(json.dumps(out))
     else:

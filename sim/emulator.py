@@ -67,6 +67,7 @@ class EmulatorStats:
     unknown_ids: int = 0
     error_frames: int = 0
     tx_errors: int = 0
+    rx_errors: int = 0          # receive calls that failed (e.g. ENETDOWN: the interface set down)
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
     real_time_factor: float = 0.0
@@ -302,18 +303,29 @@ class Emulator:
         self._heartbeats()
         if self.clock is Clock.LOCKSTEP:
             while not self._stop.is_set():
-                msg = self.bus.recv(timeout=0.05)
+                msg = self._recv(0.05)
                 if msg is not None:
                     self.handle(msg)
         else:
             self._run_realtime(wall0, sim0)
         return self._finish(wall0)
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """A frame, or None; a failed receive (the interface down: ENETDOWN) is counted and waited out,
+        as a module rides out a bus that comes back."""
+        try:
+            return self.bus.recv(timeout=timeout)
+        except can.CanError as exc:
+            self.stats.rx_errors += 1
+            self.last_error = f"receive failed: {exc}"
+            time.sleep(min(timeout, 0.001) if timeout > 0 else 0.0)
+            return None
+
     def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
-        recv = self.bus.recv
+        recv = self._recv
         while not self._stop.is_set():
             # Answer everything that has arrived, then catch the plant up with the wall clock.
-            while (msg := recv(timeout=0.0)) is not None:
+            while (msg := recv(0.0)) is not None:
                 self.handle(msg)
             target = sim0 + (time.perf_counter() - wall0)
             behind = target - self.plant.time
@@ -326,7 +338,7 @@ class Emulator:
                     self._heartbeats()
             else:
                 # Sleep until the next chunk is due, waking for frames.
-                msg = recv(timeout=max(0.0, chunk - behind))
+                msg = recv(max(0.0, chunk - behind))
                 if msg is not None:
                     self.handle(msg)
 

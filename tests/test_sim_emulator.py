@@ -122,3 +122,19 @@ def test_realtime_clock_keeps_real_time(virtual_channel):
     finally:
         for b in buses:
             b.shutdown()
+
+
+def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
+    """`mrr-hil sim --scenario F` schedules F's [[faults]] (it once built the emulator without them)."""
+    import json
+    from importlib import resources
+
+    from mrr_hil.cli import main
+    scenario = tmp_path / "with-fault.toml"
+    scenario.write_text(resources.files("sim").joinpath("scenarios/default.toml").read_text()
+                        + '\n[[faults]]\nkind = "frame_flood"\ntarget = "bus"\nper_cycle = 3\ncycles = 10\nat_s = 5.0\n')
+    assert main(["sim", "--bus", "virtual", "--channel", f"sim-faults-{id(tmp_path)}", "--clock", "lockstep",
+                 "--duration", "0.1", "--scenario", str(scenario), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [(f["spec"]["kind"], f["state"]) for f in out["faults"]] == [("frame_flood", "scheduled")]
+    assert out["rx_errors"] == 0

@@ -152,7 +152,7 @@ SIM_START_TIMEOUT = 300.0 if GUEST else 60.0
 PERIOD = 0.02                           # s of plant time per SYNC in the tests (50 Hz)
 JOINT_NODES = (1, 2, 3, 4, 5)
 BASE_NODE = 8
-EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_open_door_vcan")   # need the bus without the shared robot
+EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_bus_down_vcan", "test_open_door_vcan")   # need the bus without the shared robot
 
 
 def pytest_collection_modifyitems(session, config, items):

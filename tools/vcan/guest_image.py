@@ -1,6 +1,6 @@
 """Kernel fetch and initramfs build for the vcan QEMU guest (cached).
 
-Layout under the cache folder (``<repo>/.cache/vcan`` by default)::
+Layout under the cache folder (``~/.cache/mrr-hil/vcan`` by default, see run_suite.default_cache)::
 
     kernel/<package>_<version>/vmlinuz        unpacked from Debian's stock kernel .deb
     kernel/<package>_<version>/modules/*.ko   only the modules the guest needs

@@ -7,7 +7,7 @@ Usage (from the repository root)::
 1. ``vcan0`` is up here (an AF_CAN raw socket binds to it): run pytest natively.
 2. Otherwise, as root on Linux x86_64 with apt: install qemu-system-x86, busybox-static,
    kmod and can-utils if missing, fetch Debian's stock kernel (``apt-get download``),
-   build a tiny initramfs (all cached in ``<repo>/.cache/vcan``) and run pytest inside
+   build a tiny initramfs (all cached in ``~/.cache/mrr-hil/vcan``) and run pytest inside
    a QEMU TCG guest that shares the host root READ-ONLY over 9p and has ``vcan0`` up.
    The result comes only from the exit-code file the guest writes into its own
    writable results share.
@@ -16,7 +16,7 @@ Usage (from the repository root)::
 
 Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
 ``MRR_HIL_VCAN_TIMEOUT`` (seconds for boot + tests, default 2400),
-``MRR_HIL_VCAN_CACHE`` (cache folder, default ``<repo>/.cache/vcan``),
+``MRR_HIL_VCAN_CACHE`` (cache folder, default ``$XDG_CACHE_HOME/mrr-hil/vcan``, else ``~/.cache/mrr-hil/vcan``),
 ``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively),
 ``MRR_HIL_VCAN_KERNEL_ARGS`` (extra guest kernel command-line arguments).
 ``MRR_HIL_VCAN_NICE`` (the guest's niceness, default 0).
@@ -49,6 +49,13 @@ APT_PACKAGES = {  # package -> a file it provides that we use
 }
 STAGE2 = REPO / "tools" / "vcan" / "guest_stage2.sh"
 IFF_UP = 0x1
+
+
+def default_cache() -> Path:
+    """The user's cache (XDG), not the checkout's: a fresh clone (CI's) reuses the kernel and initramfs an
+    earlier run fetched and built (~75 s of `apt-get download` and unpacking), as pip reuses its wheels."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "mrr-hil" / "vcan"
 
 
 class NotRunnable(Exception):
@@ -318,7 +325,7 @@ def write_bytecode(python: str, extra: list[str]) -> None:
 
 def run_guest(extra: list[str]) -> int:
     check_host()
-    cache = Path(os.environ.get("MRR_HIL_VCAN_CACHE", REPO / ".cache" / "vcan")).resolve()
+    cache = Path(os.environ.get("MRR_HIL_VCAN_CACHE") or default_cache()).resolve()
     timings: dict[str, float] = {}
     # One run at a time (2-core machines; the cache is also pruned during set-up).
     with cache_lock(cache):

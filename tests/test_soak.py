@@ -1,0 +1,31 @@
+"""bench/soak.py's short form: openings in a row through the API in one lockstep service, every record read
+back, open files and threads flat from the second opening (the 50-opening figure is the bench's)."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location("bench_soak", Path(__file__).resolve().parent.parent / "bench" / "soak.py")
+soak = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(soak)
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def test_three_short_openings_in_one_service_leave_nothing_behind():
+    r = soak.soak(3, {"target_angle_deg": 15.0}, warmup=1, verbose=False)
+    assert soak.verdict(r, max_rss_growth_mb=50.0) == []
+    assert r["succeeded"] == 3
+    rec = r["records"]
+    assert rec["tasks_listed"] == 3 and rec["can_frames"] > 3 * 10_000 and rec["telemetry_lines"] > 0
+    assert rec["sqlite"] == ["records.sqlite3: ok"]
+    assert len(r["flat"]["open_files"]) == 1 and len(r["flat"]["threads"]) == 1
+
+
+def test_the_verdict_sees_a_leak():
+    usage = [{"rss_mb": 100.0 + 30 * i, "open_files": 13 + i, "threads": 6} for i in range(4)]
+    r = {"n": 4, "succeeded": 4, "openings": [], "usage": usage, "flat": soak.flatness(usage, 1), "records": {}}
+    bad = soak.verdict(r, max_rss_growth_mb=20.0)
+    assert any("open files changed" in b for b in bad) and any("resident memory grew" in b for b in bad)
