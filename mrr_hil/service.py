@@ -16,7 +16,12 @@ import secrets
 import stat
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
+
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.registry import Collector
+from prometheus_client.utils import floatToGoString
 
 from firmware_interface.bus_load import frame_time
 from firmware_interface.types import Fault, Mode
@@ -103,6 +108,9 @@ class Service:
         self._rates: dict[str, float] = {"frames_in_per_s": 0.0, "frames_out_per_s": 0.0, "load": 0.0}
         self.estop_count = 0
         self.estop_latency = Histogram(ESTOP_LATENCY_BUCKETS_S)
+        # Its own registry, not prometheus_client's global one: a process may hold several services (the tests do).
+        self.metrics_registry = CollectorRegistry()
+        self.metrics_registry.register(ServiceCollector(self))
         self.last_task: dict[str, Any] | None = None    # the last motion task's loop timing (and sim truth)
         self.live = None                                # the live Foxglove server (--foxglove-port), if on
 
@@ -485,63 +493,10 @@ class Service:
             "last_task": self.last_task,
         })
 
-    def metrics(self) -> str:
-        sys_ = self._sys()
-        t = sys_.loop.timing()
-        snap = sys_.loop.snapshot()
-        bus = sys_.owner.snapshot()
-        out: list[str] = []
-
-        def metric(name: str, kind: str, help_: str, samples: list[tuple[dict[str, str], float]]) -> None:
-            out.append(f"# HELP {name} {help_}")
-            out.append(f"# TYPE {name} {kind}")
-            for labels, v in samples:
-                lab = ",".join(f'{k}="{_esc(str(val))}"' for k, val in labels.items())
-                v = float(v) if v is not None else math.nan
-                out.append(f"{name}{{{lab}}} {_num(v)}" if lab else f"{name} {_num(v)}")
-
-        q = [("0.5", "p50"), ("0.99", "p99"), ("1", "max")]
-        metric("mrr_hil_loop_lateness_seconds", "gauge", "control-loop wake-up lateness over the recent window",
-               [({"quantile": k}, t.lateness_us.get(p, math.nan) * 1e-6) for k, p in q])
-        metric("mrr_hil_loop_compute_seconds", "gauge", "control-loop compute time per cycle over the recent window",
-               [({"quantile": k}, t.compute_us.get(p, math.nan) * 1e-6) for k, p in q])
-        metric("mrr_hil_loop_max_lateness_seconds", "gauge", "largest lateness since start", [({}, t.max_lateness_us * 1e-6)])
-        metric("mrr_hil_loop_cycles_total", "counter", "control cycles run", [({}, t.cycles)])
-        metric("mrr_hil_loop_overruns_total", "counter", "cycles whose work overran the period", [({}, t.overruns)])
-        metric("mrr_hil_loop_missed_deadlines_total", "counter", "cycles that started after their deadline",
-               [({}, t.missed_deadlines)])
-        metric("mrr_hil_loop_errors_total", "counter", "exceptions inside control cycles", [({}, snap.errors)])
-        metric("mrr_hil_loop_rate_hz", "gauge", "configured control rate", [({}, sys_.settings.rate_hz)])
-        metric("mrr_hil_safe_stopped", "gauge", "1 while the loop is safe-stopped", [({}, int(snap.safe_stopped))])
-        metric("mrr_hil_estop_latched", "gauge", "1 while the e-stop is latched", [({}, int(sys_.estop_latched))])
-        metric("mrr_hil_bus_load_ratio", "gauge", "bus load: measured (frame rate x 8-byte frame time) and the "
-               "control cycle's worst case", [({"kind": "measured"}, self._rates["load"]),
-                                              ({"kind": "worst_case_cycle"}, sys_.bus_load.load)])
-        c = bus["counters"]
-        metric("mrr_hil_bus_frames_total", "counter", "CAN frames seen by the host",
-               [({"direction": "in"}, c["frames_in"]), ({"direction": "out"}, c["frames_out"])])
-        metric("mrr_hil_bus_errors_total", "counter", "CAN errors by kind",
-               [({"kind": k}, c[k]) for k in ("tx_errors", "error_frames", "unknown_ids", "malformed")])
-        nodes = [*bus["joints"], bus["base"]]
-        metric("mrr_hil_node_alive", "gauge", "1 if the node's heartbeat is fresh",
-               [({"node": n["name"]}, int(n["alive"])) for n in nodes])
-        metric("mrr_hil_node_dropped_frames_total", "counter", "feedback sequence gaps per node",
-               [({"node": n["name"]}, n["counters"]["dropped"]) for n in nodes])
-        counts = self.store.count_by_status()
-        metric("mrr_hil_tasks", "gauge", "task records by status",
-               [({"status": s.value}, counts.get(s.value, 0)) for s in TaskStatus])
-        metric("mrr_hil_estops_total", "counter", "e-stops since start", [({}, self.estop_count)])
-        h = self.estop_latency
-        name = "mrr_hil_estop_bus_latency_seconds"
-        out.append(f"# HELP {name} POST /estop: from the request's arrival in the process to the ESTOP frame "
-                   "handed to the bus")
-        out.append(f"# TYPE {name} histogram")
-        for le, n in h.cumulative():
-            out.append(f'{name}_bucket{{le="{_num(le)}"}} {n}')
-        out.append(f'{name}_bucket{{le="+Inf"}} {h.count}')
-        out.append(f"{name}_sum {_num(h.sum)}")
-        out.append(f"{name}_count {h.count}")
-        return "\n".join(out) + "\n"
+    def metrics(self) -> bytes:
+        """The Prometheus text exposition of the figures below (503 while the service starts)."""
+        self._sys()
+        return generate_latest(self.metrics_registry)
 
     # Telemetry ------------------------------------------------------------------------
     def telemetry_frame(self, task: Task | None = None) -> dict[str, Any]:
@@ -607,6 +562,71 @@ class Histogram:
         return out
 
 
+class ServiceCollector(Collector):
+    """The service's Prometheus metrics, read from the loop's and the bus' snapshots at each scrape
+    (nothing is kept twice: the loop and the bus owner count, this only reports)."""
+
+    def __init__(self, service: "Service"):
+        self.service = service
+
+    def collect(self) -> Iterator[Metric]:
+        svc = self.service
+        sys_ = svc._sys()
+        t = sys_.loop.timing()
+        snap = sys_.loop.snapshot()
+        bus = sys_.owner.snapshot()
+
+        def family(cls, name: str, help_: str, samples: list[tuple[dict[str, str], float | None]]) -> Metric:
+            m = cls(name, help_, labels=list(samples[0][0]) if samples else [])
+            for labels, v in samples:
+                m.add_metric(list(labels.values()), math.nan if v is None else float(v))
+            return m
+
+        def gauge(name: str, help_: str, *samples: tuple[dict[str, str], float | None]) -> Metric:
+            return family(GaugeMetricFamily, name, help_, list(samples))
+
+        def counter(name: str, help_: str, *samples: tuple[dict[str, str], float | None]) -> Metric:
+            # (named with its _total: prometheus_client strips it and writes it back on every line)
+            return family(CounterMetricFamily, name, help_, list(samples))
+
+        q = [("0.5", "p50"), ("0.99", "p99"), ("1", "max")]
+        yield gauge("mrr_hil_loop_lateness_seconds", "control-loop wake-up lateness over the recent window",
+                    *[({"quantile": k}, t.lateness_us.get(p, math.nan) * 1e-6) for k, p in q])
+        yield gauge("mrr_hil_loop_compute_seconds", "control-loop compute time per cycle over the recent window",
+                    *[({"quantile": k}, t.compute_us.get(p, math.nan) * 1e-6) for k, p in q])
+        yield gauge("mrr_hil_loop_max_lateness_seconds", "largest lateness since start", ({}, t.max_lateness_us * 1e-6))
+        yield counter("mrr_hil_loop_cycles_total", "control cycles run", ({}, t.cycles))
+        yield counter("mrr_hil_loop_overruns_total", "cycles whose work overran the period", ({}, t.overruns))
+        yield counter("mrr_hil_loop_missed_deadlines_total", "cycles that started after their deadline",
+                      ({}, t.missed_deadlines))
+        yield counter("mrr_hil_loop_errors_total", "exceptions inside control cycles", ({}, snap.errors))
+        yield gauge("mrr_hil_loop_rate_hz", "configured control rate", ({}, sys_.settings.rate_hz))
+        yield gauge("mrr_hil_safe_stopped", "1 while the loop is safe-stopped", ({}, int(snap.safe_stopped)))
+        yield gauge("mrr_hil_estop_latched", "1 while the e-stop is latched", ({}, int(sys_.estop_latched)))
+        yield gauge("mrr_hil_bus_load_ratio", "bus load: measured (frame rate x 8-byte frame time) and the control "
+                    "cycle's worst case", ({"kind": "measured"}, svc._rates["load"]),
+                    ({"kind": "worst_case_cycle"}, sys_.bus_load.load))
+        c = bus["counters"]
+        yield counter("mrr_hil_bus_frames_total", "CAN frames seen by the host",
+                      ({"direction": "in"}, c["frames_in"]), ({"direction": "out"}, c["frames_out"]))
+        yield counter("mrr_hil_bus_errors_total", "CAN errors by kind",
+                      *[({"kind": k}, c[k]) for k in ("tx_errors", "error_frames", "unknown_ids", "malformed")])
+        nodes = [*bus["joints"], bus["base"]]
+        yield gauge("mrr_hil_node_alive", "1 if the node's heartbeat is fresh",
+                    *[({"node": n["name"]}, int(n["alive"])) for n in nodes])
+        yield counter("mrr_hil_node_dropped_frames_total", "feedback sequence gaps per node",
+                      *[({"node": n["name"]}, n["counters"]["dropped"]) for n in nodes])
+        counts = svc.store.count_by_status()
+        yield gauge("mrr_hil_tasks", "task records by status",
+                    *[({"status": s.value}, counts.get(s.value, 0)) for s in TaskStatus])
+        yield counter("mrr_hil_estops_total", "e-stops since start", ({}, svc.estop_count))
+        h = svc.estop_latency
+        yield HistogramMetricFamily(
+            "mrr_hil_estop_bus_latency_seconds",
+            "POST /estop: from the request's arrival in the process to the ESTOP frame handed to the bus",
+            buckets=[*((floatToGoString(le), n) for le, n in h.cumulative()), ("+Inf", h.count)], sum_value=h.sum)
+
+
 def _loop_window(stats, c0: int, o0: int, m0: int, wall_s: float) -> dict[str, Any]:
     """Lateness percentiles (us) over cycles c0.. of the loop's ring buffer, and the overruns since."""
     import numpy as np
@@ -625,15 +645,3 @@ def _loop_window(stats, c0: int, o0: int, m0: int, wall_s: float) -> dict[str, A
 def _finite(x) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def _esc(s: str) -> str:
-    return s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-
-
-def _num(v: float) -> str:
-    if math.isnan(v):
-        return "NaN"
-    if math.isinf(v):
-        return "+Inf" if v > 0 else "-Inf"
-    return repr(float(v)) if not float(v).is_integer() else str(int(v))

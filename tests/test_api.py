@@ -22,6 +22,7 @@ import can
 import httpx
 import pytest
 import uvicorn
+from prometheus_client.parser import text_string_to_metric_families
 
 from api.app import create_app
 from api.server import server_config
@@ -98,6 +99,14 @@ def assert_error_json(r: httpx.Response, status: int) -> dict:
     assert isinstance(body["error"], str) and body["error"]
     assert body["detail"]
     return body
+
+
+def metric_samples(client: httpx.Client) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    """GET /metrics read by prometheus_client's parser: {(sample name, sorted labels): value}."""
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    return {(s.name, tuple(sorted(s.labels.items()))): s.value
+            for f in text_string_to_metric_families(r.text) for s in f.samples}
 
 
 def assert_robot_safe(srv: LiveServer, settle_s: float = 1.0) -> None:
@@ -179,7 +188,7 @@ def test_open_door_end_to_end(server):
     assert rec["messages"]["/estimate"][-1]["radius_m"] == pytest.approx(t["estimate"]["radius_m"])
     # Listing and metrics count it.
     assert c.get("/tasks").json()["tasks"][0]["id"] == tid
-    assert 'mrr_hil_tasks{status="succeeded"} 1' in c.get("/metrics").text
+    assert metric_samples(c)[("mrr_hil_tasks", (("status", "succeeded"),))] == 1
 
 
 # ------------------------------------------------------------------ security
@@ -212,6 +221,32 @@ def test_reads_can_require_the_token(tmp_path):
         assert_error_json(s.client.get("/tasks", headers={"Authorization": "Bearer x"}), 403)
         assert s.client.get("/joints", headers=AUTH).status_code == 200
         assert s.client.get("/health").status_code == 200       # liveness probes stay open
+
+
+# ------------------------------------------------------------------ metrics
+METRICS = {  # every series GET /metrics has exposed since it existed: scrapers and dashboards use these names
+    "mrr_hil_loop_lateness_seconds", "mrr_hil_loop_compute_seconds", "mrr_hil_loop_max_lateness_seconds",
+    "mrr_hil_loop_cycles_total", "mrr_hil_loop_overruns_total", "mrr_hil_loop_missed_deadlines_total",
+    "mrr_hil_loop_errors_total", "mrr_hil_loop_rate_hz", "mrr_hil_safe_stopped", "mrr_hil_estop_latched",
+    "mrr_hil_bus_load_ratio", "mrr_hil_bus_frames_total", "mrr_hil_bus_errors_total", "mrr_hil_node_alive",
+    "mrr_hil_node_dropped_frames_total", "mrr_hil_tasks", "mrr_hil_estops_total",
+    "mrr_hil_estop_bus_latency_seconds_bucket", "mrr_hil_estop_bus_latency_seconds_sum",
+    "mrr_hil_estop_bus_latency_seconds_count"}
+
+
+def test_metrics_keep_their_names_and_labels(shared):
+    from mrr_hil.service import ESTOP_LATENCY_BUCKETS_S
+    m = metric_samples(shared.client)
+    assert {name for name, _ in m} == METRICS
+    labels = lambda name, key: [dict(lab)[key] for n, lab in m if n == name]  # noqa: E731
+    assert labels("mrr_hil_loop_lateness_seconds", "quantile") == ["0.5", "0.99", "1"]
+    assert labels("mrr_hil_bus_frames_total", "direction") == ["in", "out"]
+    assert labels("mrr_hil_node_alive", "node") == ["J1", "J2", "J3", "J4", "J5", "base"]
+    assert set(labels("mrr_hil_tasks", "status")) == {"queued", "running", "succeeded", "failed", "cancelled",
+                                                      "interrupted"}
+    les = labels("mrr_hil_estop_bus_latency_seconds_bucket", "le")
+    assert [float(x) for x in les] == [*ESTOP_LATENCY_BUCKETS_S, float("inf")]
+    assert m[("mrr_hil_loop_cycles_total", ())] > 0 and m[("mrr_hil_loop_rate_hz", ())] == 500
 
 
 # ------------------------------------------------------------------ validation

@@ -1,8 +1,8 @@
 """Bus, health, metrics."""
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
-from fastapi.responses import PlainTextResponse
+from fastapi import APIRouter, Depends, Request, Response
+from prometheus_client import CONTENT_TYPE_LATEST
 
 from api.auth import read_access
 from api.responses import fast_json
@@ -21,10 +21,10 @@ async def bus(request: Request):
     return fast_json(request.app.state.service.bus())
 
 
-@router.get("/metrics", response_class=PlainTextResponse, dependencies=[Depends(read_access)],
-            summary="Prometheus metrics (text format 0.0.4)",
+@router.get("/metrics", response_class=Response, dependencies=[Depends(read_access)],
+            summary="Prometheus metrics (text format, rendered by prometheus_client)",
             description="Loop lateness/compute quantiles, overruns, missed deadlines, bus load, frame and error "
-                        "counters, node liveness, tasks by status.")
-async def metrics(request: Request):
-    return PlainTextResponse(request.app.state.service.metrics(),
-                             media_type="text/plain; version=0.0.4; charset=utf-8")
+                        "counters, node liveness, tasks by status, the e-stop latency histogram.",
+            responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})
+async def metrics(request: Request) -> Response:
+    return Response(request.app.state.service.metrics(), media_type=CONTENT_TYPE_LATEST)
