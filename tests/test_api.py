@@ -249,6 +249,30 @@ def test_metrics_keep_their_names_and_labels(shared):
     assert m[("mrr_hil_loop_cycles_total", ())] > 0 and m[("mrr_hil_loop_rate_hz", ())] == 500
 
 
+# ------------------------------------------------------------------ telemetry
+def test_telemetry_stream_and_a_client_that_leaves(shared):
+    c = shared.client
+    with c.stream("GET", "/telemetry", params={"rate_hz": 50, "max_events": 3}) as s:
+        assert s.status_code == 200 and s.headers["content-type"].startswith("text/event-stream")
+        raw = s.read().decode()             # returns: max_events ends the stream
+    # the reconnection delay first, then one `telemetry` event per period, ids counting from 1
+    assert raw.startswith("retry: 2000\n\n") and raw.endswith("\n\n")
+    events = [dict(line.split(": ", 1) for line in block.split("\n")) for block in raw.split("\n\n")[1:-1]]
+    assert [(e["event"], e["id"]) for e in events] == [("telemetry", "1"), ("telemetry", "2"), ("telemetry", "3")]
+    frames = [json.loads(e["data"]) for e in events]
+    assert all(len(f["joints"]) == 5 for f in frames) and frames[0]["cycle"] < frames[-1]["cycle"]
+    # A client that leaves an endless stream: the server notices, and the request's task ends.
+    tasks = shared.server.server_state.tasks
+    with c.stream("GET", "/telemetry", params={"rate_hz": 50}) as s:
+        data = (line for line in s.iter_lines() if line.startswith("data:"))
+        assert len(list(itertools.islice(data, 3))) == 3
+        assert len(tasks) >= 1
+    deadline = time.monotonic() + 5
+    while tasks:
+        assert time.monotonic() < deadline, "the stream went on after its client left"
+        time.sleep(0.02)
+
+
 # ------------------------------------------------------------------ validation
 @pytest.mark.parametrize("raw", [
     b'{"unknown": 1}', b'{"side": "up"}', b'{"target_angle_deg": "90"}', b'{"target_angle_deg": 500}',
