@@ -14,6 +14,7 @@ from api.errors import install_error_handlers
 from api.estop import EstopFastPath, early_estop
 from api.hot import HotReads
 from api.offline_docs import install_offline_docs
+from api.openapi import install_openapi
 from api.operator_page import install_operator_page
 from api.routes import joints, robot_model, safety, sim, status, tasks
 from api import telemetry
@@ -72,4 +73,5 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
 
     install_operator_page(app)         # GET /: the operator page (a browser) or the JSON index
     install_offline_docs(app)          # /docs and /redoc without the internet
+    install_openapi(app)               # /openapi.json: security per route, the real 422 body
     return app

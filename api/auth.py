@@ -8,12 +8,16 @@ Reading status is open unless MRR_HIL_READ_REQUIRES_TOKEN=true.
 from __future__ import annotations
 
 import hmac
+from typing import TYPE_CHECKING, Callable
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.utils import get_authorization_scheme_param
 
 from api.errors import ApiError
+
+if TYPE_CHECKING:
+    from mrr_hil.settings import ServiceSettings
 
 bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
                     description="the service's API token: MRR_HIL_API_TOKEN, the api_token_file, or the one "
@@ -46,14 +50,23 @@ def check_credentials(svc, token: str | None) -> None:
                        headers=_CHALLENGE)
 
 
-# async: FastAPI runs a plain `def` dependency in its thread pool, a hop to another thread and back
-# for every request (each a GIL hand-over, slow while the loop and the emulated robot hold it).
-async def require_token(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
-    """For every endpoint that moves or changes anything."""
-    check_token(request, creds)
+class Access:
+    """A route's access rule: whether it needs the token under the service's settings.  As a FastAPI
+    dependency it checks the token when the rule says so; the OpenAPI document (api/openapi.py)
+    declares each route's security from the same rule, and the paths answered ahead of routing
+    (api/hot.py, api/estop.py) ask it too: one definition of who needs the token."""
+
+    def __init__(self, token_needed: Callable[[ServiceSettings], bool], doc: str):
+        self.token_needed = token_needed
+        self.__doc__ = doc
+
+    # async: FastAPI runs a plain `def` dependency in its thread pool, a hop to another thread and back
+    # for every request (each a GIL hand-over, slow while the loop and the emulated robot hold it).
+    async def __call__(self, request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+        if self.token_needed(request.app.state.service.settings):
+            check_token(request, creds)
 
 
-async def read_access(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
-    """For status reads: open unless read_requires_token."""
-    if request.app.state.service.settings.read_requires_token:
-        check_token(request, creds)
+require_token = Access(lambda s: True, "For every endpoint that moves or changes anything.")
+read_access = Access(lambda s: s.read_requires_token, "For status reads: open unless read_requires_token.")
+estop_access = Access(lambda s: s.estop_requires_token, "For POST /estop: open unless estop_requires_token.")

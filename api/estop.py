@@ -32,7 +32,7 @@ import json
 import time
 from typing import Any, Awaitable, Callable
 
-from api.auth import bearer_token, check_credentials
+from api.auth import bearer_token, check_credentials, estop_access
 from api.errors import ApiError, send_error, send_json
 from mrr_hil.tasks import TaskError
 
@@ -94,7 +94,7 @@ def _is_estop(scope: dict[str, Any], path: str) -> bool:
 
 
 def _authorized(service, scope: dict[str, Any]) -> None:
-    if service.settings.estop_requires_token:
+    if estop_access.token_needed(service.settings):
         check_credentials(service, bearer_token(_header(scope, b"authorization")))
 
 

@@ -10,7 +10,7 @@ installed.  Anything else (another method, a query string, /joints/{id}) goes on
 """
 from __future__ import annotations
 
-from api.auth import bearer_token, check_credentials
+from api.auth import bearer_token, check_credentials, read_access
 from api.errors import ApiError, send_error, send_json
 from mrr_hil.tasks import TaskError
 
@@ -28,7 +28,7 @@ class HotReads:
             return
         svc = self.service
         try:
-            if svc.settings.read_requires_token:
+            if read_access.token_needed(svc.settings):
                 auth = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"authorization"), None)
                 check_credentials(svc, bearer_token(auth))
             data = svc.joints_json()

@@ -10,20 +10,60 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from mrr_hil.sequence import OpenDoorRequest
 from mrr_hil.task_status import TaskStatus
 
-__all__ = ["OpenDoorRequest", "ErrorBody", "TaskView", "TaskList", "JointView", "JointModeBody", "EstopBody",
-           "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES"]
+__all__ = ["OpenDoorRequest", "ErrorBody", "FieldError", "ValidationErrorBody", "TaskView", "TaskList", "JointView",
+           "JointModeBody", "EstopBody", "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES", "ERROR", "NOT_READY",
+           "INVALID", "invalid_or"]
 
 
 class ErrorBody(BaseModel):
-    """Every error: what went wrong and what to do about it."""
+    """Every error: what went wrong and what to do about it (api/errors.py writes them)."""
 
     error: str = Field(description="short, stable description of the error")
-    detail: Any = Field(description="what exactly, and what to do (for 422: one entry per bad field)")
+    detail: str = Field(description="what exactly, and what to do")
+    task_id: str | None = Field(None, description="the task the error is about, where there is one (409: the "
+                                "running task)")
 
-    model_config = ConfigDict(json_schema_extra={"examples": [
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [
         {"error": "a motion task is already running",
          "detail": "task 3f2a9c01d4e7 (open-door) is running (phase pull); wait for it to finish or cancel it "
                    "with POST /tasks/3f2a9c01d4e7/cancel", "task_id": "3f2a9c01d4e7"}]})
+
+
+class FieldError(BaseModel):
+    """One field of a request that does not match its schema."""
+
+    field: str = Field(description="where: the body's field, dotted (`knob_position.0`), `(body)` for the body "
+                       "as a whole, or the parameter (`query.limit`, `path.joint_id`)")
+    message: str = Field(description="what is wrong with it")
+    type: str = Field(description="pydantic's error type (`missing`, `extra_forbidden`, `json_invalid`, ...)")
+    input: Any = Field(None, description="the value refused (absent when the body is not JSON at all)")
+
+
+class ValidationErrorBody(BaseModel):
+    """422: the request does not match its schema (in place of FastAPI's HTTPValidationError)."""
+
+    error: str = Field(description="`invalid request`")
+    detail: list[FieldError] = Field(description="one entry per bad field")
+    hint: str
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [
+        {"error": "invalid request", "detail": [{"field": "side", "message": "Input should be 'left' or 'right'",
+                                                 "type": "literal_error", "input": "up"}],
+         "hint": "see the request schema at /docs; unknown fields are rejected"}]})
+
+
+# `responses=` entries of the routes.  401/403 are not among them: api/openapi.py declares them (and
+# the route's security) from the route's access rule (api/auth.py).
+ERROR = {"model": ErrorBody}
+NOT_READY = {"model": ErrorBody, "description": "the service is starting, stopping or rebuilding the emulated "
+                                                "robot: retry in a moment"}
+INVALID = {"model": ValidationErrorBody, "description": "the request does not match its schema"}
+
+
+def invalid_or(what: str) -> dict[str, Any]:
+    """422 for a route that also refuses, with an ErrorBody, a request that is well-formed (`what`)."""
+    return {"model": ValidationErrorBody | ErrorBody,
+            "description": f"the request does not match its schema (ValidationErrorBody), or {what} (ErrorBody)"}
 
 
 class TaskView(BaseModel):

@@ -18,6 +18,7 @@ from sse_starlette import EventSourceResponse, ServerSentEvent
 
 from api.auth import read_access
 from api.errors import ApiError
+from api.schemas import NOT_READY, invalid_or
 
 router = APIRouter(tags=["telemetry"])
 
@@ -36,7 +37,8 @@ PING_S = 15
                         "A `: ping` comment comes every 15 s.",
             responses={200: {"content": {"text/event-stream": {"example":
                 "event: telemetry\nid: 1\ndata: {\"t\": 1765590000.1, \"cycle\": 5120, \"joints\": [...], "
-                "\"task\": {\"id\": \"3f2a9c01d4e7\", \"phase\": \"pull\", \"progress\": 0.62}}\n\n"}}}})
+                "\"task\": {\"id\": \"3f2a9c01d4e7\", \"phase\": \"pull\", \"progress\": 0.62}}\n\n"}}},
+                       422: invalid_or("rate_hz is above telemetry_max_hz"), 503: NOT_READY})
 async def telemetry(request: Request, rate_hz: float = Query(20.0, gt=0, description="events per second"),
                     max_events: int = Query(0, ge=0, description="stop after this many events (0: never)")
                     ) -> EventSourceResponse:

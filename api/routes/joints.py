@@ -6,11 +6,10 @@ from fastapi import APIRouter, Depends, Path, Request, Response
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
-from api.schemas import read_json_body, ErrorBody, JointModeBody, JointView
+from api.schemas import read_json_body, ERROR, INVALID, NOT_READY, JointModeBody, JointView
 from firmware_interface.types import Mode
 
 router = APIRouter(tags=["joints"])
-_ERR = {"model": ErrorBody}
 
 
 def _check(svc, joint_id: int) -> None:
@@ -20,14 +19,14 @@ def _check(svc, joint_id: int) -> None:
                                              f"{ids[0]}..{ids[-1]} (J1..J{ids[-1]})")
 
 
-@router.get("/joints", response_model=list[JointView], dependencies=[Depends(read_access)],
+@router.get("/joints", response_model=list[JointView], dependencies=[Depends(read_access)], responses={503: NOT_READY},
             summary="Every joint: mode, position, velocity, torque, limit switches, liveness, faults")
 async def joints(request: Request):
     return Response(request.app.state.service.joints_json(), media_type="application/json")
 
 
 @router.get("/joints/{joint_id}", response_model=JointView, dependencies=[Depends(read_access)],
-            responses={404: _ERR}, summary="One joint (1-based: 1 is J1)")
+            responses={404: ERROR, 503: NOT_READY}, summary="One joint (1-based: 1 is J1)")
 async def joint(request: Request, joint_id: int = Path(description="1..5 (J1..J5)")):
     svc = request.app.state.service
     _check(svc, joint_id)
@@ -35,7 +34,7 @@ async def joint(request: Request, joint_id: int = Path(description="1..5 (J1..J5
 
 
 @router.put("/joints/{joint_id}/mode", response_model=JointView, dependencies=[Depends(require_token)],
-            responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR, 422: _ERR},
+            responses={404: ERROR, 409: ERROR, 422: INVALID, 503: NOT_READY},
             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
                 "schema": JointModeBody.model_json_schema(), "example": {"mode": "POST_ACTIVE"}}}}},
             summary="Switch a joint's mode (only while no task runs)",

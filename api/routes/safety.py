@@ -9,19 +9,17 @@ the OpenAPI document and runs the same code where the middleware is not installe
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials
 
-from api.auth import bearer, require_token
+from api.auth import estop_access, require_token
 from api.estop import run_estop
 from api.responses import fast_json
-from api.schemas import ErrorBody, EstopBody, EstopResult, EstopState
+from api.schemas import ERROR, NOT_READY, EstopBody, EstopResult, EstopState
 
 router = APIRouter(tags=["safety"])
-_ERR = {"model": ErrorBody}
 
 
 @router.post("/estop", response_model=EstopResult, summary="Emergency stop (no token needed)",
-             responses={401: _ERR, 403: _ERR, 503: _ERR},
+             dependencies=[Depends(estop_access)], responses={503: NOT_READY},
              description=(
                  "Latches the e-stop in every module (ESTOP broadcast on the bus) and in the host; the running "
                  "task fails with the reason.  Never rate-limited, needs no token (unless the service runs with "
@@ -32,13 +30,13 @@ _ERR = {"model": ErrorBody}
                  "(`bus_latency_ms`)."),
              openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
                  "schema": EstopBody.model_json_schema(), "example": {"reason": "person in the doorway"}}}}})
-async def estop(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)):
-    # (creds: declares the optional bearer for the document; run_estop reads the header itself)
+async def estop(request: Request):
+    # (estop_access checks the token here as run_estop does for the fast path, which bypasses this route)
     return fast_json(await run_estop(request.app.state.service, request.scope, request.receive))
 
 
 @router.post("/estop/reset", response_model=EstopState, dependencies=[Depends(require_token)],
-             responses={401: _ERR, 403: _ERR, 409: _ERR}, summary="Clear the e-stop (token needed)",
+             responses={409: ERROR, 503: NOT_READY}, summary="Clear the e-stop (token needed)",
              description="Clears the e-stop in the modules and the host's safe stop.  Joints stay braked/disabled: "
                          "the next task (or PUT /joints/{id}/mode) enables them.  Make the robot's surroundings "
                          "safe first.")

@@ -6,13 +6,12 @@ from typing import Any
 from fastapi import APIRouter, Body, Depends, Request
 
 from api.auth import require_token
-from api.schemas import ErrorBody
+from api.schemas import ERROR, NOT_READY
 
 router = APIRouter(tags=["sim"])
-_ERR = {"model": ErrorBody}
 
 
-@router.post("/sim/reset", dependencies=[Depends(require_token)], responses={401: _ERR, 403: _ERR, 409: _ERR},
+@router.post("/sim/reset", dependencies=[Depends(require_token)], responses={409: ERROR, 503: NOT_READY},
              summary="Put the emulated robot and door back at the scenario's start (token needed)",
              description="Stops the control loop and the emulated robot and builds them afresh from the same "
                          "settings and scenario: the door closed and latched, the base at its start, every "
@@ -26,7 +25,7 @@ _FAULT_EXAMPLE = {"kind": "silent", "target": "J2", "frames": "feedback", "cycle
 
 
 @router.post("/sim/faults", status_code=201, dependencies=[Depends(require_token)],
-             responses={400: _ERR, 401: _ERR, 403: _ERR, 409: _ERR},
+             responses={400: ERROR, 409: ERROR, 503: NOT_READY},
              summary="Insert a fault in the emulated robot (token needed)",
              description="A fault as in a scenario's [[faults]] (docs/faults.md): kind, target (J1..J5, base, bus), "
                          "when (at_s, at_phase or at_door_deg; none: at once), how long (cycles or seconds; "
@@ -36,7 +35,7 @@ async def add_fault(request: Request, body: dict[str, Any] = Body(..., examples=
     return await request.app.state.service.add_fault(body)
 
 
-@router.get("/sim/faults", responses={409: _ERR},
+@router.get("/sim/faults", responses={409: ERROR, 503: NOT_READY},
             summary="The emulated robot's faults: scheduled, active and ended",
             description="Each with its id, state, spec, start and end (simulated s) and the frames it dropped "
                         "or sent.  409 with a real robot.")
@@ -45,7 +44,7 @@ async def list_faults(request: Request):
 
 
 @router.delete("/sim/faults/{fault_id}", dependencies=[Depends(require_token)],
-               responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR},
+               responses={404: ERROR, 409: ERROR, 503: NOT_READY},
                summary="End an active fault or cancel a scheduled one (token needed)")
 async def remove_fault(request: Request, fault_id: str):
     return await request.app.state.service.remove_fault(fault_id)

@@ -9,11 +9,11 @@ from api.errors import ApiError
 from api.responses import fast_json
 from mrr_hil.mcap_recording import is_building
 from mrr_hil.records import MCAP_NAME
-from api.schemas import read_json_body, OPEN_DOOR_EXAMPLES, ErrorBody, OpenDoorRequest, TaskList, TaskView
+from api.schemas import (read_json_body, ERROR, NOT_READY, OPEN_DOOR_EXAMPLES, OpenDoorRequest, TaskList, TaskView,
+                         invalid_or)
 
 router = APIRouter(tags=["tasks"])
 
-_ERR = {"model": ErrorBody}
 _BODY_SCHEMA = OpenDoorRequest.model_json_schema()
 
 
@@ -28,7 +28,7 @@ _BODY_SCHEMA = OpenDoorRequest.model_json_schema()
         "a time: 409 names the running one.  With an `Idempotency-Key` header a retried POST returns the same "
         "task (header `Idempotent-Replayed: true`); the same key with a different body is refused (422).  "
         "Types are checked strictly: `\"90\"` is not a number."),
-    responses={401: _ERR, 403: _ERR, 409: _ERR, 422: _ERR},
+    responses={409: ERROR, 422: invalid_or("the Idempotency-Key was used for another body"), 503: NOT_READY},
     openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
         "schema": _BODY_SCHEMA, "examples": OPEN_DOOR_EXAMPLES}}}},
 )
@@ -56,7 +56,7 @@ async def list_tasks(request: Request,
 
 @router.get("/tasks/{task_id}", response_model=TaskView, dependencies=[Depends(read_access)],
             summary="A task: status, phase, progress, door angle, estimate, errors, timestamps",
-            responses={404: _ERR, 405: _ERR})
+            responses={404: ERROR, 405: ERROR})
 async def get_task(request: Request, task_id: str):
     if task_id == "open-door":
         raise ApiError(405, "method not allowed", "POST /tasks/open-door starts an opening; GET /tasks lists the "
@@ -70,7 +70,7 @@ async def get_task(request: Request, task_id: str):
                         "estimate, the grasp wrench (simulator ground truth), every CAN frame.  404 if the task "
                         "has none (recorded with record_mcap off, or before MCAP recording existed); 409 while the "
                         "task runs and for the few seconds after it while the file is written.",
-            responses={200: {"content": {"application/octet-stream": {}}}, 404: _ERR, 409: _ERR})
+            responses={200: {"content": {"application/octet-stream": {}}}, 404: ERROR, 409: ERROR})
 async def task_recording(request: Request, task_id: str):
     svc = request.app.state.service
     task = svc.tasks.get(task_id)          # 404 for an unknown task
@@ -89,7 +89,7 @@ async def task_recording(request: Request, task_id: str):
 
 
 @router.post("/tasks/{task_id}/cancel", status_code=202, response_model=TaskView,
-             dependencies=[Depends(require_token)], responses={401: _ERR, 403: _ERR, 404: _ERR, 409: _ERR},
+             dependencies=[Depends(require_token)], responses={404: ERROR, 409: ERROR},
              summary="Cancel a task",
              description="Asks the running task to stop: the base stops and every joint holds; the task then "
                          "ends `cancelled` (poll it).  409 if it has already finished.  For an emergency use "
