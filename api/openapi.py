@@ -29,13 +29,13 @@ _FASTAPI_422 = REF + "HTTPValidationError"
 def install_openapi(app: FastAPI) -> None:
     """Replace `app.openapi` (what /openapi.json and /docs serve) with the corrected document."""
     build = app.openapi
-    corrected: list[int] = []
+    corrected: list[dict[str, Any]] = []        # the document last corrected (in place)
 
     def openapi() -> dict[str, Any]:
         doc = build()       # FastAPI's document, cached on the app until its routes change
-        if corrected != [id(doc)]:
+        if not corrected or corrected[0] is not doc:
             declare_security_and_errors(doc, api_routes(app), app.state.service.settings)
-            corrected[:] = [id(doc)]
+            corrected[:] = [doc]
         return doc
 
     app.openapi = openapi
@@ -73,6 +73,8 @@ def _component(schemas: dict[str, Any], model: type[BaseModel]) -> dict[str, str
 
 
 def declare_security_and_errors(doc: dict[str, Any], routes: Iterator[Any], settings: Any) -> None:
+    """Correct FastAPI's `doc` in place: each route's security and 401/403 from its access rule under
+    `settings`, and its 422 as ValidationErrorBody."""
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
     error, invalid = _component(schemas, ErrorBody), _component(schemas, ValidationErrorBody)
     auth_errors = {

@@ -8,13 +8,13 @@ default settings (reads and POST /estop open) and with read_requires_token and e
 """
 from __future__ import annotations
 
+import asyncio
 import re
 import time
 
 import httpx
 import jsonschema
 import pytest
-from fastapi.testclient import TestClient
 
 from api.app import create_app
 from mcap_checks import wait_for_recording
@@ -150,18 +150,24 @@ def test_answers_match_the_document(srv):
 
 
 def test_answers_while_the_service_starts_match_the_document(tmp_path):
-    """503 while the service has no robot yet (a service that is built but not started)."""
-    service = Service(ServiceSettings(sim="lockstep", data_dir=tmp_path, api_token=TOKEN))
-    with TestClient(create_app(service, manage_service=False)) as c:
-        doc = c.get("/openapi.json").json()
-        for method, route, url in [("GET", "/joints", None), ("GET", "/joints/{joint_id}", "/joints/1"),
-                                   ("GET", "/bus", None), ("GET", "/metrics", None), ("GET", "/telemetry", None),
-                                   ("POST", "/estop", None), ("POST", "/tasks/open-door", None),
-                                   ("POST", "/estop/reset", None), ("GET", "/sim/faults", None)]:
-            r = c.request(method, url or route, headers=AUTH, json={} if method == "POST" else None)
-            assert r.status_code == 503, (method, route, r.text)
-            check(doc, r, route)
-        check(doc, c.get("/health"), "/health")
+    """503 while the service has no robot yet: the app over a service built but not started (no
+    lifespan), called in-process."""
+    app = create_app(Service(ServiceSettings(sim="lockstep", data_dir=tmp_path, api_token=TOKEN)),
+                     manage_service=False)
+
+    async def answers() -> None:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://mrr-hil") as c:
+            doc = (await c.get("/openapi.json")).json()
+            for method, route, url in [("GET", "/joints", None), ("GET", "/joints/{joint_id}", "/joints/1"),
+                                       ("GET", "/bus", None), ("GET", "/metrics", None), ("GET", "/telemetry", None),
+                                       ("POST", "/estop", None), ("POST", "/tasks/open-door", None),
+                                       ("POST", "/estop/reset", None), ("GET", "/sim/faults", None)]:
+                r = await c.request(method, url or route, headers=AUTH, json={} if method == "POST" else None)
+                assert r.status_code == 503, (method, route, r.text)
+                check(doc, r, route)
+            check(doc, await c.get("/health"), "/health")
+
+    asyncio.run(answers())
 
 
 @pytest.mark.parametrize("which", ["srv", "locked"])
