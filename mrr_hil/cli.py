@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 COMMANDS = ("sim", "open-door", "sweep", "bus-load", "serve", "run")
@@ -48,67 +47,44 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
         w.set_defaults(func=sweep_command.main)
     b = sub.add_parser("bus-load", help="worst-case bus load of the control cycle at a rate",
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
-    b.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
-    b.add_argument("--bitrate", type=int, default=1_000_000, help="nominal bitrate, bit/s")
-    b.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switching")
-    b.add_argument("--data-bitrate", type=int, default=5_000_000, help="FD data bitrate, bit/s")
-    b.add_argument("--max-load", type=float, default=0.70, help="the highest load accepted (fraction)")
-    b.set_defaults(func=_bus_load)
+    if wanted("bus-load"):
+        _bus_load_arguments(b)
     for name, help_, desc in (
             ("serve", "run the HTTP service (API + control loop + emulated robot by default)",
              "Run the service: the HTTP API on HOST:PORT, the control loop, and (unless --sim none) the emulated "
              "robot (realtime: in a process of its own, over vcan0 where it is up, else the unixdgram bus; "
              "lockstep: in this process).  Every option can also come from the environment (MRR_HIL_BUS, "
              "MRR_HIL_PORT, ...) or a TOML config file (--config / MRR_HIL_CONFIG); the command line wins, then "
-             "the environment, then the file.  Default: python-can's virtual bus, the emulated robot in real "
-             "time, 127.0.0.1:8000."),
+             "the environment, then the file.  The API token itself is not an option (a command line is readable "
+             "by every user): MRR_HIL_API_TOKEN, or --api-token-file.  Default: python-can's virtual bus, the "
+             "emulated robot in real time, 127.0.0.1:8000."),
             ("run", "serve with the defaults (what `make run` starts); takes the same options",
              "Alias of `serve`: the service on its embedded default (virtual bus, emulated robot in real time, "
              "127.0.0.1:8000); the same options as `serve`.")):
         sv = sub.add_parser(name, help=help_, description=desc)
-        _serve_arguments(sv)
+        if wanted(name):
+            from mrr_hil.settings import add_arguments
+            add_arguments(sv)          # one option per ServiceSettings field
         sv.set_defaults(func=_serve)
     return p
 
 
-def _serve_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("bus and robot")
-    g.add_argument("--bus", metavar="INTERFACE", help="python-can interface: virtual (in-process, the default), "
-                   "socketcan (vcan0/can0), or any other python-can interface  [MRR_HIL_BUS]")
-    g.add_argument("--channel", help="CAN channel: vcan0, can0, or the virtual bus' name (default mrr-hil)  "
-                   "[MRR_HIL_CHANNEL]")
-    g.add_argument("--fd", action="store_const", const=True, default=None, help="CAN FD frames  [MRR_HIL_FD]")
-    g.add_argument("--bitrate", type=int, help="nominal bitrate for the load model, bit/s (default 1000000)  "
-                   "[MRR_HIL_BITRATE]")
-    g.add_argument("--sim", choices=["realtime", "lockstep", "none"],
-                   help="the emulated robot: realtime (paced by the wall clock, the default), lockstep (one period "
-                   "per cycle, faster than real time: tests), none (a real robot, or `mrr-hil sim` elsewhere on "
-                   "the bus)  [MRR_HIL_SIM]")
-    g.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML of the emulated robot (door, "
-                   "hinge, knob; default: the packaged one)  [MRR_HIL_SCENARIO]")
-    g.add_argument("--robot", type=Path, metavar="FILE", help="robot description TOML (default: the packaged one)"
-                   "  [MRR_HIL_ROBOT]")
-    g.add_argument("--rate", dest="rate_hz", type=float, metavar="HZ", help="control rate, Hz (default 500)  "
-                   "[MRR_HIL_RATE_HZ]")
-    g.add_argument("--rt-priority", dest="realtime_priority", type=int, metavar="N", help="SCHED_FIFO priority "
-                   "of the control loop's thread where permitted (default 50; the embedded robot's thread gets "
-                   "N-10)  [MRR_HIL_REALTIME_PRIORITY]")
-    g.add_argument("--http-rt-priority", dest="http_realtime_priority", type=int, metavar="N", help="SCHED_FIFO "
-                   "priority of the HTTP server's thread where permitted, while the loop runs real time at its "
-                   "own (default 30; below the robot's)  [MRR_HIL_HTTP_REALTIME_PRIORITY]")
-    h = p.add_argument_group("HTTP and records")
-    h.add_argument("--host", help="address to bind (default 127.0.0.1; 0.0.0.0 exposes the robot to your "
-                   "network: set a token you trust first)  [MRR_HIL_HOST]")
-    h.add_argument("--port", type=int, help="TCP port (default 8000)  [MRR_HIL_PORT]")
-    h.add_argument("--data-dir", type=Path, metavar="DIR", help="task records (SQLite), CAN logs, telemetry and "
-                   "the generated API token (default ~/.local/share/mrr-hil)  [MRR_HIL_DATA_DIR]")
-    h.add_argument("--config", type=Path, metavar="FILE", help="TOML config file with the same settings "
-                   "(lower-case names, e.g. port = 8080)  [MRR_HIL_CONFIG]")
-    h.add_argument("--foxglove-port", type=int, metavar="PORT", help="also run the Foxglove WebSocket server "
-                   "on 127.0.0.1:PORT (e.g. 8765): the robot live in Foxglove, with /tf for a 3D panel (URDF: "
-                   "GET /robot.urdf); off by default  [MRR_HIL_FOXGLOVE_PORT]")
-    h.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
-                   help="server log level (default info)")
+def _bus_load_arguments(p: argparse.ArgumentParser) -> None:
+    """The same settings as the service's and the bus', with their defaults (declared there, not here)."""
+    from firmware_interface.bus import BusConfig
+    from mrr_hil.settings import ServiceSettings
+
+    bus = BusConfig.model_fields
+    p.add_argument("--rate", type=float, default=ServiceSettings.model_fields["rate_hz"].default,
+                   help="control rate, Hz (default %(default)g)")
+    p.add_argument("--bitrate", type=int, default=bus["bitrate"].default,
+                   help="nominal bitrate, bit/s (default %(default)d)")
+    p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switching")
+    p.add_argument("--data-bitrate", type=int, default=bus["data_bitrate"].default,
+                   help="FD data bitrate, bit/s (default %(default)d)")
+    p.add_argument("--max-load", type=float, default=bus["max_load"].default,
+                   help="the highest load accepted, a fraction (default %(default)g)")
+    p.set_defaults(func=_bus_load)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -122,15 +98,12 @@ def _serve(args: argparse.Namespace) -> int:
     from mrr_hil.service import Service
     from mrr_hil.settings import ServiceSettings
 
-    keys = ("bus", "channel", "fd", "bitrate", "sim", "scenario", "robot", "rate_hz", "realtime_priority",
-            "http_realtime_priority", "host",
-            "port", "data_dir", "foxglove_port")
     try:
-        settings = ServiceSettings.load(args.config, **{k: getattr(args, k) for k in keys})
+        settings = ServiceSettings.from_args(args)
     except (ValidationError, FileNotFoundError, ValueError) as exc:
         print(f"mrr-hil {args.command}: bad settings: {exc}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if settings.realtime_priority is not None:
         _raise_nice(SERVE_NICE)
     try:
@@ -154,7 +127,7 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"mrr-hil {args.command}: cannot start: {exc}", file=sys.stderr)
         return 1
     app = create_app(service)
-    server = uvicorn.Server(server_config(app, host=settings.host, port=settings.port, log_level=args.log_level,
+    server = uvicorn.Server(server_config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                                           lifespan="on", timeout_graceful_shutdown=3))
     try:
         server.run()

@@ -97,15 +97,15 @@ def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
     return rec.start(system.owner), sink
 
 
-def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float = 500.0,
+def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float | None = None,
              mcap: Path | None = None) -> dict[str, Any]:
     """One lockstep run; returns the JSON-able result (success False with the reason on failure).
-    mcap: also write the run's MCAP recording there."""
+    rate_hz: None for the service's default rate; mcap: also write the run's MCAP recording there."""
     from mrr_hil.system import System, SystemSettings, SimMode
     from firmware_interface.bus import BusConfig
     channel = f"open-door-{id(request)}-{time.monotonic_ns()}"
-    system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=channel), rate_hz=rate_hz),
-                    scenario=scenario)
+    rate = {} if rate_hz is None else {"rate_hz": rate_hz}     # the default is declared once, in ServiceSettings
+    system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=channel), **rate), scenario=scenario)
     rec = Recording()
     system.emulator.probes.append(rec.probe(system))
     recorder, sink = (None, None) if mcap is None else _mcap_recorder(system, mcap)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import enum
 import gc
 import itertools
 import os
@@ -35,6 +34,7 @@ from mrr_hil.can_hardware import CanHardware
 from mrr_hil.config import ControlConfig, LoopConfig
 from mrr_hil.control_loop import ControlLoop
 from mrr_hil.robot_description import RobotDescription, load_robot
+from mrr_hil.settings import ServiceSettings, SimMode, field_of      # SimMode: still importable from here
 
 T = TypeVar("T")
 
@@ -98,20 +98,19 @@ class NoSimulator(RuntimeError):
     """Asked of the emulated robot while the robot is real (sim none)."""
 
 
-class SimMode(str, enum.Enum):
-    REALTIME = "realtime"
-    LOCKSTEP = "lockstep"
-    NONE = "none"
-
-
 class SystemSettings(BaseModel):
+    """What System is built from.  The settings it shares with the service are ServiceSettings' fields
+    (mrr_hil.settings: default, bounds, description, declared there once), the bus' are BusConfig's; the
+    rest are the runtime's own, not service options.  `mrr-hil serve` builds it with
+    ServiceSettings.system_settings(); tests, open-door and sweeps build it directly."""
+
     model_config = ConfigDict(extra="forbid")
 
     bus: BusConfig = Field(default_factory=BusConfig)
-    sim: SimMode = SimMode.REALTIME
-    scenario: Path | None = Field(None, description="scenario TOML for the emulated robot")
-    robot: Path | None = Field(None, description="robot description TOML (default: the packaged one)")
-    rate_hz: float = Field(500.0, ge=10, le=4000, description="control rate")
+    sim: SimMode = field_of(ServiceSettings, "sim")
+    scenario: Path | None = field_of(ServiceSettings, "scenario")
+    robot: Path | None = field_of(ServiceSettings, "robot")
+    rate_hz: float = field_of(ServiceSettings, "rate_hz")
     watchdog_s: float = Field(0.05, gt=0, le=10, description="the modules' command watchdog")
     liveness_timeout_s: float = Field(0.5, gt=0, le=60, description="heartbeat age after which a node is dead")
     control: ControlConfig | None = Field(None, description="gains and limits (default: mrr_hil.config defaults)")
@@ -119,8 +118,9 @@ class SystemSettings(BaseModel):
         "auto", description="lockstep: send a SYNC and wait for the robot's answer every cycle (for a "
                             "`mrr-hil sim --clock lockstep` elsewhere); auto: lockstep iff sim=lockstep")
     feedback_timeout_s: float = Field(0.25, gt=0, le=60, description="lockstep: wall time to wait for feedback")
-    realtime_priority: int | None = Field(None, ge=11, le=98, description="SCHED_FIFO priority of the loop's "
-                                          "thread where permitted (the embedded emulator's: 10 less)")
+    # Off unless asked for, unlike the service's 50: a System built directly (tests, scripts) keeps normal
+    # scheduling; SCHED_FIFO is the service's choice, not the runtime's.  Its bounds are the service's.
+    realtime_priority: int | None = field_of(ServiceSettings, "realtime_priority", default=None)
     robot_transport: Literal["auto", "vcan", "unix"] = Field(
         "auto", description="sim=realtime with an in-process bus (virtual): the bus between the host and the "
                             "robot's process; auto: vcan0 where it is up, else the Unix-domain datagram bus")
