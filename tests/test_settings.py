@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import re
+from pathlib import Path
 
 import pytest
 
@@ -117,3 +118,7 @@ def test_bus_load_takes_the_same_defaults():
     assert (args.rate, args.bitrate, args.data_bitrate, args.max_load) == \
         (ServiceSettings().rate_hz, bus.bitrate, bus.data_bitrate, bus.max_load)
 
+
+def test_docs_api_md_names_every_setting():
+    text = (Path(__file__).parents[1] / "docs" / "api.md").read_text()
+    assert not [env_var(name) for name in FIELDS if f"`{env_var(name)}`" not in text]
