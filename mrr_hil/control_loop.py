@@ -42,11 +42,12 @@ import numpy as np
 from firmware_interface.types import (BaseCommand, BaseOdometry, BaseStatus, Fault, GripperAction, JointCommand,
                                       JointStatus, Mode)
 from mrr_hil.config import ControlConfig
-from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law
+from mrr_hil.control_laws import ActiveAdaptiveLaw
 from mrr_hil.dynamics import ArmDynamics
-from mrr_hil.friction import FrictionParams, passive_trend_torque
+from mrr_hil.friction import FrictionParams
 from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState
 from mrr_hil.joint_modes import HostMode, JointModeManager, ModeEvent, ModeTransitionError, PreparedSwitch
+from mrr_hil.mode_laws import ActiveLaw, HoldLaw, PassiveLaw
 from mrr_hil.pacing import CycleStats, LoopThread, LoopTiming, make_pacer
 from mrr_hil.robot_description import RobotDescription, load_robot
 from mrr_hil.trajectory import min_jerk
@@ -224,16 +225,15 @@ class ControlLoop:
         self.period = lc.period
         self.dyn = dynamics or ArmDynamics(self.robot)
         self.friction = FrictionParams.from_robot(self.robot)
-        # First-order low-pass of the outside torque the torque trend feeds back.
-        tf = self.cfg.passive.trend_filter_s
-        self._outside_alpha = self.period / (tf + self.period)
         self.max_torque = self.robot.array("max_torque") * self.cfg.torque_limit_scale
         self.vmax = self.robot.array("max_velocity") * self.cfg.trajectory.velocity_scale
         self.amax = np.asarray(self.cfg.trajectory.max_acceleration, float)
-        self.active_law = ActiveAdaptiveLaw(self.friction, self.cfg.active, self.max_torque,
-                                            self.robot.array("gear_ratio"))
-        self.kp = np.asarray(self.cfg.post_active.kp, float)
-        self.kd = np.asarray(self.cfg.post_active.kd, float)
+        # One law per driven mode (mrr_hil.mode_laws), each with its own state
+        self.active_law = ActiveLaw(ActiveAdaptiveLaw(self.friction, self.cfg.active, self.max_torque,
+                                                      self.robot.array("gear_ratio")), self.dyn, self.period)
+        self.hold_law = HoldLaw(self.cfg.post_active.kp, self.cfg.post_active.kd, self.max_torque,
+                                self.cfg.post_active.gravity_ff)
+        self.passive_law = PassiveLaw(self.friction, self.cfg.passive, self.max_torque, self.period)
         self.modes = JointModeManager(n, max(1, math.ceil(lc.mode_ack_timeout_s / self.period)))
         self.pacer = make_pacer(lc.pacing, self.period, lc.spin_us)
         self.stats = CycleStats(lc.stats_window, lc.rate_hz)
@@ -241,8 +241,6 @@ class ControlLoop:
         self.q = np.zeros(n)
         self.qd = np.zeros(n)
         self.tau_meas = np.zeros(n)
-        self._outside = np.zeros(n)   # passive joints' outside torque (g - tau_s), low-passed
-        self._was_passive = np.zeros(n, bool)
         self.tau_cmd = np.zeros(n)
         self.q_hold = np.zeros(n)
         self.q_ref = np.zeros(n)
@@ -500,7 +498,8 @@ class ControlLoop:
             await self._keep_safe_requests(cycle)
         elif self._controller is not None:
             self._run_controller(t)
-        cmds = self._commands(t)
+        self._update_references(t)
+        cmds = self._commands()
         await self.hw.write(cmds)
         self._wrote = True
         self._last_commands = cmds
@@ -548,83 +547,98 @@ class ControlLoop:
                 self._settle(fut, result)
 
     async def _apply(self, req, fut, cycle: int, t: float):
-        if isinstance(req, SwitchModes):
-            if self.safe_stop_reason is not None:
-                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason}): clear it first")
-            issue = self.modes.perform(req.switch, cycle)
-            for j, m in issue:
-                await self.hw.request_mode(j, m)
-            self._log(ModeEvent(cycle, -1, "issued", HostMode.DISABLED,
-                                f"switch {req.switch.id}: " + ", ".join(f"J{j + 1}->{m.name}" for j, m in issue),
-                                req.switch.id))
-            waiting = {j for j, _ in issue}
-            # Goals for joints already ACTIVE (no switch needed) are planned now.
-            already = {j: g for j, g in req.switch.goals.items() if j not in waiting}
-            if already:
-                self._plan_from_reference(already, req.switch.duration, t)
-            if not waiting:
-                return {j: self.modes.modes[j] for j in req.switch.targets}
-            self._switches[req.switch.id] = (fut, waiting, req.switch)
-            return _DEFERRED
-        if isinstance(req, MoveJoints):
-            if self.safe_stop_reason is not None:
-                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
-            for j in req.goals:
-                if not 0 <= j < self.n or self.modes.modes[j] != HostMode.ACTIVE or j in self.modes.pending:
-                    state = self.modes.modes[j].name if 0 <= j < self.n else "?"
-                    raise ModeTransitionError(j, f"J{j + 1}: MoveJoints needs an ACTIVE joint (is {state})")
-            traj = self._plan_from_reference(req.goals, req.duration, t)
-            return traj.duration
-        if isinstance(req, SetBaseVelocity):
-            b = self.robot.base
-            if self.safe_stop_reason is not None:
-                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
-            self.base_cmd = BaseCommand(float(np.clip(req.speed, -b.max_speed, b.max_speed)),
-                                        float(np.clip(req.yaw_rate, -b.max_yaw_rate, b.max_yaw_rate)), True)
-            return (self.base_cmd.speed, self.base_cmd.yaw_rate)
-        if isinstance(req, SetConstraintTorque):
-            if req.torque is not None and len(req.torque) != self.n:
-                raise ValueError(f"constraint torque needs {self.n} values, got {len(req.torque)}")
-            self.constraint_torque = None if req.torque is None else np.asarray(req.torque, float)
+        handler = _HANDLERS.get(type(req))
+        if handler is None:
+            raise ValueError(f"unknown request {req!r}")
+        return await handler(self, req, fut, cycle, t)
+
+    def _refuse_if_safe_stopped(self, hint: str = "") -> None:
+        if self.safe_stop_reason is not None:
+            raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason}){hint}")
+
+    # One handler per request type (the table `_HANDLERS` below the class): (request, its future, cycle, t)
+    # -> the result, or _DEFERRED when the future is settled later.
+    async def _on_switch_modes(self, req: "SwitchModes", fut, cycle: int, t: float):
+        self._refuse_if_safe_stopped(": clear it first")
+        issue = self.modes.perform(req.switch, cycle)
+        for j, m in issue:
+            await self.hw.request_mode(j, m)
+        self._log(ModeEvent(cycle, -1, "issued", HostMode.DISABLED,
+                            f"switch {req.switch.id}: " + ", ".join(f"J{j + 1}->{m.name}" for j, m in issue),
+                            req.switch.id))
+        waiting = {j for j, _ in issue}
+        # Goals for joints already ACTIVE (no switch needed) are planned now.
+        already = {j: g for j, g in req.switch.goals.items() if j not in waiting}
+        if already:
+            self._plan_from_reference(already, req.switch.duration, t)
+        if not waiting:
+            return {j: self.modes.modes[j] for j in req.switch.targets}
+        self._switches[req.switch.id] = (fut, waiting, req.switch)
+        return _DEFERRED
+
+    async def _on_move_joints(self, req: "MoveJoints", fut, cycle: int, t: float):
+        self._refuse_if_safe_stopped()
+        for j in req.goals:
+            if not 0 <= j < self.n or self.modes.modes[j] != HostMode.ACTIVE or j in self.modes.pending:
+                state = self.modes.modes[j].name if 0 <= j < self.n else "?"
+                raise ModeTransitionError(j, f"J{j + 1}: MoveJoints needs an ACTIVE joint (is {state})")
+        return self._plan_from_reference(req.goals, req.duration, t).duration
+
+    async def _on_set_base_velocity(self, req: "SetBaseVelocity", fut, cycle: int, t: float):
+        self._refuse_if_safe_stopped()
+        b = self.robot.base
+        self.base_cmd = BaseCommand(float(np.clip(req.speed, -b.max_speed, b.max_speed)),
+                                    float(np.clip(req.yaw_rate, -b.max_yaw_rate, b.max_yaw_rate)), True)
+        return (self.base_cmd.speed, self.base_cmd.yaw_rate)
+
+    async def _on_set_constraint_torque(self, req: "SetConstraintTorque", fut, cycle: int, t: float):
+        if req.torque is not None and len(req.torque) != self.n:
+            raise ValueError(f"constraint torque needs {self.n} values, got {len(req.torque)}")
+        self.constraint_torque = None if req.torque is None else np.asarray(req.torque, float)
+        return None
+
+    async def _on_run_controller(self, req: "RunController", fut, cycle: int, t: float):
+        self._refuse_if_safe_stopped()
+        if self._controller is not None:
+            raise ValueError(f"a controller is already running: {type(self._controller[0]).__name__}")
+        self._controller = (req.controller, fut)
+        return _DEFERRED
+
+    async def _on_after(self, req: "After", fut, cycle: int, t: float):
+        due = cycle + max(0, math.ceil(req.seconds / self.period - 1e-9))
+        self._timer_count += 1
+        heapq.heappush(self._timers, (due, self._timer_count, fut))
+        return _DEFERRED
+
+    async def _on_cancel_controller(self, req: "CancelController", fut, cycle: int, t: float):
+        self._end_controller(exc=ControllerCancelled(req.reason))
+        return None
+
+    async def _on_gripper(self, req: "Gripper", fut, cycle: int, t: float):
+        await self._hardware_call("gripper", "a gripper")(req.action, req.angle)
+        return None
+
+    async def _on_reset_faults(self, req: "ResetFaults", fut, cycle: int, t: float):
+        await self._hardware_call("reset_faults", "fault clearing")(req.mask)
+        return None
+
+    async def _on_safe_stop(self, req: "SafeStop", fut, cycle: int, t: float):
+        self._trip(req.reason)
+        return self.safe_stop_reason
+
+    async def _on_clear_safe_stop(self, req: "ClearSafeStop", fut, cycle: int, t: float):
+        if self.safe_stop_reason is None:
             return None
-        if isinstance(req, RunController):
-            if self.safe_stop_reason is not None:
-                raise ModeTransitionError(None, f"safe-stopped ({self.safe_stop_reason})")
-            if self._controller is not None:
-                raise ValueError(f"a controller is already running: {type(self._controller[0]).__name__}")
-            self._controller = (req.controller, fut)
-            return _DEFERRED
-        if isinstance(req, After):
-            due = cycle + max(0, math.ceil(req.seconds / self.period - 1e-9))
-            self._timer_count += 1
-            heapq.heappush(self._timers, (due, self._timer_count, fut))
-            return _DEFERRED
-        if isinstance(req, CancelController):
-            self._end_controller(exc=ControllerCancelled(req.reason))
-            return None
-        if isinstance(req, Gripper):
-            await self._hardware_call("gripper", "a gripper")(req.action, req.angle)
-            return None
-        if isinstance(req, ResetFaults):
-            await self._hardware_call("reset_faults", "fault clearing")(req.mask)
-            return None
-        if isinstance(req, SafeStop):
-            self._trip(req.reason)
-            return self.safe_stop_reason
-        if isinstance(req, ClearSafeStop):
-            if self.safe_stop_reason is None:
-                return None
-            stale = self._stale_reason()
-            if stale:
-                raise ModeTransitionError(None, f"cannot clear the safe stop: {stale}")
-            self.safe_stop_reason = None
-            self._brake_failed.clear()      # the operator cleared the cause
-            self.base_cmd = BaseCommand(0.0, 0.0, True)
-            for j in range(self.n):   # bumpless: every held joint keeps the angle it has
-                self.q_hold[j] = self.q[j]
-                self._traj[j] = None
-            return None
-        raise ValueError(f"unknown request {req!r}")
+        stale = self._stale_reason()
+        if stale:
+            raise ModeTransitionError(None, f"cannot clear the safe stop: {stale}")
+        self.safe_stop_reason = None
+        self._brake_failed.clear()      # the operator cleared the cause
+        self.base_cmd = BaseCommand(0.0, 0.0, True)
+        for j in range(self.n):   # bumpless: every held joint keeps the angle it has
+            self.q_hold[j] = self.q[j]
+            self._traj[j] = None
+        return None
 
     def _hardware_call(self, name: str, what: str):
         fn = getattr(self.hw, name, None)
@@ -830,25 +844,23 @@ class ControlLoop:
         try:
             self._trip("control loop stopped")
             await self._keep_safe_requests(self.pacer.k)
-            await self.hw.write(self._commands(self.pacer.time))
+            self._update_references(self.pacer.time)
+            await self.hw.write(self._commands())
         except Exception as exc:
             self._record_error("exit", exc, consecutive=False)
 
-    # ----------------------------------------------------------- laws
-    def _commands(self, t: float | None = None) -> HardwareCommands:
-        t = self.pacer.time if t is None else t
-        n = self.n
-        q, qd = self.q, self.qd
+    # ----------------------------------------------------------- references and laws
+    def _update_references(self, t: float) -> None:
+        """The references at t: an active joint's from its trajectory (planned from where it is if it has
+        none), every other joint's its measurement (so one that becomes active starts from there), a
+        post-active joint's its held angle.  Before `_commands`, whenever a joint may be active."""
         modes = self.modes.modes
-        g = self.dyn.gravity(q)
-        tau = np.zeros(n)
-        cmds: list[JointCommand] = [None] * n  # type: ignore[list-item]
         safe = self.safe_stop_reason is not None
-        active = np.array([m == HostMode.ACTIVE for m in modes]) & (not safe)
+        q, qd = self.q, self.qd
+        active = np.array([m is HostMode.ACTIVE for m in modes]) & (not safe)
         self.q_ref[:] = np.where(active, self.q_ref, q)
         self.qd_ref[:] = np.where(active, self.qd_ref, qd)
         self.qdd_ref[:] = np.where(active, self.qdd_ref, 0.0)
-        # References of active joints.
         if active.any():
             sampled: dict[int, tuple] = {}
             for j in np.nonzero(active)[0]:
@@ -862,63 +874,44 @@ class ControlLoop:
                     sampled[key] = traj.sample(t)
                 p, v, a = sampled[key]
                 self.q_ref[j], self.qd_ref[j], self.qdd_ref[j] = p[col], v[col], a[col]
-            M = self.dyn.mass_matrix(q)
-            terms = self.active_law.compute(
-                q, qd, self.q_ref, self.qd_ref, self.qdd_ref, M,
-                lambda u: self.dyn.coriolis_times(q, qd, u), g, self.period, active=active,
-                tau_s=self.tau_meas, constraint_torque=self.constraint_torque)
-            tau = np.where(active, terms.tau, tau)
+        if not safe:
+            for j, m in enumerate(modes):
+                if m is HostMode.POST_ACTIVE:
+                    self.q_ref[j] = self.q_hold[j]
+
+    def _commands(self) -> HardwareCommands:
+        """This cycle's commands from the state and the references (`_update_references`): each mode's law
+        for its joints, then one command per joint as its mode says.  Plans nothing; the laws' own state
+        (adaptation, the passive trend's filter) is theirs."""
+        n = self.n
+        q, qd = self.q, self.qd
+        modes = self.modes.modes
+        safe = self.safe_stop_reason is not None
+        g = self.dyn.gravity(q)
+        tau = np.zeros(n)
+        active = np.array([m is HostMode.ACTIVE for m in modes]) & (not safe)
+        if active.any():
+            tau = self.active_law.torques(active, q, qd, self.q_ref, self.qd_ref, self.qdd_ref, g, self.tau_meas,
+                                          self.constraint_torque)
         hold = passive = tau
         if safe or HostMode.POST_ACTIVE in modes:
-            hold = post_active_law(q, qd, self._q_safe if safe else self.q_hold, self.kp, self.kd,
-                                   self.max_torque, g if self.cfg.post_active.gravity_ff or safe else None)
-        if HostMode.PASSIVE not in modes:
-            self._was_passive[:] = False
+            hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
+        if HostMode.PASSIVE in modes:
+            passive = self.passive_law.torques(np.array([m is HostMode.PASSIVE for m in modes]), qd, g, self.tau_meas)
         else:
-            pc = self.cfg.passive
-            passive = passive_law(qd, self.friction, pc, self.max_torque)
-            if pc.torque_trend:
-                # The sensor reads the torque the drive transmits; at rest that is g minus what pushes.
-                # Filtered: times trend_gain, the sensor's noise alone would swing the drive by
-                # most of the friction level from one cycle to the next, and the grasp feels it.
-                outside = g - self.tau_meas
-                self._outside = np.where(self._was_passive,
-                                         self._outside + self._outside_alpha * (outside - self._outside), outside)
-                self._was_passive = np.array([m is HostMode.PASSIVE for m in modes])
-                passive = passive + passive_trend_torque(qd, self._outside, self.friction, pc.kappa_c,
-                                                         pc.kappa_s, pc.v_eps, pc.trend_gain)
-            if pc.gravity_ff:
-                passive = passive + g
-            passive = np.clip(passive, -self.max_torque, self.max_torque)
-        brake_hold = self.cfg.post_active.brake
-        ql, qdl = q.tolist(), qd.tolist()
-        ref, vref = self.q_ref.tolist(), self.qd_ref.tolist()
-        taul, holdl, passl = tau.tolist(), hold.tolist(), passive.tolist()
-        qsafe, qhold = self._q_safe.tolist(), self.q_hold.tolist()
+            self.passive_law.idle()
+        ctx = _CommandInputs(tau.tolist(), hold.tolist(), passive.tolist(), q.tolist(), qd.tolist(),
+                             self.q_ref.tolist(), self.qd_ref.tolist(), self._q_safe.tolist(), self.q_hold.tolist(),
+                             self.cfg.post_active.brake, safe)
+        cmds: list[JointCommand] = []
         out = [0.0] * n
         for j in range(n):
             m = modes[j]
-            if m is HostMode.ACTIVE and not safe:
-                out[j] = taul[j]
-                cmds[j] = JointCommand(Mode.ACTIVE, taul[j], ref[j], vref[j])
-            elif safe and m in _HOLDABLE:
-                out[j] = holdl[j]
-                cmds[j] = JointCommand(m.module_mode, holdl[j], qsafe[j], 0.0, True)
-            elif m is HostMode.POST_ACTIVE:
-                out[j] = holdl[j]
-                cmds[j] = JointCommand(Mode.POST_ACTIVE, holdl[j], qhold[j], 0.0, brake_hold)
-                self.q_ref[j] = qhold[j]
-            elif m is HostMode.PASSIVE:
-                out[j] = passl[j]
-                cmds[j] = JointCommand(Mode.PASSIVE, passl[j], ql[j], qdl[j])
-            elif m is HostMode.BRAKED:
-                cmds[j] = JointCommand(Mode.BRAKED, 0.0, ql[j], 0.0, True)
-            elif m is HostMode.DISABLED:
-                cmds[j] = JointCommand(Mode.DISABLED, 0.0, ql[j], 0.0, safe)
-            else:   # FAULT / ESTOPPED: nothing to drive; keep the module's watchdog fed, brake asked
-                cmds[j] = JointCommand(Mode.DISABLED, 0.0, ql[j], 0.0, True)
-        tau = np.array(out)
-        self.tau_cmd = tau
+            build = _SAFE_COMMAND if safe and m in _HOLDABLE else _COMMAND[m]
+            cmd = build(j, m, ctx)
+            cmds.append(cmd)
+            out[j] = cmd.torque
+        self.tau_cmd = np.array(out)
         base = BaseCommand(0.0, 0.0, True) if safe else self.base_cmd
         return HardwareCommands(cmds, base)
 
@@ -945,4 +938,51 @@ class ControlLoop:
 
 _DEFERRED = object()
 _HOLDABLE = (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)
+
+_HANDLERS: dict[type, Callable] = {
+    SwitchModes: ControlLoop._on_switch_modes, MoveJoints: ControlLoop._on_move_joints,
+    SetBaseVelocity: ControlLoop._on_set_base_velocity, SetConstraintTorque: ControlLoop._on_set_constraint_torque,
+    RunController: ControlLoop._on_run_controller, After: ControlLoop._on_after,
+    CancelController: ControlLoop._on_cancel_controller, Gripper: ControlLoop._on_gripper,
+    ResetFaults: ControlLoop._on_reset_faults, SafeStop: ControlLoop._on_safe_stop,
+    ClearSafeStop: ControlLoop._on_clear_safe_stop,
+}
+
+
+@dataclass(slots=True)
+class _CommandInputs:
+    """One cycle's per-joint values (plain floats: five joints are cheaper in Python than in numpy)."""
+
+    tau: list[float]        # the active law's torques
+    hold: list[float]       # the hold law's (post-active, or the safe stop's hold)
+    passive: list[float]    # the passive law's
+    q: list[float]
+    qd: list[float]
+    q_ref: list[float]
+    qd_ref: list[float]
+    q_safe: list[float]
+    q_hold: list[float]
+    brake_hold: bool        # post-active holds with the brake (cfg.post_active.brake)
+    safe: bool
+
+
+# The command each host mode sends its module: (joint, mode, inputs) -> JointCommand.
+# FAULT / ESTOPPED: nothing to drive; the module's watchdog is kept fed and the brake asked.
+_COMMAND: dict[HostMode, Callable[[int, HostMode, _CommandInputs], JointCommand]] = {
+    HostMode.ACTIVE: lambda j, m, c: JointCommand(Mode.ACTIVE, c.tau[j], c.q_ref[j], c.qd_ref[j]),
+    HostMode.POST_ACTIVE: lambda j, m, c: JointCommand(Mode.POST_ACTIVE, c.hold[j], c.q_hold[j], 0.0, c.brake_hold),
+    HostMode.PASSIVE: lambda j, m, c: JointCommand(Mode.PASSIVE, c.passive[j], c.q[j], c.qd[j]),
+    HostMode.BRAKED: lambda j, m, c: JointCommand(Mode.BRAKED, 0.0, c.q[j], 0.0, True),
+    HostMode.DISABLED: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, c.safe),
+    HostMode.FAULT: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, True),
+    HostMode.ESTOPPED: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, True),
+}
+
+
+def _safe_command(j: int, m: HostMode, c: _CommandInputs) -> JointCommand:
+    """A safe stop: a joint that was driven is held where the stop found it, in its own mode, brake asked."""
+    return JointCommand(m.module_mode, c.hold[j], c.q_safe[j], 0.0, True)
+
+
+_SAFE_COMMAND = _safe_command
 _BRAKED = (HostMode.BRAKED, HostMode.DISABLED)
