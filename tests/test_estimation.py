@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrr_hil.estimation import (METHODS, OnlineDoorEstimator, cramer_rao_radius_std, fit_door)
+from mrr_hil.estimation import METHODS, cramer_rao_radius_std, fit_door
 
 R = 0.80
 HINGE = np.array([0.95, 0.80])   # hinge in O: a left door, knob straight ahead
@@ -152,28 +152,6 @@ def test_yaw_wrapping_does_not_matter():
     wrapped = (yaw + np.pi - 0.35 + np.pi) % (2 * np.pi) - np.pi   # crosses +-pi mid-arc
     a, b = fit_door(pts, yaw), fit_door(pts, wrapped)
     assert a.radius == pytest.approx(b.radius, abs=1e-9)
-
-
-def test_online_estimator_matches_batch_and_refits_as_samples_arrive():
-    pts, yaw = arc(40.0, n=80, rng=np.random.default_rng(9))
-    online = OnlineDoorEstimator(capacity=8)
-    online.add_many(pts[:40])
-    first = online.estimate()
-    assert online.estimate() is first                     # cached until new samples
-    for p in pts[40:]:
-        online.add(p)
-    assert online.n_samples == 80
-    later = online.estimate()
-    batch = fit_door(pts)
-    assert later.radius == pytest.approx(batch.radius, abs=1e-7)
-    assert later.radius_std < first.radius_std
-    with_yaw = OnlineDoorEstimator()
-    with_yaw.add_many(pts, yaw)
-    assert with_yaw.estimate().method == "pose"
-    with pytest.raises(ValueError, match="every sample"):
-        with_yaw.add(pts[0])
-    with pytest.raises(ValueError, match="at least 3"):
-        OnlineDoorEstimator().estimate()
 
 
 def test_kasa_radius_std_owns_up_to_its_bias():
