@@ -10,9 +10,27 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mrr_hil.tasks import TaskError
+from mrr_hil.service import Conflict, NotFound, NotReady
+from mrr_hil.tasks import IdempotencyConflict, TaskBusy, TaskError, TaskFinished, TaskNotFound
 
 log = logging.getLogger("api")
+
+# The HTTP status of each refusal of the service's (mrr_hil says what went wrong, the API how that
+# reads over HTTP); a refusal answers with its nearest class' here.
+STATUS_CODES: dict[type[TaskError], int] = {
+    TaskError: 400,                  # a request the service cannot carry out as given (an invalid fault)
+    TaskBusy: 409,
+    TaskFinished: 409,
+    Conflict: 409,
+    TaskNotFound: 404,
+    NotFound: 404,
+    IdempotencyConflict: 422,
+    NotReady: 503,
+}
+
+
+def status_code(exc: TaskError) -> int:
+    return next(STATUS_CODES[c] for c in type(exc).__mro__ if c in STATUS_CODES)
 
 
 class ApiError(Exception):
@@ -28,10 +46,9 @@ def error_response(status: int, error: str, detail: Any, headers: dict[str, str]
                         status_code=status, headers=headers)
 
 
-async def send_error(exc: Exception, scope, receive, send) -> None:
+async def send_error(exc: ApiError | TaskError, scope, receive, send) -> None:
     """Answer an ApiError or a TaskError from plain ASGI code (the routes' handlers do it for routes)."""
-    headers = getattr(exc, "headers", None)
-    await error_response(exc.status_code, exc.error, exc.detail, headers, **exc.extra)(scope, receive, send)
+    await _error_response(exc)(scope, receive, send)
 
 
 async def send_json(send, data: bytes, status: int = 200) -> None:
@@ -39,6 +56,12 @@ async def send_json(send, data: bytes, status: int = 200) -> None:
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]})
     await send({"type": "http.response.body", "body": data})
+
+
+def _error_response(exc: ApiError | TaskError) -> JSONResponse:
+    if isinstance(exc, ApiError):
+        return error_response(exc.status_code, exc.error, exc.detail, exc.headers, **exc.extra)
+    return error_response(status_code(exc), exc.error, exc.detail, **exc.extra)
 
 
 def _validation_detail(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -54,12 +77,9 @@ def _validation_detail(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
-    async def _api_error(request: Request, exc: ApiError):
-        return error_response(exc.status_code, exc.error, exc.detail, exc.headers, **exc.extra)
-
     @app.exception_handler(TaskError)
-    async def _task_error(request: Request, exc: TaskError):
-        return error_response(exc.status_code, exc.error, exc.detail, **exc.extra)
+    async def _refused(request: Request, exc: ApiError | TaskError):
+        return _error_response(exc)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

@@ -37,21 +37,22 @@ log = logging.getLogger("mrr_hil.service")
 
 
 class ServiceError(TaskError):
-    """A refusal by the service (status code, error, actionable detail)."""
+    """A refusal by the service (error, actionable detail): a request it cannot carry out as asked."""
 
 
 class Conflict(ServiceError):
-    status_code = 409
+    """Not in the robot's or the service's present state (a real robot, the e-stop latched, ...)."""
+
     error = "conflict"
 
 
 class NotFound(ServiceError):
-    status_code = 404
     error = "not found"
 
 
 class NotReady(ServiceError):
-    status_code = 503
+    """The service is starting, stopping or rebuilding the emulated robot."""
+
     error = "service not ready"
 
 

@@ -32,9 +32,10 @@ log = logging.getLogger("mrr_hil.tasks")
 
 
 class TaskError(Exception):
-    """A refusal the API turns into an HTTP error: status, a short error, an actionable detail."""
+    """A request refused: a short, stable `error`, an actionable `detail`, and `extra` fields for the
+    answer (the task it is about).  Which HTTP status each type answers with is the API's business
+    (api/errors.py)."""
 
-    status_code = 400
     error = "task error"
 
     def __init__(self, detail: str, error: str | None = None, **extra: Any):
@@ -46,22 +47,18 @@ class TaskError(Exception):
 
 
 class TaskBusy(TaskError):
-    status_code = 409
     error = "a motion task is already running"
 
 
 class IdempotencyConflict(TaskError):
-    status_code = 422
     error = "Idempotency-Key reused with a different request"
 
 
 class TaskNotFound(TaskError):
-    status_code = 404
     error = "no such task"
 
 
 class TaskFinished(TaskError):
-    status_code = 409
     error = "the task has already finished"
 
 

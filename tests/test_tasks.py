@@ -139,7 +139,7 @@ def test_idempotency(store):
         assert created and not created2 and again["id"] == t.id
         with pytest.raises(IdempotencyConflict) as e:
             m.submit("open-door", {"side": "right"}, forever, "key-1")
-        assert e.value.status_code == 422 and t.id in e.value.detail
+        assert t.id in e.value.detail and e.value.extra["task_id"] == t.id
         m.cancel(t.id)
         await m.wait_idle(5)
         # after it ended, the same key still answers with the same (finished) task
