@@ -6,9 +6,10 @@ from typing import Any, Literal
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic.json_schema import SkipJsonSchema
 
+from mrr_hil.door_task import OpenDoorRecord
 from mrr_hil.sequence import OpenDoorRequest
-from mrr_hil.task_status import TaskStatus
 
 __all__ = ["OpenDoorRequest", "ErrorBody", "FieldError", "ValidationErrorBody", "TaskView", "TaskList", "JointView",
            "JointModeBody", "EstopBody", "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES", "ERROR", "NOT_READY",
@@ -66,7 +67,8 @@ def invalid_or(what: str) -> dict[str, Any]:
             "description": f"the request does not match its schema (ValidationErrorBody), or {what} (ErrorBody)"}
 
 
-class TaskView(BaseModel):
+# The record's fields are declared in mrr_hil/task_model.py and, the open-door task's own, mrr_hil/door_task.py.
+class TaskView(OpenDoorRecord):
     """A task and its record."""
 
     model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
@@ -75,27 +77,9 @@ class TaskView(BaseModel):
         "estimate": {"radius_m": 0.78, "base_x_m": 0.41, "base_y_m": -0.66, "knob_height_m": 0.95},
         "errors": [], "created_at": 1765590000.1, "started_at": 1765590000.1, "finished_at": None}]})
 
-    id: str
-    kind: str
-    status: TaskStatus
-    phase: str | None = None
-    progress: float = 0.0
-    door_angle_deg: float | None = None
-    estimate: dict[str, Any] | None = None
-    message: str | None = None
-    request: dict[str, Any]
-    result: dict[str, Any] | None = None
-    errors: list[dict[str, Any]] = []
-    phases: list[dict[str, Any]] = []
-    idempotency_key: str | None = None
-    can_log: str | None = Field(None, description="the task's CAN log (python-can ASC/BLF; replay with "
-                                "`python -m can.player`)")
-    telemetry_file: str | None = Field(None, description="joint states sampled during the task (JSONL)")
+    # the record store's alone (TaskRecord.PRIVATE_FIELDS): neither in the schema nor in a body
+    request_hash: SkipJsonSchema[str | None] = Field(None, exclude=True)
     recording_url: str | None = Field(None, description="the task's MCAP recording (Foxglove), once it has one")
-    created_at: float
-    started_at: float | None = None
-    finished_at: float | None = None
-    updated_at: float | None = None
     url: str
 
 

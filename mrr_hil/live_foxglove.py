@@ -30,6 +30,7 @@ import foxglove
 from foxglove.channels import FrameTransformsChannel
 from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
 
+from mrr_hil.door_task import OpenDoorRecord
 from mrr_hil.foxglove_channels import RobotChannels
 from mrr_hil.mcap_recording import codec_and_names
 from mrr_hil.urdf import joint_transforms
@@ -171,11 +172,11 @@ class LiveFoxglove:
                 self._task = (None, None)
             return
         a = self.service.tasks.active
-        estimate = a.estimate if a is not None and a.id == task["id"] else None
+        estimate = a.estimate if isinstance(a, OpenDoorRecord) and a.id == task["id"] else None
         if task["id"] != self._task[0]:
             ch.log_line(now, f"task {task['id']} started")
         if task["phase"] != self._task[1] or estimate is not None:
-            ch.task_progress(now, task["phase"], task["progress"], task["door_angle_deg"], estimate)
+            ch.task_progress(now, task["phase"], task["progress"], task.get("door_angle_deg"), estimate)
         self._task = (task["id"], task["phase"])
         if task["phase"] == "estimate" and s.get("base") and (self._estimation_start is None or
                                                                self._estimation_start[0] != task["id"]):
@@ -199,7 +200,8 @@ class LiveFoxglove:
 
     def _door_transforms(self, stamp: Timestamp, s: dict[str, Any]) -> list[FrameTransform]:
         a = self.service.tasks.active
-        if a is None or not a.estimate or self._estimation_start is None or self._estimation_start[0] != a.id:
+        if (not isinstance(a, OpenDoorRecord) or not a.estimate or self._estimation_start is None
+                or self._estimation_start[0] != a.id):
             return []
         e = a.estimate
         x0, y0, yaw0 = self._estimation_start[1]

@@ -1,6 +1,6 @@
 """Task records: one SQLite database (WAL) plus, per task, a CAN log and a telemetry file.
 
-    <data_dir>/records.sqlite3           every task: request, status, phases, result, estimate, errors
+    <data_dir>/records.sqlite3           every task's record (mrr_hil/task_model.py), a row each
     <data_dir>/tasks/<id>/can.asc        every frame sent or received during the task (python-can ASC or BLF;
                                          replay with `python -m can.player <file>`)
     <data_dir>/tasks/<id>/telemetry.jsonl  joint states and task progress, sampled at a modest rate
@@ -14,53 +14,29 @@ Nothing here runs on the control loop's thread except the CAN tap, which only ap
 """
 from __future__ import annotations
 
+import enum
 import json
 import math
 import queue
 import sqlite3
 import threading
 import time
+import types
+import typing
 from pathlib import Path
 from typing import Any, Callable, Iterable, Protocol
 
 import can
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
 
+from mrr_hil.task_model import Column, TaskRecord
 from mrr_hil.task_status import TaskStatus
 
 _UNFINISHED = tuple(s.value for s in TaskStatus if not s.terminal)
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS tasks (
-    id              TEXT PRIMARY KEY,
-    kind            TEXT NOT NULL,
-    status          TEXT NOT NULL,
-    phase           TEXT,
-    progress        REAL NOT NULL DEFAULT 0,
-    door_angle_deg  REAL,
-    message         TEXT,
-    request         TEXT NOT NULL,          -- JSON
-    estimate        TEXT,                   -- JSON
-    result          TEXT,                   -- JSON
-    errors          TEXT NOT NULL DEFAULT '[]',   -- JSON list of {"phase", "error", "detail", "at"}
-    phases          TEXT NOT NULL DEFAULT '[]',   -- JSON list of {"phase", "started_at", "ended_at", "message"}
-    idempotency_key TEXT UNIQUE,
-    request_hash    TEXT,
-    can_log         TEXT,
-    telemetry_file  TEXT,
-    created_at      REAL NOT NULL,
-    started_at      REAL,
-    finished_at     REAL,
-    updated_at      REAL NOT NULL
-);
-CREATE INDEX IF NOT EXISTS tasks_created ON tasks(created_at);
-"""
-
 MCAP_NAME = "recording.mcap"      # a task's MCAP file in its directory (written by mrr_hil/mcap_recording.py)
-
-JSON_FIELDS = ("request", "estimate", "result", "errors", "phases")
-FIELDS = ("id", "kind", "status", "phase", "progress", "door_angle_deg", "message", "request", "estimate", "result",
-          "errors", "phases", "idempotency_key", "request_hash", "can_log", "telemetry_file", "created_at",
-          "started_at", "finished_at", "updated_at")
 
 
 def _json_default(o: Any) -> Any:
@@ -92,10 +68,62 @@ def dumps(o: Any) -> str:
     return json.dumps(_clean(o), default=_json_default, separators=(",", ":"))
 
 
-class RecordStore:
-    """The SQLite store of task records; thread-safe (one connection behind a lock)."""
+# The table's columns are the records' fields -------------------------------------------------
+def _unoptional(annotation: Any) -> tuple[Any, bool]:
+    """(the type, whether None is allowed) of `X | None`, `Optional[X]` or `X`."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(args) == 1 and len(args) < len(typing.get_args(annotation)):
+            return args[0], True
+    return annotation, False
 
-    def __init__(self, data_dir: Path | str):
+
+def _is_json(annotation: Any) -> bool:
+    """Stored as JSON text: containers and models (a column holds a scalar)."""
+    t, _ = _unoptional(annotation)
+    t = typing.get_origin(t) or t
+    return t in (dict, list) or (isinstance(t, type) and issubclass(t, BaseModel))
+
+
+def _column_sql(name: str, info: FieldInfo) -> str:
+    t, nullable = _unoptional(info.annotation)
+    if _is_json(info.annotation) or t is str or (isinstance(t, type) and issubclass(t, (str, enum.Enum))):
+        sql = "TEXT"
+    elif t is float:
+        sql = "REAL"
+    elif t in (int, bool):
+        sql = "INTEGER"
+    else:
+        raise TypeError(f"task record field {name}: no SQLite column for {info.annotation!r}")
+    parts = [name, sql, *(m.constraint for m in info.metadata if isinstance(m, Column))]
+    if not nullable:
+        parts.append("NOT NULL")
+    default = info.default
+    if default is not PydanticUndefined and default is not None:
+        value = dumps(default) if _is_json(info.annotation) else _scalar(default)
+        parts.append("DEFAULT " + ("'%s'" % value.replace("'", "''") if isinstance(value, str) else str(value)))
+    return " ".join(parts)
+
+
+def _scalar(v: Any) -> Any:
+    return v.value if isinstance(v, enum.Enum) else v
+
+
+class RecordStore:
+    """The SQLite store of task records; thread-safe (one connection behind a lock).
+
+    One table, one row per task; its columns are the fields of TaskRecord and of the `kinds` (their
+    subclasses, mrr_hil/task_model.py): containers as JSON text.  A field the table lacks (a store
+    written by an older version) is added as a column when the store opens; a row reads back as its
+    kind's record (TaskRecord for a kind not given)."""
+
+    def __init__(self, data_dir: Path | str, kinds: Iterable[type[TaskRecord]] = ()):
+        self.kinds: dict[str, type[TaskRecord]] = {k.KIND: k for k in kinds}
+        self.fields: dict[str, FieldInfo] = dict(TaskRecord.model_fields)
+        for k in self.kinds.values():
+            for name, info in k.model_fields.items():
+                self.fields.setdefault(name, info)
+        self._json = frozenset(n for n, f in self.fields.items() if _is_json(f.annotation))
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.tasks_dir = self.data_dir / "tasks"
@@ -109,7 +137,19 @@ class RecordStore:
             raise RuntimeError(f"{self.path}: SQLite refused WAL mode (got {mode}); is the data dir on a "
                                "network file system?")
         self._db.execute("PRAGMA synchronous=FULL")
-        self._db.executescript(SCHEMA)
+        self._create_table()
+
+    def _create_table(self) -> None:
+        columns = {n: _column_sql(n, f) for n, f in self.fields.items()}
+        self._db.execute("CREATE TABLE IF NOT EXISTS tasks (%s)" % ", ".join(columns.values()))
+        self._db.execute("CREATE INDEX IF NOT EXISTS tasks_created ON tasks(created_at)")
+        have = {r["name"] for r in self._db.execute("PRAGMA table_info(tasks)")}
+        for name in columns.keys() - have:
+            try:
+                self._db.execute(f"ALTER TABLE tasks ADD COLUMN {columns[name]}")
+            except sqlite3.OperationalError as exc:
+                raise RuntimeError(f"{self.path}: the task records have no column {name} and SQLite cannot add "
+                                   f"it ({exc}); give the field a default or allow None") from exc
 
     def close(self) -> None:
         with self._lock:
@@ -121,9 +161,8 @@ class RecordStore:
         return d
 
     # Writing (each call one transaction) -----------------------------------------
-    def insert(self, rec: dict[str, Any]) -> None:
-        row = self._encode(rec)
-        row.setdefault("updated_at", time.time())
+    def insert(self, rec: TaskRecord) -> None:
+        row = self._encode(rec.model_dump())
         cols = ", ".join(row)
         marks = ", ".join("?" for _ in row)
         with self._lock:
@@ -157,17 +196,17 @@ class RecordStore:
         return [r["id"] for r in rows]
 
     # Reading ---------------------------------------------------------------------
-    def get(self, task_id: str) -> dict[str, Any] | None:
+    def get(self, task_id: str) -> TaskRecord | None:
         with self._lock:
             r = self._db.execute("SELECT * FROM tasks WHERE id = ?", (task_id,)).fetchone()
         return self._decode(r) if r else None
 
-    def by_idempotency_key(self, key: str) -> dict[str, Any] | None:
+    def by_idempotency_key(self, key: str) -> TaskRecord | None:
         with self._lock:
             r = self._db.execute("SELECT * FROM tasks WHERE idempotency_key = ?", (key,)).fetchone()
         return self._decode(r) if r else None
 
-    def list(self, limit: int = 50, status: str | None = None) -> list[dict[str, Any]]:
+    def list(self, limit: int = 50, status: str | None = None) -> list[TaskRecord]:
         q = "SELECT * FROM tasks"
         args: tuple = ()
         if status:
@@ -183,22 +222,20 @@ class RecordStore:
             rows = self._db.execute("SELECT status, COUNT(*) FROM tasks GROUP BY status").fetchall()
         return {r[0]: r[1] for r in rows}
 
-    @staticmethod
-    def _encode(rec: dict[str, Any]) -> dict[str, Any]:
+    def _encode(self, rec: dict[str, Any]) -> dict[str, Any]:
         out = {}
         for k, v in rec.items():
-            if k not in FIELDS:
+            if k not in self.fields:
                 raise KeyError(f"no such task record field {k!r}")
-            out[k] = dumps(v) if k in JSON_FIELDS and v is not None else v
+            out[k] = dumps(v) if k in self._json and v is not None else _scalar(v)
         return out
 
-    @staticmethod
-    def _decode(r: sqlite3.Row) -> dict[str, Any]:
+    def _decode(self, r: sqlite3.Row) -> TaskRecord:
         d = dict(r)
-        for k in JSON_FIELDS:
+        for k in self._json:
             if d.get(k) is not None:
                 d[k] = json.loads(d[k])
-        return d
+        return self.kinds.get(d["kind"], TaskRecord).model_validate(d)
 
 
 YIELD_EVERY = 16       # frames the recorder's thread handles between two hand-overs of the GIL
@@ -257,7 +294,8 @@ class TaskRecorder:
 
     # Task events, from any thread (a queue put each) ---------------------------------
     def progress(self, fields: dict[str, Any]) -> None:
-        """A progress report (phase, progress, door_angle_deg, estimate, message)."""
+        """A progress report (phase, progress, message and the task kind's own fields: the door task's
+        door_angle_deg and estimate)."""
         if self.sinks:
             self._events.put(("progress", time.time(), fields))
 

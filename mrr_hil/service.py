@@ -16,7 +16,7 @@ import secrets
 import stat
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
@@ -30,7 +30,9 @@ from mrr_hil.records import RecordStore, TaskRecorder, _clean
 from mrr_hil import __version__
 from mrr_hil.settings import ServiceSettings
 from mrr_hil.system import EstopStamp, NoSimulator, System
-from mrr_hil.tasks import Task, TaskBusy, TaskError, TaskManager, TaskStatus
+from mrr_hil.door_task import OpenDoorRecord, run_open_door
+from mrr_hil.task_model import TaskRecord
+from mrr_hil.tasks import Outcome, ProgressReport, TaskBusy, TaskError, TaskManager, TaskStatus
 from mrr_hil.telemetry_frame import telemetry_frame
 
 log = logging.getLogger("mrr_hil.service")
@@ -109,7 +111,7 @@ class Service:
     def __init__(self, settings: ServiceSettings | None = None, system: System | None = None):
         self.settings = s = settings or ServiceSettings()
         self.data_dir = Path(s.data_dir)
-        self.store = RecordStore(self.data_dir)
+        self.store = RecordStore(self.data_dir, kinds=(OpenDoorRecord,))
         self.token = resolve_token(s)
         self.tasks = TaskManager(self.store, self._make_recorder, timeout_s=s.task_timeout_s)
         self.system: System | None = system
@@ -246,11 +248,12 @@ class Service:
 
     # Tasks ------------------------------------------------------------------------
     def submit_open_door(self, request: dict[str, Any], idempotency_key: str | None) -> tuple[dict[str, Any], bool]:
+        """Start an opening; returns (the task's view, created)."""
         sys_ = self._sys()
         # An idempotent retry is answered even while the robot is stopped or busy.
         if idempotency_key is not None and self.store.by_idempotency_key(idempotency_key) is not None:
-            task, created = self.tasks.submit("open-door", request, self._open_door, idempotency_key)
-            return (task if isinstance(task, dict) else self.tasks.view(task)), created
+            task, created = self.tasks.submit(OpenDoorRecord, request, self._open_door, idempotency_key)
+            return self.tasks.view(task), created
         if sys_.estop_latched:
             raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); make the robot safe, then "
                            "POST /estop/reset", error="e-stop latched")
@@ -260,23 +263,21 @@ class Service:
                            "clears it once the cause is gone", error="safe-stopped")
         if self._manual_ops:
             raise TaskBusy("a joint mode change is in progress; retry when it is done")
-        task, created = self.tasks.submit("open-door", request, self._open_door, idempotency_key)
-        return (task if isinstance(task, dict) else self.tasks.view(task)), created
+        task, created = self.tasks.submit(OpenDoorRecord, request, self._open_door, idempotency_key)
+        return self.tasks.view(task), created
 
-    async def _open_door(self, task: Task, on_progress) -> Any:
-        from mrr_hil.sequence import OpenDoorRequest, open_door
-        req = OpenDoorRequest.model_validate(task.request)
+    async def _open_door(self, task: OpenDoorRecord, report: Callable[[ProgressReport], None]) -> Outcome:
         sys_ = self._sys()
         st = sys_.loop.stats
         c0, o0, m0, w0 = st.cycles, st.overruns, st.missed, time.monotonic()
         try:
-            return await open_door(sys_, req, on_progress)
+            return await run_open_door(sys_, task, report)
         finally:
             # The loop's timing over this task's cycles alone, and the simulator's truth (GET /health).
             self.last_task = {"id": task.id, "loop": _loop_window(st, c0, o0, m0, time.monotonic() - w0),
                               "robot": await asyncio.to_thread(sys_.robot_status)}
 
-    def _make_recorder(self, task: Task) -> TaskRecorder:
+    def _make_recorder(self, task: TaskRecord) -> TaskRecorder:
         sys_ = self._sys()
         d = self.store.task_dir(task.id)
         sinks = []
@@ -520,7 +521,7 @@ class Service:
         return generate_latest(self.metrics_registry)
 
     # Telemetry ------------------------------------------------------------------------
-    def telemetry_frame(self, task: Task | None = None) -> dict[str, Any]:
+    def telemetry_frame(self, task: TaskRecord | None = None) -> dict[str, Any]:
         return telemetry_frame(self._sys(), task if task is not None else self.tasks.active)
 
 

@@ -6,13 +6,14 @@ import time
 from typing import Any
 
 from mrr_hil.records import _clean
+from mrr_hil.task_model import TaskRecord
 
 
-def telemetry_frame(system: Any, task: Any | None = None) -> dict[str, Any]:
-    """The loop's latest snapshot of `system` (mrr_hil.system.System) and `task`'s progress (or None)."""
+def telemetry_frame(system: Any, task: TaskRecord | None = None) -> dict[str, Any]:
+    """The loop's latest snapshot of `system` (mrr_hil.system.System) and `task`'s progress (its
+    LIVE_FIELDS), or None."""
     snap = system.loop.snapshot()
     b = snap.base
-    a = task
     return _clean({
         "t": time.time(), "cycle": snap.cycle, "loop_time": snap.time,
         "joints": [{"id": i + 1, "mode": snap.modes[i].value, "q": snap.q[i], "qd": snap.qd[i],
@@ -21,6 +22,5 @@ def telemetry_frame(system: Any, task: Any | None = None) -> dict[str, Any]:
                                         "speed_cmd": snap.base_command.speed,
                                         "yaw_rate_cmd": snap.base_command.yaw_rate},
         "safe_stopped": snap.safe_stopped, "estop": system.estop_latched,
-        "task": None if a is None else {"id": a.id, "status": a.status.value, "phase": a.phase,
-                                        "progress": a.progress, "door_angle_deg": a.door_angle_deg},
+        "task": None if task is None else task.live(),
     })

@@ -2,28 +2,25 @@
 from __future__ import annotations
 
 import asyncio
-from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import pytest
 
 from mrr_hil.records import RecordStore
+from mrr_hil.task_model import TaskRecord
 from mrr_hil.task_status import TERMINAL, TRANSITIONS, TaskStatus
-from mrr_hil.tasks import IdempotencyConflict, IllegalTransition, Task, TaskBusy, TaskFinished, TaskManager, TaskNotFound
+from mrr_hil.tasks import (IdempotencyConflict, IllegalTransition, Outcome, ProgressReport as P, TaskBusy,
+                           TaskFailure, TaskFinished, TaskManager, TaskNotFound)
 
 
-@dataclass
-class P:                     # the sequence's Progress, as far as the manager cares
-    phase: str
-    progress: float
+class Opening(TaskRecord):   # a kind with fields of its own, as the door task's record has
+    KIND: ClassVar[str] = "open-door"
     door_angle_deg: float | None = None
-    estimate: dict | None = None
-    message: str = ""
+    estimate: dict[str, Any] | None = None
 
 
-class Boom(Exception):
-    def __init__(self, phase, reason):
-        super().__init__(reason)
-        self.phase, self.reason = phase, reason
+def door(angle=None, estimate=None):
+    return {"door_angle_deg": angle, "estimate": estimate}
 
 
 def run(coro):
@@ -32,16 +29,16 @@ def run(coro):
 
 @pytest.fixture
 def store(tmp_path):
-    s = RecordStore(tmp_path)
+    s = RecordStore(tmp_path, kinds=(Opening,))
     yield s
     s.close()
 
 
 async def succeed(task, on_progress):
     for i, ph in enumerate(("prepare", "approach", "pull")):
-        on_progress(P(ph, i / 3, door_angle_deg=10.0 * i, estimate={"radius_m": 0.8} if i else None))
+        on_progress(P(ph, i / 3, "", door(10.0 * i, {"radius_m": 0.8} if i else None)))
         await asyncio.sleep(0.01)
-    return {"success": True, "final_door_angle_deg": 90.0, "estimate": {"radius_m": 0.8}}
+    return Outcome(True, {"success": True}, door(90.0, {"radius_m": 0.8}))
 
 
 async def forever(task, on_progress):
@@ -49,13 +46,23 @@ async def forever(task, on_progress):
     try:
         await asyncio.sleep(60)
     except asyncio.CancelledError:
-        on_progress(P("safe-stop", 0.1, message="robot made safe"))
+        on_progress(P("safe-stop", 0.1, "robot made safe"))
         raise
 
 
 async def fail(task, on_progress):
     on_progress(P("set-j2", 0.3))
-    raise Boom("set-j2", "J2 not reached within 10 s")
+    raise TaskFailure("J2 not reached within 10 s", phase="set-j2", error="sequence failed")
+
+
+async def not_opened(task, on_progress):
+    on_progress(P("pull", 0.8, fields=door(60.0)))
+    return Outcome(False, {"success": False}, door(61.0), reason="door at 61.0 deg (stalled)")
+
+
+async def bug(task, on_progress):
+    on_progress(P("plan", 0.4))
+    raise ZeroDivisionError("division by zero")
 
 
 def test_transition_table():
@@ -64,7 +71,7 @@ def test_transition_table():
         assert not TRANSITIONS[s] and s.terminal
     m = TaskManager.__new__(TaskManager)
     m.store, m._lock = None, __import__("threading").Lock()
-    t = Task("x", "k", {}, status=TaskStatus.SUCCEEDED)
+    t = TaskRecord(id="x", kind="k", request={}, status=TaskStatus.SUCCEEDED, created_at=0.0)
     with pytest.raises(IllegalTransition):
         m._transition(t, TaskStatus.RUNNING)
 
@@ -72,36 +79,60 @@ def test_transition_table():
 def test_success_records_phases_and_result(store):
     async def main():
         m = TaskManager(store)
-        t, created = m.submit("open-door", {"side": "left"}, succeed)
-        assert created and m.active is t
+        t, created = m.submit(Opening, {"side": "left"}, succeed)
+        assert created and m.active is t and isinstance(t, Opening)
         with pytest.raises(TaskBusy) as e:
-            m.submit("open-door", {"side": "right"}, succeed)
+            m.submit(Opening, {"side": "right"}, succeed)
         assert t.id in e.value.detail and e.value.extra["task_id"] == t.id
         await m.wait_idle(5)
         return t.id
     tid = run(main())
     rec = store.get(tid)
-    assert rec["status"] == "succeeded" and rec["progress"] == 1.0 and rec["door_angle_deg"] == 90.0
-    assert [p["phase"] for p in rec["phases"]] == ["prepare", "approach", "pull"]
-    assert all(p["ended_at"] is not None for p in rec["phases"])
-    assert rec["estimate"] == {"radius_m": 0.8} and rec["result"]["success"] is True
+    assert isinstance(rec, Opening)
+    assert rec.status is TaskStatus.SUCCEEDED and rec.progress == 1.0 and rec.door_angle_deg == 90.0
+    assert [p["phase"] for p in rec.phases] == ["prepare", "approach", "pull"]
+    assert all(p["ended_at"] is not None for p in rec.phases)
+    assert rec.estimate == {"radius_m": 0.8} and rec.result["success"] is True
 
 
 def test_failure_keeps_phase_and_reason(store):
     async def main():
         m = TaskManager(store)
-        t, _ = m.submit("open-door", {}, fail)
+        t, _ = m.submit(Opening, {}, fail)
+        await m.wait_idle(5)
+        return m.get(t.id)
+    t = run(main())
+    assert t["status"] == "failed" and t["message"] == "J2 not reached within 10 s"
+    assert t["errors"][-1] == {"phase": "set-j2", "error": "sequence failed", "detail": "J2 not reached within 10 s",
+                               "at": t["errors"][-1]["at"]}
+
+
+def test_an_outcome_short_of_success_fails_the_task_and_keeps_its_fields(store):
+    async def main():
+        m = TaskManager(store)
+        t, _ = m.submit(Opening, {}, not_opened)
+        await m.wait_idle(5)
+        return m.get(t.id)
+    t = run(main())
+    assert t["status"] == "failed" and t["door_angle_deg"] == 61.0 and t["result"] == {"success": False}
+    assert t["errors"][-1]["error"] == "task did not succeed" and "stalled" in t["errors"][-1]["detail"]
+
+
+def test_an_unexpected_exception_fails_the_task_with_its_type(store):
+    async def main():
+        m = TaskManager(store)
+        t, _ = m.submit(Opening, {}, bug)
         await m.wait_idle(5)
         return m.get(t.id)
     t = run(main())
     assert t["status"] == "failed"
-    assert t["errors"][-1]["phase"] == "set-j2" and "10 s" in t["errors"][-1]["detail"]
+    assert t["errors"][-1]["error"] == "ZeroDivisionError" and t["errors"][-1]["phase"] == "plan"
 
 
 def test_cancel_and_abort(store):
     async def main():
         m = TaskManager(store)
-        t, _ = m.submit("open-door", {}, forever)
+        t, _ = m.submit(Opening, {}, forever)
         await asyncio.sleep(0.05)
         m.cancel(t.id)
         await m.wait_idle(5)
@@ -109,7 +140,7 @@ def test_cancel_and_abort(store):
             m.cancel(t.id)
         with pytest.raises(TaskNotFound):
             m.cancel("nope")
-        t2, _ = m.submit("open-door", {}, forever)
+        t2, _ = m.submit(Opening, {}, forever)
         await asyncio.sleep(0.05)
         assert m.abort_active("e-stop: operator") == t2.id
         await m.wait_idle(5)
@@ -122,54 +153,86 @@ def test_cancel_and_abort(store):
 def test_cancel_before_the_runner_started(store):
     async def main():
         m = TaskManager(store)
-        t, _ = m.submit("open-door", {}, forever)
+        t, _ = m.submit(Opening, {}, forever)
         m.cancel(t.id)                    # before the event loop ran the task's first step
         await m.wait_idle(5)
         await asyncio.sleep(0)
         return m, t.id
     m, tid = run(main())
-    assert store.get(tid)["status"] == "cancelled" and m.active is None
+    assert store.get(tid).status is TaskStatus.CANCELLED and m.active is None
 
 
 def test_idempotency(store):
     async def main():
         m = TaskManager(store)
-        t, created = m.submit("open-door", {"side": "left", "target_angle_deg": 90.0}, forever, "key-1")
-        again, created2 = m.submit("open-door", {"target_angle_deg": 90.0, "side": "left"}, forever, "key-1")
-        assert created and not created2 and again["id"] == t.id
+        t, created = m.submit(Opening, {"side": "left", "target_angle_deg": 90.0}, forever, "key-1")
+        again, created2 = m.submit(Opening, {"target_angle_deg": 90.0, "side": "left"}, forever, "key-1")
+        assert created and not created2 and again is t            # the live record, while it runs
         with pytest.raises(IdempotencyConflict) as e:
-            m.submit("open-door", {"side": "right"}, forever, "key-1")
+            m.submit(Opening, {"side": "right"}, forever, "key-1")
         assert t.id in e.value.detail and e.value.extra["task_id"] == t.id
         m.cancel(t.id)
         await m.wait_idle(5)
         # after it ended, the same key still answers with the same (finished) task
-        later, created3 = m.submit("open-door", {"side": "left", "target_angle_deg": 90.0}, forever, "key-1")
-        assert not created3 and later["id"] == t.id and later["status"] == "cancelled"
+        later, created3 = m.submit(Opening, {"side": "left", "target_angle_deg": 90.0}, forever, "key-1")
+        assert not created3 and later.id == t.id and later.status is TaskStatus.CANCELLED
     run(main())
 
 
 def test_restart_marks_running_tasks_interrupted(tmp_path):
-    s1 = RecordStore(tmp_path)
-    t = Task("abc", "open-door", {"side": "left"}, status=TaskStatus.RUNNING, phase="pull")
-    s1.insert(t.record())
-    s1.insert(Task("old", "open-door", {}, status=TaskStatus.SUCCEEDED).record())
+    s1 = RecordStore(tmp_path, kinds=(Opening,))
+    s1.insert(Opening(id="abc", kind="open-door", request={"side": "left"}, status=TaskStatus.RUNNING, phase="pull",
+                      created_at=1.0))
+    s1.insert(Opening(id="old", kind="open-door", request={}, status=TaskStatus.SUCCEEDED, created_at=0.0))
     # no close(): the process "died"
-    s2 = RecordStore(tmp_path)
+    s2 = RecordStore(tmp_path, kinds=(Opening,))
     m = TaskManager(s2)
     assert m.recover() == ["abc"]
     r = s2.get("abc")
-    assert r["status"] == "interrupted" and r["errors"][-1]["phase"] == "pull" and r["finished_at"]
-    assert s2.get("old")["status"] == "succeeded"
+    assert r.status is TaskStatus.INTERRUPTED and r.errors[-1]["phase"] == "pull" and r.finished_at
+    assert s2.get("old").status is TaskStatus.SUCCEEDED
     assert m.recover() == []
 
 
 def test_shutdown_stops_the_running_task_as_interrupted(store):
     async def main():
         m = TaskManager(store)
-        t, _ = m.submit("open-door", {}, forever)
+        t, _ = m.submit(Opening, {}, forever)
         await asyncio.sleep(0.05)
         await m.shutdown(timeout=5)
         return m, t.id
     m, tid = run(main())
     r = store.get(tid)
-    assert r["status"] == "interrupted" and "shut down" in r["errors"][-1]["detail"] and m.active is None
+    assert r.status is TaskStatus.INTERRUPTED and "shut down" in r.errors[-1]["detail"] and m.active is None
+
+
+def test_a_failure_while_an_e_stop_reason_arrives_is_the_e_stops(store):
+    async def fails_when_stopped(task, on_progress):
+        on_progress(P("pull", 0.5))
+        await asyncio.sleep(0.1)             # the modules stop: the runner fails on its own
+        raise TaskFailure("J1 stopped answering", phase="pull", error="sequence failed")
+
+    async def main():
+        m = TaskManager(store)
+        t, _ = m.submit(Opening, {}, fails_when_stopped)
+        await asyncio.sleep(0.02)
+        m.abort_pending()                    # the ESTOP frame is out, its reason still on its way
+        await asyncio.sleep(0.2)
+        assert m.active is t                 # the record waits for the reason
+        m.abort_active("e-stop: person in the doorway")
+        await m.wait_idle(5)
+        return m.get(t.id)
+    t = run(main())
+    assert t["status"] == "failed" and t["message"] == "e-stop: person in the doorway"
+    assert t["errors"][-1]["error"] == "aborted" and t["errors"][-1]["cause"] == "J1 stopped answering"
+
+
+def test_a_shutdown_keeps_a_cancel_under_way(store):
+    async def main():
+        m = TaskManager(store)
+        t, _ = m.submit(Opening, {}, forever)
+        await asyncio.sleep(0.05)
+        m.cancel(t.id)
+        await m.shutdown(timeout=5)
+        return m.get(t.id)
+    assert run(main())["status"] == "cancelled"
