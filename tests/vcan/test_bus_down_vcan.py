@@ -36,10 +36,12 @@ def _ip_link(channel: str, state: str) -> None:
 class _HoldJ1:
     """Per-cycle controller: once the heartbeats are in, J1 to POST_ACTIVE; counts cycles held since."""
 
-    def __init__(self):
+    def __init__(self, on_hold=None):
         self.cycles = 0
         self.switch = None
         self.held = 0
+        self.on_hold = on_hold      # called on the loop's thread in the first held cycle; its result kept
+        self.at_hold = None
 
     def update(self, loop, t):
         self.cycles += 1
@@ -49,6 +51,8 @@ class _HoldJ1:
         elif self.switch.done():
             self.switch.result()                 # raises if refused / timed out
             self.held += 1
+            if self.held == 1 and self.on_hold is not None:
+                self.at_hold = self.on_hold()
         return None
 
 
@@ -159,7 +163,11 @@ def test_error_frames_and_a_flood_from_the_robot_are_counted_not_fatal(shared_si
     sim = sim_factory("lockstep", "--scenario", str(scenario))
     hw = CanHardware(h.owner, 1.0 / rate, lockstep=True, feedback_timeout=0.25 * max(1.0, SLOW / 2.5), base_divider=2)
     loop = ControlLoop(hw, ROBOT, cfg)
-    script = _HoldJ1()
+    def counters():
+        c = h.owner.counters
+        return c.error_frames, c.malformed, c.unknown_ids
+
+    script = _HoldJ1(on_hold=counters)
     seen: dict = {}
 
     async def main():
@@ -167,9 +175,6 @@ def test_error_frames_and_a_flood_from_the_robot_are_counted_not_fatal(shared_si
         task = asyncio.ensure_future(loop.run(cycles=int(60 * SLOW * rate)))
         t0 = time.monotonic()
         while not task.done():
-            if script.held == 1 and "c0" not in seen:
-                c = h.owner.counters
-                seen["c0"] = (c.error_frames, c.malformed, c.unknown_ids)
             if script.held >= 80:              # the faults run 40 cycles from 0.4 s of plant time
                 seen["after"] = loop.snapshot()
                 loop.request_stop()
@@ -184,11 +189,11 @@ def test_error_frames_and_a_flood_from_the_robot_are_counted_not_fatal(shared_si
     assert not after.safe_stopped, after.safe_stop_reason
     assert after.modes[0] is HostMode.POST_ACTIVE and max(after.feedback_age) <= 1
     c = h.owner.counters
-    err0, mal0, unk0 = seen["c0"]
+    err0, mal0, unk0 = script.at_hold
     # 4 error frames a cycle for 40 cycles; the flood's malformed and unknown-id frames of J1 reach the host,
     # the stranger node's are kept out by the kernel's filters
     assert c.error_frames - err0 >= 4 * 40 * 0.9, (c.error_frames, err0)
-    assert c.malformed - mal0 > 40 and c.unknown_ids - unk0 > 0, (c, seen["c0"])
+    assert c.malformed - mal0 > 40 and c.unknown_ids - unk0 > 0, (c, script.at_hold)
     stats = sim.stop()
     assert stats is not None, sim.output()
     assert stats["syncs"] > 80 and stats["tx_errors"] == 0, stats
