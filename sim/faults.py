@@ -42,6 +42,13 @@ UNKNOWN_CMD = 0x1E          # a command id no message of the DBC uses (per node)
 FOREIGN_NODE = 0x3E         # a node id nobody on this bus has
 
 
+# An error frame as a controller reports a bus error (linux/can/error.h): class CAN_ERR_PROT (protocol
+# violation), data[2] CAN_ERR_PROT_STUFF, 8 bytes.  The class matters: a SocketCAN reader receives only
+# the error classes its CAN_RAW_ERR_FILTER selects, so an error frame of class 0 reaches nobody on vcan.
+CAN_ERR_PROT = 0x00000008
+_STUFF_ERROR = bytes([0, 0, 0x04, 0, 0, 0, 0, 0])
+
+
 class FaultKind(str, enum.Enum):
     SILENT = "silent"                   # the module stops answering: `frames` all | feedback | heartbeat
     REBOOT = "reboot"                   # power glitch: off for the duration, then boots afresh
@@ -275,7 +282,7 @@ class FaultInjector:
                 k = f.spec.kind
                 if k is FaultKind.ERROR_FRAMES:
                     for _ in range(f.spec.per_cycle or 1):
-                        f.sent += self._emit(make_message(0, b"", is_error_frame=True))
+                        f.sent += self._emit(make_message(CAN_ERR_PROT, _STUFF_ERROR, is_error_frame=True))
                 elif k is FaultKind.FRAME_FLOOD:
                     for i in range(f.spec.per_cycle or 4):
                         f.sent += self._emit(self._flood_frame(i))
