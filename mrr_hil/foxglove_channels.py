@@ -32,6 +32,7 @@ import can
 import foxglove
 from foxglove.channels import LogChannel, PoseInFrameChannel
 from foxglove.messages import Log, LogLevel, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
+from scipy.spatial.transform import Rotation
 
 from firmware_interface.codec import Codec
 from firmware_interface.protocol import BROADCAST_NODE, FrameError, split_id
@@ -95,7 +96,8 @@ def _ns(t: float) -> int:
 
 
 def _yaw_quaternion(yaw: float) -> Quaternion:
-    return Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+    x, y, z, w = Rotation.from_euler("z", yaw).as_quat()
+    return Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
 
 
 class RobotChannels:

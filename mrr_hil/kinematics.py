@@ -47,7 +47,9 @@ class ConfigurationError(ValueError):
 
 
 def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix about a unit axis (Rodrigues)."""
+    """Rotation matrix about a unit axis (Rodrigues).  Written out, not scipy's Rotation: the forward
+    kinematics calls it five times a control cycle, where Rotation.from_rotvec(...).as_matrix() costs
+    ~10x as much; tests/test_kinematics.py checks it against scipy's."""
     x, y, z = axis
     c, s = np.cos(angle), np.sin(angle)
     C = 1.0 - c

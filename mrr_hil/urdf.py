@@ -14,6 +14,7 @@ import math
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mrr_hil.robot_description import RobotDescription, load_robot
 
@@ -84,13 +85,12 @@ def robot_urdf(robot: RobotDescription | None = None) -> str:
 def joint_transforms(robot: RobotDescription, q) -> list[tuple[str, str, tuple[float, ...], tuple[float, ...]]]:
     """(parent, child, translation, quaternion xyzw) of every joint of the URDF at angles q (rad):
     what the live server's /tf publishes, so the 3D panel moves the URDF's links."""
+    axes = np.array([j.axis for j in robot.joints], float)
+    quats = Rotation.from_rotvec(axes * np.asarray(q, float)[:, None]).as_quat()     # x, y, z, w
     out = []
     parent = "base_link"
     for i, j in enumerate(robot.joints):
-        ax = np.asarray(j.axis, float)
-        s = math.sin(float(q[i]) / 2)
-        out.append((parent, link_name(i, robot), tuple(map(float, j.offset)),
-                    (ax[0] * s, ax[1] * s, ax[2] * s, math.cos(float(q[i]) / 2))))
+        out.append((parent, link_name(i, robot), tuple(map(float, j.offset)), tuple(map(float, quats[i]))))
         parent = link_name(i, robot)
     out.append((parent, TOOL, (robot.gripper.length, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
     return out

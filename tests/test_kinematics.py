@@ -90,3 +90,14 @@ def test_opening_configuration():
     assert np.isclose(KIN.tcp_position(q)[2], h)
     with pytest.raises(ConfigurationError):
         KIN.opening_configuration(2.0)
+
+
+def test_the_written_out_rotation_is_scipys():
+    from scipy.spatial.transform import Rotation
+    from mrr_hil.kinematics import rotation
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = rng.uniform(-np.pi, np.pi)
+        assert np.allclose(rotation(axis, angle), Rotation.from_rotvec(axis * angle).as_matrix(), atol=1e-12)
