@@ -14,8 +14,10 @@ telemetry lines parsed, and `PRAGMA integrity_check` on the SQLite store (opened
 the running service, as WAL allows).
 
 "Flat": after the first `--warmup` openings (caches, lazily imported modules, the allocator's arenas),
-the open files and threads do not change and resident memory grows by less than --max-rss-growth-mb
-over the rest (its least-squares slope per opening is printed too).
+resident memory grows by less than --max-rss-growth-mb over the rest (its least-squares slope per
+opening is printed too), and the open files and threads do not grow: the least count over the later
+half is not above the least over the earlier half (a leak raises the floor; a file that happens to be
+open at a sample, such as a recording being written, does not).
 """
 from __future__ import annotations
 
@@ -83,9 +85,15 @@ def flatness(usage: list[dict[str, float]], warmup: int) -> dict:
     rest = usage[warmup:] if len(usage) > warmup else usage[-1:]
     rss = np.array([u["rss_mb"] for u in rest])
     slope = float(np.polyfit(np.arange(len(rss)), rss, 1)[0]) if len(rss) >= 2 else 0.0
+    half = max(1, len(rest) // 2)
+
+    def floor_growth(key: str) -> int:
+        return min(u[key] for u in rest[half:] or rest) - min(u[key] for u in rest[:half])
+
     return {"after_opening": min(warmup, len(usage) - 1) + 1,
             "rss_growth_mb": round(float(rss[-1] - rss[0]), 1), "rss_slope_mb_per_opening": round(slope, 2),
-            "open_files": sorted({u["open_files"] for u in rest}), "threads": sorted({u["threads"] for u in rest})}
+            "open_files": sorted({u["open_files"] for u in rest}), "threads": sorted({u["threads"] for u in rest}),
+            "open_files_growth": floor_growth("open_files"), "threads_growth": floor_growth("threads")}
 
 
 def soak(n: int, body: dict, warmup: int, verbose: bool = True) -> dict:
@@ -138,10 +146,11 @@ def verdict(r: dict, max_rss_growth_mb: float) -> list[str]:
         bad.append(f"{r['n'] - r['succeeded']} of {r['n']} openings did not succeed")
     f = r.get("flat")
     if f:
-        if len(f["open_files"]) > 1:
-            bad.append(f"open files changed after opening {f['after_opening']}: {f['open_files']}")
-        if len(f["threads"]) > 1:
-            bad.append(f"threads changed after opening {f['after_opening']}: {f['threads']}")
+        if f["open_files_growth"] > 0:
+            bad.append(f"open files grew by {f['open_files_growth']} after opening {f['after_opening']}: "
+                       f"{f['open_files']}")
+        if f["threads_growth"] > 0:
+            bad.append(f"threads grew by {f['threads_growth']} after opening {f['after_opening']}: {f['threads']}")
         if f["rss_growth_mb"] > max_rss_growth_mb:
             bad.append(f"resident memory grew {f['rss_growth_mb']} MB after opening {f['after_opening']}")
     bad += (r.get("records") or {}).get("problems", [])
@@ -168,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  at start: {r.get('usage_at_start')}; after opening 1: {r['usage'][0] if r['usage'] else '-'}; "
               f"last: {r['usage'][-1] if r['usage'] else '-'}")
         print(f"  after opening {f.get('after_opening')}: rss +{f.get('rss_growth_mb')} MB "
-              f"({f.get('rss_slope_mb_per_opening')} MB/opening), open files {f.get('open_files')}, "
-              f"threads {f.get('threads')}")
+              f"({f.get('rss_slope_mb_per_opening')} MB/opening), open files {f.get('open_files')} "
+              f"(floor {f.get('open_files_growth'):+d}), threads {f.get('threads')} (floor {f.get('threads_growth'):+d})")
         print(f"  records: {rec.get('tasks_listed')} tasks listed, {rec.get('can_frames')} CAN frames and "
               f"{rec.get('telemetry_lines')} telemetry lines read back, {rec.get('sqlite')}")
         print("  verdict: " + ("ok" if not bad else "; ".join(bad)))

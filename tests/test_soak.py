@@ -21,11 +21,15 @@ def test_three_short_openings_in_one_service_leave_nothing_behind():
     rec = r["records"]
     assert rec["tasks_listed"] == 3 and rec["can_frames"] > 3 * 10_000 and rec["telemetry_lines"] > 0
     assert rec["sqlite"] == ["records.sqlite3: ok"]
-    assert len(r["flat"]["open_files"]) == 1 and len(r["flat"]["threads"]) == 1
+    assert r["flat"]["open_files_growth"] <= 0 and r["flat"]["threads_growth"] <= 0
 
 
 def test_the_verdict_sees_a_leak():
     usage = [{"rss_mb": 100.0 + 30 * i, "open_files": 13 + i, "threads": 6} for i in range(4)]
     r = {"n": 4, "succeeded": 4, "openings": [], "usage": usage, "flat": soak.flatness(usage, 1), "records": {}}
     bad = soak.verdict(r, max_rss_growth_mb=20.0)
-    assert any("open files changed" in b for b in bad) and any("resident memory grew" in b for b in bad)
+    assert any("open files grew" in b for b in bad) and any("resident memory grew" in b for b in bad)
+    # a file open at one sample only (a recording being written) is no leak
+    usage = [{"rss_mb": 100.0, "open_files": 14 if i == 2 else 13, "threads": 6} for i in range(6)]
+    r = {**r, "usage": usage, "flat": soak.flatness(usage, 1)}
+    assert soak.verdict(r, max_rss_growth_mb=20.0) == []
