@@ -36,7 +36,7 @@ Reads are open unless `MRR_HIL_READ_REQUIRES_TOKEN=true`.  Every error is JSON `
 
 
 def create_app(service, manage_service: bool = True) -> FastAPI:
-    """The app over `service` (mrr_hil.service.Service); the lifespan starts/stops it if manage_service."""
+    """The app over `service` (mrr_hil.service.service.Service); the lifespan starts/stops it if manage_service."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -17,7 +17,7 @@ from fastapi.security.utils import get_authorization_scheme_param
 from api.errors import ApiError
 
 if TYPE_CHECKING:
-    from mrr_hil.settings import ServiceSettings
+    from mrr_hil.service.settings import ServiceSettings
 
 bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
                     description="the service's API token: MRR_HIL_API_TOKEN, the api_token_file, or the one "

@@ -10,8 +10,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mrr_hil.service import Conflict, NotFound, NotReady
-from mrr_hil.tasks import IdempotencyConflict, TaskBusy, TaskError, TaskFinished, TaskNotFound
+from mrr_hil.service.service import Conflict, NotFound, NotReady
+from mrr_hil.service.tasks import IdempotencyConflict, TaskBusy, TaskError, TaskFinished, TaskNotFound
 
 log = logging.getLogger("api")
 

@@ -34,7 +34,7 @@ from typing import Any, Awaitable, Callable
 
 from api.auth import bearer_token, check_credentials, estop_access
 from api.errors import ApiError, send_error, send_json
-from mrr_hil.tasks import TaskError
+from mrr_hil.service.tasks import TaskError
 
 ARRIVAL_KEY = "mrr_hil.arrival"     # scope["extensions"][ARRIVAL_KEY]: time.monotonic() of the socket read
 EARLY_KEY = "mrr_hil.estop_sent"    # scope["extensions"][EARLY_KEY]: early_estop's answer, or its EstopStamp

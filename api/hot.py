@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from api.auth import bearer_token, check_credentials, read_access
 from api.errors import ApiError, send_error, send_json
-from mrr_hil.tasks import TaskError
+from mrr_hil.service.tasks import TaskError
 
 
 

@@ -8,8 +8,8 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic.json_schema import SkipJsonSchema
 
-from mrr_hil.door_task import OpenDoorRecord
-from mrr_hil.sequence import OpenDoorRequest
+from mrr_hil.service.door_task import OpenDoorRecord
+from mrr_hil.door.sequence import OpenDoorRequest
 
 __all__ = ["OpenDoorRequest", "ErrorBody", "FieldError", "ValidationErrorBody", "TaskView", "TaskList", "JointView",
            "JointModeBody", "EstopBody", "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES", "ERROR", "NOT_READY",
@@ -67,7 +67,7 @@ def invalid_or(what: str) -> dict[str, Any]:
             "description": f"the request does not match its schema (ValidationErrorBody), or {what} (ErrorBody)"}
 
 
-# The record's fields are declared in mrr_hil/task_model.py and, the open-door task's own, mrr_hil/door_task.py.
+# The record's fields are declared in mrr_hil/service/task_model.py and, the open-door task's own, mrr_hil/service/door_task.py.
 class TaskView(OpenDoorRecord):
     """A task and its record."""
 

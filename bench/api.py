@@ -277,8 +277,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from api.app import create_app
     from api.server import server_config
-    from mrr_hil.service import Service
-    from mrr_hil.settings import ServiceSettings
+    from mrr_hil.service.service import Service
+    from mrr_hil.service.settings import ServiceSettings
 
     phase_s = max(a.seconds, a.estops / a.estop_rate + 0.5)
     load0 = os.getloadavg()[0]

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrr_hil.estimation import METHODS, cramer_rao_radius_std, fit_door  # noqa: E402
+from mrr_hil.door.estimation import METHODS, cramer_rao_radius_std, fit_door  # noqa: E402
 
 RADIUS = 0.80      # m
 HINGE = np.array([0.95, 0.80])   # m, in O

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrr_hil.fault_table import OPENING_ROWS, ROWS, run_row  # noqa: E402
+from mrr_hil.service.fault_table import OPENING_ROWS, ROWS, run_row  # noqa: E402
 
 
 def main() -> int:

@@ -7,7 +7,7 @@
 
 For each rate, the same ControlLoop (5 joints all ACTIVE on moving
 trajectories -- the most expensive law -- plus the base) runs for N seconds
-paced by mrr_hil.pacing (precise event loop on its own thread, sleep + spin,
+paced by mrr_hil.control.pacing (precise event loop on its own thread, sleep + spin,
 SCHED_FIFO where permitted, GC in idle time, 200 us GIL switch interval),
 then for N seconds paced by plain asyncio.sleep on a default event loop
 thread (same cycle body, same absolute deadlines); with --variants, other
@@ -47,13 +47,13 @@ if ROOT not in sys.path:
 import numpy as np  # noqa: E402
 
 from firmware_interface.types import BaseOdometry, Fault, JointFeedback, JointStatus, Mode, ModuleState  # noqa: E402
-from mrr_hil.can_hardware import CanHardware  # noqa: E402
-from mrr_hil.config import ControlConfig, LoopConfig  # noqa: E402
-from mrr_hil.control_loop import ControlLoop  # noqa: E402
-from mrr_hil.joint_modes import ModeTransitionError  # noqa: E402
-from mrr_hil.hardware import HardwareCommands, HardwareState, JointReading  # noqa: E402
-from mrr_hil.pacing import LoopThread, PlainAsyncioPacer, summarize  # noqa: E402
-from mrr_hil.robot_description import RobotDescription, load_robot  # noqa: E402
+from mrr_hil.control.can_hardware import CanHardware  # noqa: E402
+from mrr_hil.control.config import ControlConfig, LoopConfig  # noqa: E402
+from mrr_hil.control.control_loop import ControlLoop  # noqa: E402
+from mrr_hil.control.joint_modes import ModeTransitionError  # noqa: E402
+from mrr_hil.control.hardware import HardwareCommands, HardwareState, JointReading  # noqa: E402
+from mrr_hil.control.pacing import LoopThread, PlainAsyncioPacer, summarize  # noqa: E402
+from mrr_hil.robot.robot_description import RobotDescription, load_robot  # noqa: E402
 
 
 class FakeHardware:
@@ -119,7 +119,7 @@ class RobotProcessHardware(_FeedbackAge, CanHardware):
     def __init__(self, robot: RobotDescription, rate_hz: float):
         from firmware_interface.bus import BusConfig, BusOwner, make_bus
         from firmware_interface.codec import Codec
-        from mrr_hil.system import _split_cpus, robot_bus_config
+        from mrr_hil.service.system import _split_cpus, robot_bus_config
         from sim.robot_process import RobotProcess
         from sim.scenario import load_scenario
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrr_hil.open_door_command import run_once  # noqa: E402
-from mrr_hil.sequence import OpenDoorRequest  # noqa: E402
+from mrr_hil.service.open_door_command import run_once  # noqa: E402
+from mrr_hil.door.sequence import OpenDoorRequest  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 
 
@@ -86,7 +86,7 @@ def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
 def robustness(n: int, first_seed: int, jobs: int | None, side: str | None, as_json: bool,
                sweep_args: list[str]) -> int:
     """`mrr-hil sweep` over the robustness space (its defaults); further sweep options pass through."""
-    from mrr_hil.cli import main as mrr_hil
+    from mrr_hil.service.cli import main as mrr_hil
     out = f"robustness-{side or 'left'}-{first_seed}-{first_seed + n - 1}.parquet"
     argv = ["sweep", "--count", str(n), "--first-seed", str(first_seed)]
     argv += (["--jobs", str(jobs)] if jobs else []) + (["--side", side] if side else [])

@@ -27,11 +27,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrr_hil.base_trajectory import BaseLimits, trajectory_from_plan  # noqa: E402
-from mrr_hil.planning import (PLANNERS, OpeningGeometry, PlanError, check_plan,  # noqa: E402
+from mrr_hil.door.base_trajectory import BaseLimits, trajectory_from_plan  # noqa: E402
+from mrr_hil.door.planning import (PLANNERS, OpeningGeometry, PlanError, check_plan,  # noqa: E402
                               ellipse_constraint_violation, j5_position, paper_ellipse,
                               plan_opening)
-from mrr_hil.robot_description import load_robot  # noqa: E402
+from mrr_hil.robot.robot_description import load_robot  # noqa: E402
 
 GEOMETRIES = [(0.70, 0.85), (0.70, 1.10), (0.80, 0.95), (0.95, 0.85), (0.95, 1.10)]
 TARGET = np.pi / 2

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mrr_hil.robot_description import load_robot  # noqa: E402
+from mrr_hil.robot.robot_description import load_robot  # noqa: E402
 from sim.plant import Plant  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 

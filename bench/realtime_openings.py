@@ -4,7 +4,7 @@
     .venv/bin/python bench/realtime_openings.py --mode 500 --n 1  # what CI runs (tests/test_realtime_openings.py)
     .venv/bin/python bench/realtime_openings.py --json
 
-For each mode the service is started as `make run` starts it (its own process: `python -m mrr_hil.cli
+For each mode the service is started as `make run` starts it (its own process: `python -m mrr_hil
 serve`, sim realtime, a temporary data dir, MRR_HIL_API_TOKEN set, a free port), and then, --n times:
 POST /sim/reset (the door closed and the robot at its start again; not before the first), POST
 /tasks/open-door {}, GET /tasks/{id} until it ends, and GET /health (the loop's timing over the task's
@@ -39,7 +39,7 @@ def _free_port() -> int:
 
 
 class Service:
-    """`python -m mrr_hil.cli serve` in a process of its own."""
+    """`python -m mrr_hil serve` in a process of its own."""
 
     def __init__(self, mode: str, data_dir: Path, extra: list[str] | None = None, log_path: Path | None = None):
         self.port = _free_port()
@@ -51,7 +51,7 @@ class Service:
                 env.pop(k)
         self.log_path = log_path or data_dir / "serve.log"
         self._log = open(self.log_path, "w")
-        cmd = [sys.executable, "-m", "mrr_hil.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
+        cmd = [sys.executable, "-m", "mrr_hil", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
                "--log-level", "warning", *MODES[mode], *(extra or [])]
         self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT))
 

@@ -4,7 +4,7 @@
     .venv/bin/python bench/soak.py --n 5 --target-deg 20   # a short one
     .venv/bin/python bench/soak.py --json
 
-One `python -m mrr_hil.cli serve --sim lockstep` process (a temporary data dir, MRR_HIL_API_TOKEN
+One `python -m mrr_hil serve --sim lockstep` process (a temporary data dir, MRR_HIL_API_TOKEN
 set, a free port; bench/realtime_openings.py's Service), then --n times: POST /sim/reset (not before
 the first: a fresh System, bus, loop and robot in the same process), POST /tasks/open-door, GET
 /tasks/{id} until it ends, its recording.mcap.  After each opening, from /proc/<pid>: the process'

@@ -37,8 +37,8 @@ import plant as plant_bench  # noqa: E402  (bench/plant.py)
 def run_opening() -> dict:
     """One default opening; mj_step timed around each call (0.1 us a call)."""
     import sim.plant as sim_plant
-    from mrr_hil.open_door_command import run_once
-    from mrr_hil.sequence import OpenDoorRequest
+    from mrr_hil.service.open_door_command import run_once
+    from mrr_hil.door.sequence import OpenDoorRequest
     from sim.scenario import load_scenario
 
     spent = [0.0, 0]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from firmware_interface.bus import BusConfig, BusConfigError, make_bus
 from firmware_interface.codec import Codec
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 from sim.emulator import Clock, Emulator
 
 

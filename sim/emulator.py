@@ -28,7 +28,7 @@ from firmware_interface.module_firmware import BaseFirmware, JointFirmware
 from firmware_interface.filters import install_node_filters, node_of
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import BaseSpeeds, GripperAction, Sync
-from mrr_hil.robot_description import RobotDescription
+from mrr_hil.robot.robot_description import RobotDescription
 from sim.faults import FaultInjector, FaultSpec
 
 

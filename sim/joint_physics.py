@@ -44,7 +44,7 @@ import numpy as np
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
 
-from mrr_hil.robot_description import JointSpec
+from mrr_hil.robot.robot_description import JointSpec
 
 BRAKE_FACTOR = 2.5
 

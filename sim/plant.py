@@ -17,13 +17,13 @@ import numpy as np
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
 
-from mrr_hil.robot_description import RobotDescription
+from mrr_hil.robot.robot_description import RobotDescription
 
 from . import scene as S
 from .joint_physics import JointModules, JointSensors, equality_rows
 from .probes import GroundTruth
 from .scenario import Scenario, opening_configuration
-from mrr_hil.angles import wrap_angle
+from mrr_hil.robot.angles import wrap_angle
 
 __all__ = ["Plant", "JointSensors", "perturbed_robot"]
 

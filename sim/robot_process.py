@@ -163,7 +163,7 @@ class _Requests:
                     "stats": asdict(emu.stats), "last_error": emu.last_error, "realtime_set": emu.realtime_set,
                     "sync_gaps": list(self.gaps),
                     "pid": os.getpid()}
-        if kind == "grasp_wrench":           # the host's recordings' ground truth (mrr_hil/mcap_recording.py)
+        if kind == "grasp_wrench":           # the host's recordings' ground truth (mrr_hil/recording/mcap_recording.py)
             t = plant.truth
             w = t.grasp_wrench(torque=False)
             return {"radial_n": float(w.radial), "vertical_n": float(w.vertical), "tangential_n": float(w.tangential),
@@ -222,7 +222,7 @@ def _child(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C goes to the host, which stops us
     from firmware_interface.bus import BusConfig, make_bus
     from firmware_interface.codec import Codec
-    from mrr_hil.robot_description import RobotDescription
+    from mrr_hil.robot.robot_description import RobotDescription
     from sim.emulator import Clock, Emulator
     from sim.plant import Plant
     from sim.scenario import Scenario

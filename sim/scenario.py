@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mrr_hil.robot_description import RobotDescription
+from mrr_hil.robot.robot_description import RobotDescription
 from sim.faults import FaultSpec
 
 JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5")

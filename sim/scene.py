@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mrr_hil.arm_mjcf import GRIPPER_BODY, TCP_SITE, arm_bodies
-from mrr_hil.robot_description import RobotDescription
+from mrr_hil.robot.arm_mjcf import GRIPPER_BODY, TCP_SITE, arm_bodies
+from mrr_hil.robot.robot_description import RobotDescription
 
 from .scenario import Scenario
 

@@ -11,7 +11,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
 from firmware_interface.protocol import arbitration_id, default_protocol
-from mrr_hil.foxglove_channels import TOPICS
+from mrr_hil.recording.foxglove_channels import TOPICS
 
 
 def _protobuf_class(schema):

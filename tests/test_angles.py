@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from mrr_hil.angles import wrap_angle
+from mrr_hil.robot.angles import wrap_angle
 
 
 @pytest.mark.parametrize("a, wrapped", [(0.0, 0.0), (math.pi, -math.pi), (-math.pi, -math.pi),

@@ -26,8 +26,8 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from api.app import create_app
 from api.server import server_config
-from mrr_hil.service import Service
-from mrr_hil.settings import ServiceSettings
+from mrr_hil.service.service import Service
+from mrr_hil.service.settings import ServiceSettings
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -235,7 +235,7 @@ METRICS = {  # every series GET /metrics has exposed since it existed: scrapers 
 
 
 def test_metrics_keep_their_names_and_labels(shared):
-    from mrr_hil.service import ESTOP_LATENCY_BUCKETS_S
+    from mrr_hil.service.service import ESTOP_LATENCY_BUCKETS_S
     m = metric_samples(shared.client)
     assert {name for name, _ in m} == METRICS
     labels = lambda name, key: [dict(lab)[key] for n, lab in m if n == name]  # noqa: E731
@@ -361,7 +361,7 @@ def test_restart_with_a_task_running_shows_interrupted(tmp_path):
     data = tmp_path / "data"
     port = _free_port()
     env = {**os.environ, "MRR_HIL_API_TOKEN": TOKEN, "MRR_HIL_SIM": "lockstep", "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "mrr_hil.cli", "serve", "--port", str(port), "--data-dir",
+    proc = subprocess.Popen([sys.executable, "-m", "mrr_hil", "serve", "--port", str(port), "--data-dir",
                              str(data), "--log-level", "warning"], env=env, cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -407,7 +407,7 @@ def test_restart_with_a_task_running_shows_interrupted(tmp_path):
 
 
 def test_cli_help_describes_every_serve_option(capsys):
-    from mrr_hil.cli import main
+    from mrr_hil.service.cli import main
     for cmd in ("serve", "run"):
         with pytest.raises(SystemExit) as e:
             main([cmd, "--help"])
@@ -431,7 +431,7 @@ def test_settings_precedence(tmp_path, monkeypatch):
 
 
 def test_token_generated_once_with_mode_0600(tmp_path):
-    from mrr_hil.service import resolve_token
+    from mrr_hil.service.service import resolve_token
     s = ServiceSettings(data_dir=tmp_path)
     a = resolve_token(s)
     assert a.generated and len(a.value) >= 32

@@ -1,13 +1,13 @@
-"""Time parametrisation and closed-loop tracking of the base path (mrr_hil.base_trajectory)."""
+"""Time parametrisation and closed-loop tracking of the base path (mrr_hil.door.base_trajectory)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mrr_hil.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories,
+from mrr_hil.door.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories,
                                      time_parametrise, tracking_error, trajectory_from_plan)
-from mrr_hil.planning import OpeningGeometry, j5_position, plan_opening
-from mrr_hil.robot_description import load_robot
+from mrr_hil.door.planning import OpeningGeometry, j5_position, plan_opening
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 LIMITS = BaseLimits.from_spec(ROBOT.base)

@@ -4,13 +4,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from mrr_hil.arm_mjcf import fixed_base_arm_xml
-from mrr_hil.config import ActiveGains, ControlConfig, PassiveConfig
-from mrr_hil.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law, regressor
-from mrr_hil.dynamics import ArmDynamics
-from mrr_hil.friction import FrictionParams, friction_torque
-from mrr_hil.robot_description import load_robot
-from mrr_hil.trajectory import min_jerk
+from mrr_hil.robot.arm_mjcf import fixed_base_arm_xml
+from mrr_hil.control.config import ActiveGains, ControlConfig, PassiveConfig
+from mrr_hil.control.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law, regressor
+from mrr_hil.robot.dynamics import ArmDynamics
+from mrr_hil.robot.friction import FrictionParams, friction_torque
+from mrr_hil.robot.robot_description import load_robot
+from mrr_hil.control.trajectory import min_jerk
 
 ROBOT = load_robot()
 DYN = ArmDynamics(ROBOT)
@@ -231,7 +231,7 @@ def test_passive_joint_friction_is_cancelled():
 
 # ---------------------------------------------------------------- trajectories
 def test_min_jerk_respects_limits_and_boundaries():
-    from mrr_hil.trajectory import Quintic
+    from mrr_hil.control.trajectory import Quintic
     q0, q1 = np.array([0.0, 0.3, -0.3]), np.array([1.0, -0.2, 0.4])
     vmax, amax = np.array([0.5, 0.6, 0.7]), np.array([1.0, 2.0, 2.0])
     tr = min_jerk(q0, q1, vmax, amax, t0=2.0)

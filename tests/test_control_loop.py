@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from firmware_interface.types import (BaseOdometry, Fault, JointFeedback, JointStatus, Mode, ModuleState)
-from mrr_hil.arm_mjcf import fixed_base_arm_xml
-from mrr_hil.config import ControlConfig, LoopConfig
-from mrr_hil.control_loop import ControlLoop
-from mrr_hil.dynamics import ArmDynamics
-from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
-from mrr_hil.joint_modes import HostMode, ModeTransitionError
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.arm_mjcf import fixed_base_arm_xml
+from mrr_hil.control.config import ControlConfig, LoopConfig
+from mrr_hil.control.control_loop import ControlLoop
+from mrr_hil.robot.dynamics import ArmDynamics
+from mrr_hil.control.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
+from mrr_hil.control.joint_modes import HostMode, ModeTransitionError
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 DYN = ArmDynamics(ROBOT)

@@ -16,7 +16,7 @@ WALL = {"wall_time_s"}      # the one figure that is the wall clock's
 
 
 def _open_door_json(*args: str) -> dict:
-    out = subprocess.run([sys.executable, "-m", "mrr_hil.cli", "open-door", "--json", *args], cwd=REPO,
+    out = subprocess.run([sys.executable, "-m", "mrr_hil", "open-door", "--json", *args], cwd=REPO,
                          capture_output=True, text=True, timeout=600)
     assert out.stdout, out.stderr[-2000:]
     return json.loads(out.stdout)

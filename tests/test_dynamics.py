@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from mrr_hil.dynamics import (ArmDynamics, ConstraintError, choose_partition, circle_constraint_jacobian,
+from mrr_hil.robot.dynamics import (ArmDynamics, ConstraintError, choose_partition, circle_constraint_jacobian,
                               constraint_L, point_constraint_jacobian, reduced_dynamics)
-from mrr_hil.kinematics import ArmKinematics
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.kinematics import ArmKinematics
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 DYN = ArmDynamics(ROBOT)

@@ -1,10 +1,10 @@
-"""Door estimation on synthetic knob arcs (mrr_hil.estimation)."""
+"""Door estimation on synthetic knob arcs (mrr_hil.door.estimation)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mrr_hil.estimation import METHODS, cramer_rao_radius_std, fit_door
+from mrr_hil.door.estimation import METHODS, cramer_rao_radius_std, fit_door
 
 R = 0.80
 HINGE = np.array([0.95, 0.80])   # hinge in O: a left door, knob straight ahead

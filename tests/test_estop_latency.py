@@ -186,8 +186,8 @@ def test_stock_uvicorn_measures_from_the_asgi_call(tmp_path):
 
 def test_the_http_thread_priority_stays_below_the_loop_and_the_robot(srv, monkeypatch):
     from types import SimpleNamespace
-    from mrr_hil.service import _raise_http_thread
-    from mrr_hil.settings import ServiceSettings
+    from mrr_hil.service.service import _raise_http_thread
+    from mrr_hil.service.settings import ServiceSettings
     assert ServiceSettings().http_realtime_priority == 30 and ServiceSettings().realtime_priority == 50
     # lockstep: the loop is not real time, so neither is the HTTP thread
     assert srv.service.http_realtime is False

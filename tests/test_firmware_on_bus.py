@@ -11,7 +11,7 @@ from firmware_interface.codec import Codec
 from firmware_interface.types import (
     BaseCommand, Fault, GripperAction, JointCommand, Mode, ModeResult, ModuleState, ParamStatus,
 )
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 from sim.emulator import Clock, Emulator
 from toy_plant import ToyPlant
 

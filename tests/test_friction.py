@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from firmware_interface.types import JointFeedback, JointStatus, Mode, ModuleState, Fault
-from mrr_hil.friction_identification import friction_sweep
-from mrr_hil.friction import (FrictionParams, fit_friction, friction_torque, passive_torque,
+from mrr_hil.control.friction_identification import friction_sweep
+from mrr_hil.robot.friction import (FrictionParams, fit_friction, friction_torque, passive_torque,
                               smooth_sign)
-from mrr_hil.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
-from mrr_hil.robot_description import load_robot
+from mrr_hil.control.hardware import HardwareCommands, HardwareInterface, HardwareState, JointReading
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 P = FrictionParams.from_robot(ROBOT)
@@ -137,7 +137,7 @@ def test_sweep_then_fit_recovers_plant_friction():
 
 
 def test_passive_trend_pushes_with_the_external_torque_only_at_rest():
-    from mrr_hil.friction import passive_trend_torque
+    from mrr_hil.robot.friction import passive_trend_torque
     p = FrictionParams(np.array([0.5]), np.array([1.0]), np.array([0.5]), np.array([40.0]))
     level = 0.8 * 1.0 + 0.8 * 0.5
     # At rest, pushed by +0.3 N m: the module adds that push (the motion trend) ...
@@ -149,7 +149,7 @@ def test_passive_trend_pushes_with_the_external_torque_only_at_rest():
 
 
 def test_passive_trend_gain_lowers_the_breakaway_but_never_moves_the_joint_alone():
-    from mrr_hil.friction import passive_trend_torque
+    from mrr_hil.robot.friction import passive_trend_torque
     p = FrictionParams(np.array([0.5]), np.array([1.0]), np.array([0.5]), np.array([40.0]))
     static = 1.0 + 0.5                       # f_c + f_s: what holds a joint at rest
     level = 0.8 * 1.0 + 0.8 * 0.5

@@ -4,7 +4,7 @@ import itertools
 import pytest
 
 from firmware_interface.types import Fault, JointStatus, Mode, ModuleState
-from mrr_hil.joint_modes import (TRANSITIONS, HostMode, JointModeManager, ModeTransitionError, observed_mode,
+from mrr_hil.control.joint_modes import (TRANSITIONS, HostMode, JointModeManager, ModeTransitionError, observed_mode,
                                  transition_refusal)
 
 LEGAL = {

@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from mrr_hil.service import ROBOT_AFTER_HOST_FILE
+from mrr_hil.service.service import ROBOT_AFTER_HOST_FILE
 
 REPO = Path(__file__).resolve().parent.parent
 TOKEN = "kill-test-token"
@@ -38,7 +38,7 @@ def _free_port() -> int:
 def _serve(data: Path, port: int, log) -> subprocess.Popen:
     env = {**os.environ, "MRR_HIL_API_TOKEN": TOKEN, "PYTHONPATH": str(REPO)}
     env.pop("MRR_HIL_SIM", None)          # the default: the robot in real time, in its own process
-    return subprocess.Popen([sys.executable, "-m", "mrr_hil.cli", "serve", "--port", str(port), "--data-dir",
+    return subprocess.Popen([sys.executable, "-m", "mrr_hil", "serve", "--port", str(port), "--data-dir",
                              str(data), "--log-level", "warning"], env=env, cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=log)
 

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mrr_hil.dynamics import ArmDynamics
-from mrr_hil.kinematics import ArmKinematics, ConfigurationError, IKError
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.dynamics import ArmDynamics
+from mrr_hil.robot.kinematics import ArmKinematics, ConfigurationError, IKError
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 KIN = ArmKinematics(ROBOT)

@@ -1,5 +1,5 @@
 """`mrr-hil serve --foxglove-port`: the Foxglove SDK's WebSocket server with the robot live
-(mrr_hil/live_foxglove.py), and the URDF generated from robot.toml (mrr_hil/urdf.py).
+(mrr_hil/recording/live_foxglove.py), and the URDF generated from robot.toml (mrr_hil/robot/urdf.py).
 
 A plain WebSocket client speaks the Foxglove WebSocket protocol to it: the server advertises the
 channels, the client subscribes to some and receives their messages."""
@@ -13,9 +13,9 @@ import xml.etree.ElementTree as ET
 import pytest
 from websockets.sync.client import connect
 
-from mrr_hil.live_foxglove import LIVE_TOPICS, check_loopback
-from mrr_hil.robot_description import load_robot
-from mrr_hil.urdf import joint_transforms, robot_urdf
+from mrr_hil.recording.live_foxglove import LIVE_TOPICS, check_loopback
+from mrr_hil.robot.robot_description import load_robot
+from mrr_hil.robot.urdf import joint_transforms, robot_urdf
 from test_api import LiveServer
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]

@@ -1,4 +1,4 @@
-"""A task's MCAP recording (mrr_hil/mcap_recording.py): written off the loop from what the task recorder
+"""A task's MCAP recording (mrr_hil/recording/mcap_recording.py): written off the loop from what the task recorder
 already sees, served at GET /tasks/{id}/recording.mcap, and written by `mrr-hil open-door --mcap`.
 
 The whole opening's recording is checked in tests/test_api.py::test_open_door_end_to_end (it runs one
@@ -67,7 +67,7 @@ def test_a_failing_sink_never_costs_the_can_log(tmp_path):
     """A recording sink that raises is dropped (and closed); the .asc log and the telemetry go on."""
     import can
 
-    from mrr_hil.records import TaskRecorder
+    from mrr_hil.service.records import TaskRecorder
 
     class Broken:
         closed = False

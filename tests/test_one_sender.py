@@ -12,8 +12,8 @@ import pytest
 
 from firmware_interface.bus import BusConfig
 from firmware_interface.types import Estop, GripperAction, Mode
-from mrr_hil.joint_modes import ModeTransitionError
-from mrr_hil.system import SimMode, System, SystemSettings
+from mrr_hil.control.joint_modes import ModeTransitionError
+from mrr_hil.service.system import SimMode, System, SystemSettings
 
 ROUNDS = 15
 

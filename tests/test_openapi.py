@@ -18,8 +18,8 @@ import pytest
 
 from api.app import create_app
 from mcap_checks import wait_for_recording
-from mrr_hil.service import Service
-from mrr_hil.settings import ServiceSettings
+from mrr_hil.service.service import Service
+from mrr_hil.service.settings import ServiceSettings
 from test_api import AUTH, TOKEN, LiveServer, done
 
 WRONG = {"Authorization": "Bearer not-the-token"}

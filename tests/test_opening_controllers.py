@@ -1,4 +1,4 @@
-"""The per-cycle controllers of the opening (mrr_hil.opening_controllers), on a stand-in loop."""
+"""The per-cycle controllers of the opening (mrr_hil.door.opening_controllers), on a stand-in loop."""
 from __future__ import annotations
 
 import math
@@ -6,10 +6,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from mrr_hil.base_trajectory import BaseLimits, TrackingController, time_parametrise
-from mrr_hil.kinematics import ArmKinematics
-from mrr_hil.opening_controllers import DoorTracker, Pull
-from mrr_hil.robot_description import load_robot
+from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, time_parametrise
+from mrr_hil.robot.kinematics import ArmKinematics
+from mrr_hil.door.opening_controllers import DoorTracker, Pull
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 LIMITS = BaseLimits.from_spec(ROBOT.base)

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from mrr_hil.pacing import (CycleStats, FreeRunningPacer, IdleCollector, LoopThread, RealtimePacer, make_pacer,
+from mrr_hil.control.pacing import (CycleStats, FreeRunningPacer, IdleCollector, LoopThread, RealtimePacer, make_pacer,
                             precise_event_loop, set_thread_affinity, summarize, thread_idle_hook)
 
 

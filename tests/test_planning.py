@@ -1,4 +1,4 @@
-"""Opening geometry, base paths and the pre-motion checks (mrr_hil.planning)."""
+"""Opening geometry, base paths and the pre-motion checks (mrr_hil.door.planning)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,11 +6,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mrr_hil.planning import (
+from mrr_hil.door.planning import (
     OpeningGeometry, PlanError, check_plan, check_workable_area,
                               ellipse_constraint_violation, j5_position, knob_position,
                               paper_ellipse, path_constraint_errors, plan_opening, transmission)
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
 
@@ -203,7 +203,7 @@ def test_sweep_clearance_is_stricter_than_the_instant_one(plans):
 
 
 def test_from_estimate_to_a_checked_plan():
-    from mrr_hil.estimation import fit_door
+    from mrr_hil.door.estimation import fit_door
 
     # Knob 0.953 m straight ahead of J1, hinge 0.80 m to its left; door opened 25 deg.
     g_true = geometry()

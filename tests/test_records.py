@@ -14,10 +14,10 @@ from pathlib import Path
 import can
 import pytest
 
-from mrr_hil.door_task import OpenDoorRecord
-from mrr_hil.records import RecordStore, TaskRecorder
-from mrr_hil.task_model import TaskRecord
-from mrr_hil.task_status import TaskStatus
+from mrr_hil.service.door_task import OpenDoorRecord
+from mrr_hil.service.records import RecordStore, TaskRecorder
+from mrr_hil.service.task_model import TaskRecord
+from mrr_hil.service.task_status import TaskStatus
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,7 +44,7 @@ def test_store_round_trip_and_wal(tmp_path):
     assert type(generic) is TaskRecord and generic.phase == "approach"
 
 
-# The table as the version before the task model (mrr_hil/task_model.py) created it, field by field.
+# The table as the version before the task model (mrr_hil/service/task_model.py) created it, field by field.
 OLD_SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     id              TEXT PRIMARY KEY,
@@ -119,8 +119,8 @@ def test_a_field_the_table_lacks_becomes_a_column(tmp_path):
 def test_committed_writes_survive_kill_9(tmp_path):
     code = (
         "import sys, time\n"
-        "from mrr_hil.records import RecordStore\n"
-        "from mrr_hil.task_model import TaskRecord\n"
+        "from mrr_hil.service.records import RecordStore\n"
+        "from mrr_hil.service.task_model import TaskRecord\n"
         "s = RecordStore(sys.argv[1])\n"
         "s.insert(TaskRecord(id='t', kind='k', status='running', request={}, created_at=0.0))\n"
         "s.update('t', phase='pull', progress=0.5)\n"

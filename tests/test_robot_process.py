@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.system import SimMode, System, SystemSettings
+from mrr_hil.service.system import SimMode, System, SystemSettings
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,7 +58,7 @@ def test_the_realtime_system_runs_its_robot_in_another_process_and_stops_it(virt
 HOST = textwrap.dedent("""
     import sys, time
     from firmware_interface.bus import BusConfig
-    from mrr_hil.system import System, SystemSettings
+    from mrr_hil.service.system import System, SystemSettings
     s = System(SystemSettings(bus=BusConfig(channel=sys.argv[1]), robot_transport="unix")).start()
     print(s.robot_process.pid, flush=True)
     time.sleep(60)

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 from sim.scenario import (Scenario, ScenarioError, d15, load_scenario, nominal_base_start,
                           opening_configuration, random_scenario, scenario_from_dict)
 

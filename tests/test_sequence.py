@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.joint_modes import HostMode
-from mrr_hil.open_door_command import run_once
-from mrr_hil.sequence import OpenDoorRequest, SequenceError, open_door
-from mrr_hil.system import SimMode, System, SystemSettings
+from mrr_hil.control.joint_modes import HostMode
+from mrr_hil.service.open_door_command import run_once
+from mrr_hil.door.sequence import OpenDoorRequest, SequenceError, open_door
+from mrr_hil.service.system import SimMode, System, SystemSettings
 from sim.scenario import load_scenario
 
 
@@ -114,7 +114,7 @@ def test_request_validation():
 
 
 def test_grasp_force_figures_use_every_sync_of_every_phase_of_the_grasp():
-    from mrr_hil.open_door_command import Recording, grasp_forces
+    from mrr_hil.service.open_door_command import Recording, grasp_forces
     rec = Recording()
     assert math.isnan(grasp_forces(rec)["radial_peak"])
     # One spike among 10 SYNCs: a 1-in-10 figure row could miss it, the force figures must not.

@@ -1,4 +1,4 @@
-"""One declaration of the service's settings (mrr_hil/settings.py): the command line, the environment, the
+"""One declaration of the service's settings (mrr_hil/service/settings.py): the command line, the environment, the
 config file and SystemSettings all reach the same fields with the same defaults."""
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.cli import _parser, main
-from mrr_hil.settings import CLI_EXCLUDED, ServiceSettings, cli_flag, default_text, env_var
-from mrr_hil.system import SystemSettings
+from mrr_hil.service.cli import _parser, main
+from mrr_hil.service.settings import CLI_EXCLUDED, ServiceSettings, cli_flag, default_text, env_var
+from mrr_hil.service.system import SystemSettings
 
 FIELDS = ServiceSettings.model_fields
 ON_CLI = [name for name in FIELDS if name not in CLI_EXCLUDED]

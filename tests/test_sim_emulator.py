@@ -8,7 +8,7 @@ import pytest
 from firmware_interface.bus import BusOwner
 from firmware_interface.codec import Codec
 from firmware_interface.types import Fault, JointCommand, Mode, ModuleState
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 from sim.emulator import Clock, Emulator
 from sim.plant import Plant
 from sim.scenario import load_scenario
@@ -129,7 +129,7 @@ def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
     import json
     from importlib import resources
 
-    from mrr_hil.cli import main
+    from mrr_hil.service.cli import main
     scenario = tmp_path / "with-fault.toml"
     scenario.write_text(resources.files("sim").joinpath("scenarios/default.toml").read_text()
                         + '\n[[faults]]\nkind = "frame_flood"\ntarget = "bus"\nper_cycle = 3\ncycles = 10\nat_s = 5.0\n')

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 from sim.joint_physics import eq2_friction
 from sim.plant import Plant
 from sim.scenario import Scenario, load_scenario

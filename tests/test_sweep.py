@@ -17,7 +17,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from mrr_hil.cli import main as mrr_hil
+from mrr_hil.service.cli import main as mrr_hil
 from mrr_hil.sweep.engines import RAY_INSTALL_HINT
 from mrr_hil.sweep.results import ResultStore
 from mrr_hil.sweep.row import COLUMNS, WALL_COLUMNS

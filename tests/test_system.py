@@ -1,6 +1,6 @@
 """How System assembles the host, the bus and (optionally) the emulated robot."""
 from firmware_interface.bus import BusConfig
-from mrr_hil.system import SimMode, System, SystemSettings
+from mrr_hil.service.system import SimMode, System, SystemSettings
 
 
 def _stale_limits(channel: str, sim: SimMode) -> tuple[int, int]:

@@ -6,10 +6,10 @@ from typing import Any, ClassVar
 
 import pytest
 
-from mrr_hil.records import RecordStore
-from mrr_hil.task_model import TaskRecord
-from mrr_hil.task_status import TERMINAL, TRANSITIONS, TaskStatus
-from mrr_hil.tasks import (IdempotencyConflict, IllegalTransition, Outcome, ProgressReport as P, TaskBusy,
+from mrr_hil.service.records import RecordStore
+from mrr_hil.service.task_model import TaskRecord
+from mrr_hil.service.task_status import TERMINAL, TRANSITIONS, TaskStatus
+from mrr_hil.service.tasks import (IdempotencyConflict, IllegalTransition, Outcome, ProgressReport as P, TaskBusy,
                            TaskFailure, TaskFinished, TaskManager, TaskNotFound)
 
 

@@ -1,11 +1,11 @@
-"""The robot's URDF, generated from its one description (mrr_hil/urdf.py), for Foxglove's 3D panel: add a
+"""The robot's URDF, generated from its one description (mrr_hil/robot/urdf.py), for Foxglove's 3D panel: add a
 URDF layer with the URL http://127.0.0.1:8000/robot.urdf; the live server's /tf moves its links."""
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request, Response
 
 from api.auth import read_access
-from mrr_hil.urdf import robot_urdf
+from mrr_hil.robot.urdf import robot_urdf
 
 router = APIRouter(tags=["status"])
 

@@ -7,8 +7,8 @@ from fastapi.responses import FileResponse
 from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
-from mrr_hil.mcap_recording import is_building
-from mrr_hil.records import MCAP_NAME
+from mrr_hil.recording.mcap_recording import is_building
+from mrr_hil.service.records import MCAP_NAME
 from api.schemas import (read_json_body, ERROR, NOT_READY, OPEN_DOOR_EXAMPLES, OpenDoorRequest, TaskList, TaskView,
                          invalid_or)
 

@@ -1,7 +1,7 @@
 """One seed of a sweep: one lockstep opening through the bus, as one flat row.
 
 `run_seed` is the function every engine runs (a local process pool or Ray
-workers); it calls `mrr_hil.open_door_command.run_once`, the same opening
+workers); it calls `mrr_hil.service.open_door_command.run_once`, the same opening
 `mrr-hil open-door` does, and flattens what it reports.  COLUMNS is the row's
 one definition: the Parquet schema, the docs' column table (a test checks
 docs/sweeps.md names them all) and the order of the columns come from it.
@@ -118,7 +118,7 @@ def _num(v: Any) -> float | None:
 
 def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
     """Seed's opening (lockstep, through the bus, exactly as `mrr-hil open-door`) as one row of COLUMNS."""
-    from mrr_hil.open_door_command import run_once
+    from mrr_hil.service.open_door_command import run_once
 
     for k, v in WORKER_ENV.items():
         os.environ.setdefault(k, v)

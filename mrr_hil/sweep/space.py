@@ -36,7 +36,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mrr_hil.sequence import OpenDoorRequest
+from mrr_hil.door.sequence import OpenDoorRequest
 from sim.scenario import Scenario, ScenarioError, nominal_base_start, random_scenario
 
 #: The hinge error's own random stream: Generator((seed, HINGE_STREAM)).
@@ -85,7 +85,7 @@ class SweepSpace(BaseModel):
                 raise ValueError(f"{name} = [{lo}, {hi}]: the low end must not exceed the high end")
         # What the scenario and the task accept is defined once, by their own models: draw the corners
         # of the space through them, so a range is refused here rather than in a worker hours later.
-        from mrr_hil.robot_description import load_robot
+        from mrr_hil.robot.robot_description import load_robot
         robot = load_robot()
         for corner in range(2):
             pick = (lambda r: (r[corner], r[corner]))

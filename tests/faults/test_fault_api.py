@@ -8,7 +8,7 @@ import time
 import pytest
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.system import NoSimulator, SimMode, System, SystemSettings
+from mrr_hil.service.system import NoSimulator, SimMode, System, SystemSettings
 from test_api import AUTH, LiveServer
 
 

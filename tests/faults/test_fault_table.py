@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from mrr_hil.fault_table import OPENING_ROWS, ROWS, row_named, run_row
+from mrr_hil.service.fault_table import OPENING_ROWS, ROWS, row_named, run_row
 
 _results: dict[str, object] = {}
 

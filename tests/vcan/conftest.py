@@ -173,7 +173,7 @@ REPO = Path(__file__).resolve().parents[2]
 def _sim_command() -> list[str]:
     # `python -m` with this checkout first on PYTHONPATH (see _sim_env): the robot runs the code
     # under test even where the venv's editable install points at another checkout.
-    return [sys.executable, "-m", "mrr_hil.cli", "sim"]
+    return [sys.executable, "-m", "mrr_hil", "sim"]
 
 
 def _sim_env() -> dict[str, str]:

@@ -3,7 +3,7 @@
 In the QEMU guest a fresh Python needs tens of seconds to import numpy, MuJoCo, python-can,
 cantools and pydantic over 9p; the suite starts three robots. This process does those imports
 once (in the background, while tests that need no robot run) and then, per request on its Unix
-socket, forks a child that runs ``mrr_hil.cli.main(argv)``: the robot is still a process of its
+socket, forks a child that runs ``mrr_hil.service.cli.main(argv)``: the robot is still a process of its
 own on vcan0, with its own stdin/stdout/stderr (passed over the socket), its own session, and
 an exit status the client receives when it ends.
 
@@ -40,7 +40,7 @@ def _child(argv: list[str], fds: list[int]) -> None:
         sys.stdout = open(1, "w", closefd=False)
         sys.stderr = open(2, "w", closefd=False)
         sys.argv = ["mrr-hil", *argv]
-        from mrr_hil.cli import main
+        from mrr_hil.service.cli import main
         code = int(main(argv) or 0)
     except SystemExit as e:   # argparse errors and the like
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
@@ -71,7 +71,7 @@ def _watch_stdin() -> None:
 
 
 def main(path: str) -> int:
-    import mrr_hil.cli  # noqa: F401  (the imports a robot needs, made once)
+    import mrr_hil.service.cli  # noqa: F401  (the imports a robot needs, made once)
     import sim.command  # noqa: F401  numpy, python-can, cantools, pydantic, the emulator
     import sim.plant  # noqa: F401    MuJoCo
     import sim.scenario  # noqa: F401

@@ -17,9 +17,9 @@ import time
 import pytest
 
 from firmware_interface.types import Mode
-from mrr_hil.can_hardware import CanHardware
-from mrr_hil.control_loop import ControlLoop
-from mrr_hil.joint_modes import HostMode
+from mrr_hil.control.can_hardware import CanHardware
+from mrr_hil.control.control_loop import ControlLoop
+from mrr_hil.control.joint_modes import HostMode
 
 from .conftest import SLOW
 from .test_liveness_vcan import ROBOT, _gains_for

@@ -23,11 +23,11 @@ import can
 import pytest
 
 from firmware_interface.types import Mode, ModeResult, ModuleState, ParamStatus
-from mrr_hil.can_hardware import CanHardware
-from mrr_hil.config import ActiveGains, ControlConfig, LoopConfig, PostActiveGains
-from mrr_hil.control_loop import ControlLoop
-from mrr_hil.joint_modes import HostMode
-from mrr_hil.robot_description import load_robot
+from mrr_hil.control.can_hardware import CanHardware
+from mrr_hil.control.config import ActiveGains, ControlConfig, LoopConfig, PostActiveGains
+from mrr_hil.control.control_loop import ControlLoop
+from mrr_hil.control.joint_modes import HostMode
+from mrr_hil.robot.robot_description import load_robot
 
 pytestmark = pytest.mark.vcan
 

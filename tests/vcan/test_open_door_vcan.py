@@ -14,9 +14,9 @@ import time
 import pytest
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.robot_description import load_robot
-from mrr_hil.sequence import OpenDoorRequest, open_door
-from mrr_hil.system import SimMode, System, SystemSettings
+from mrr_hil.robot.robot_description import load_robot
+from mrr_hil.door.sequence import OpenDoorRequest, open_door
+from mrr_hil.service.system import SimMode, System, SystemSettings
 from sim.plant import Plant
 from sim.scenario import load_scenario
 

@@ -21,7 +21,7 @@ import pytest
 from firmware_interface.types import (
     BaseCommand, Fault, GripperAction, JointCommand, Mode, ModeResult, ModuleState, ParamStatus,
 )
-from mrr_hil.robot_description import load_robot
+from mrr_hil.robot.robot_description import load_robot
 pytestmark = pytest.mark.vcan
 
 SLOW = 10.0 if os.environ.get("MRR_HIL_VCAN_GUEST") == "1" else 1.0   # as in conftest

@@ -1,0 +1,226 @@
+"""Per-cycle controllers of the opening sequence (they run on the control loop's thread).
+
+Every pose here is in the task frame T: the odometry frame, i.e. the robot
+base frame O at the task's start. The door frame G is T translated to the
+(estimated) hinge, as in the paper (G parallel to O).
+"""
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mrr_hil.door.base_trajectory import BaseTrajectory, TrackingController
+from mrr_hil.robot.kinematics import ArmKinematics
+from mrr_hil.door.planning import OpeningGeometry, j5_position
+from mrr_hil.robot.angles import wrap_angle
+
+
+
+def base_pose(loop) -> np.ndarray | None:
+    b = loop.base
+    return None if b is None else np.array([b.x, b.y, b.yaw])
+
+
+def tool_pose(kin: ArmKinematics, q: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """The grasp point (TCP) in T and the gripper's heading about z in T, from the encoders and odometry."""
+    p_o, r_o = kin.tcp_pose(q)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    p = np.array([pose[0] + c * p_o[0] - s * p_o[1], pose[1] + s * p_o[0] + c * p_o[1], p_o[2]])
+    yaw = pose[2] + math.atan2(r_o[1, 0], r_o[0, 0])
+    return p, yaw
+
+
+@dataclass
+class Samples:
+    """Tool samples collected on the loop thread, read by the sequence (thread-safe)."""
+
+    points: list = field(default_factory=list)
+    yaws: list = field(default_factory=list)
+    times: list = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, p: np.ndarray, yaw: float, t: float) -> None:
+        with self.lock:
+            self.points.append(p)
+            self.yaws.append(yaw)
+            self.times.append(t)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        with self.lock:
+            return np.array(self.points), np.unwrap(np.array(self.yaws))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+class DriveStraight:
+    """Drive the base `distance` m along its heading (negative: backward), then stop.
+
+    With `samples`, record the tool pose every `every` cycles meanwhile (the
+    estimation phase: the passive arm lets the door follow the base).
+    """
+
+    def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
+                 samples: Samples | None = None, every: int = 2, tolerance: float = 0.002,
+                 timeout_s: float = 30.0):
+        self.distance, self.speed, self.accel = distance, abs(speed), accel
+        self.kin, self.samples, self.every = kin, samples, max(1, every)
+        self.tolerance, self.timeout_s = tolerance, timeout_s
+        self._start: np.ndarray | None = None
+        self._t0 = 0.0
+        self._k = 0
+        self._v = 0.0
+
+    def update(self, loop, t: float):
+        pose = base_pose(loop)
+        if pose is None:
+            raise RuntimeError("no base odometry yet")
+        if self._start is None:
+            self._start, self._t0 = pose, t
+        if self.samples is not None and self._k % self.every == 0:
+            self.samples.add(*tool_pose(self.kin, loop.q, pose), t)
+        self._k += 1
+        heading = np.array([math.cos(self._start[2]), math.sin(self._start[2])])
+        travelled = float(heading @ (pose[:2] - self._start[:2]))
+        remaining = self.distance - travelled
+        if abs(remaining) < self.tolerance and abs(self._v) < 1e-3:
+            loop.command_base(0.0, 0.0)
+            return travelled
+        if t - self._t0 > self.timeout_s:
+            raise TimeoutError(f"base did not cover {self.distance:+.3f} m in {self.timeout_s:g} s "
+                               f"(covered {travelled:+.3f} m)")
+        # Trapezoid toward the goal: v = sqrt(2 a d) near it, capped at the cruise speed.
+        v_goal = math.copysign(min(self.speed, math.sqrt(2 * self.accel * abs(remaining))), remaining)
+        dv = self.accel * loop.period
+        self._v = min(max(v_goal, self._v - dv), self._v + dv)
+        loop.command_base(self._v, 0.0)
+        return None
+
+
+@dataclass
+class DoorTracker:
+    """The door angle from the host's own kinematics: the tool's bearing about the believed hinge."""
+
+    hinge: np.ndarray            # in T
+    closed_bearing: float        # bearing of the grasp point, door closed
+    sign: float                  # +1: the bearing grows as the door opens
+
+    def angle(self, p: np.ndarray) -> float:
+        return self.sign * wrap_angle(math.atan2(p[1] - self.hinge[1], p[0] - self.hinge[0]) - self.closed_bearing)
+
+
+class Pull:
+    """Drive the base along the planned trajectory until the door reaches its target angle.
+
+    passive strategy: J1, J4, J5 are passive and J2, J3 held, so only the base
+    is commanded. all-active strategy (the baseline the paper argues against):
+    every joint is ACTIVE and follows, cycle by cycle, the inverse kinematics
+    of the believed door at the measured base pose.
+    """
+
+    def __init__(self, trajectory: BaseTrajectory, tracker: TrackingController, door: DoorTracker,
+                 kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
+                 every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
+                 tolerance: float = math.radians(0.5), settle_s: float = 0.3):
+        self.trajectory, self.tracker, self.door, self.kin = trajectory, tracker, door, kin
+        self.target, self.hinge_g = target, hinge_g
+        self.samples, self.every, self.overtime_s = samples, max(1, every), overtime_s
+        self.all_active, self.tolerance, self.settle_s = all_active, tolerance, settle_s
+        self._t0: float | None = None
+        self._k = 0
+        self._still_since: float | None = None
+        self.door_angle = float("nan")
+        self.finished_by = ""
+
+    def update(self, loop, t: float):
+        pose = base_pose(loop)
+        if self._t0 is None:
+            self._t0 = t
+            self.tracker.reset()
+        tau = t - self._t0
+        p, yaw = tool_pose(self.kin, loop.q, pose)
+        self.door_angle = self.door.angle(p)
+        if self.samples is not None and self._k % self.every == 0:
+            self.samples.add(p, yaw, t)
+        self._k += 1
+        pose_g = np.array([pose[0] - self.hinge_g[0], pose[1] - self.hinge_g[1], pose[2]])
+        v, w = self.tracker(pose_g, tau)
+        # The path is done when its reference has ended and the tracker has had nothing left to
+        # correct for settle_s: by the base's own progress, not the clock, so a plant that runs
+        # behind real time still gets there. overtime_s past the reference is the limit.
+        ended = tau > self.trajectory.duration
+        if ended and v == 0.0 and w == 0.0:
+            self._still_since = t if self._still_since is None else self._still_since
+        else:
+            self._still_since = None
+        if self.door_angle >= self.target - self.tolerance:
+            self.finished_by = "target angle"
+        elif self._still_since is not None and t - self._still_since >= self.settle_s:
+            self.finished_by = "end of path"
+        elif tau > self.trajectory.duration + self.overtime_s:
+            self.finished_by = "end of path (overtime)"
+        if self.finished_by:
+            loop.command_base(0.0, 0.0)
+            return self.door_angle
+        loop.command_base(v, w)
+        if self.all_active is not None:
+            self.all_active.stream(loop, pose_g)
+        return None
+
+
+class AllActiveIK:
+    """Joint references of a stiff arm that believes the door model: at the measured base
+    pose, the door angle the believed geometry implies, and the joint angles that put the
+    grasp point where that believed door has its knob (closed form, the opening
+    configuration's planar geometry with a free elbow)."""
+
+    def __init__(self, kin: ArmKinematics, geometry: OpeningGeometry, phi0: float, knob_height: float):
+        self.kin, self.g = kin, geometry
+        self.phi = phi0
+        self.z = knob_height - kin.robot.shoulder_height
+        self.l2 = float(np.linalg.norm(kin.offsets[2]))
+        self.l3 = float(np.linalg.norm(kin.offsets[3]))
+        self._prev: np.ndarray | None = None
+
+    def _believed_phi(self, j1: np.ndarray) -> float:
+        # Solve |J1 - J5(phi)| = d15 for phi near the previous solution (Newton, numeric slope).
+        d15, phi = self.g.d15, self.phi
+        for _ in range(4):
+            f = float(np.linalg.norm(j1 - j5_position(self.g, phi))) - d15
+            h = 1e-5
+            df = (float(np.linalg.norm(j1 - j5_position(self.g, phi + h))) - d15 - f) / h
+            if abs(df) < 1e-9:
+                break
+            phi -= f / df
+        self.phi = phi
+        return phi
+
+    def references(self, pose_g: np.ndarray) -> np.ndarray:
+        phi = self._believed_phi(pose_g[:2])
+        j5 = j5_position(self.g, phi)
+        from mrr_hil.door.planning import door_directions
+        _, n = door_directions(self.g, phi)
+        c, s = math.cos(pose_g[2]), math.sin(pose_g[2])
+        rel = j5 - pose_g[:2]
+        j5_o = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+        grip = -np.asarray(n)               # the gripper points into the door
+        grip_o = np.array([c * grip[0] + s * grip[1], -s * grip[0] + c * grip[1]])
+        q1 = math.atan2(j5_o[1], j5_o[0])
+        r = math.hypot(j5_o[0], j5_o[1])
+        c3 = (r * r + self.z * self.z - self.l2 ** 2 - self.l3 ** 2) / (2 * self.l2 * self.l3)
+        c3 = min(1.0, max(-1.0, c3))
+        q3 = -math.acos(c3)
+        q2 = math.atan2(self.z, r) - math.atan2(self.l3 * math.sin(q3), self.l2 + self.l3 * math.cos(q3))
+        q4 = -(q2 + q3)
+        q5 = wrap_angle(math.atan2(grip_o[1], grip_o[0]) - q1)
+        return np.array([q1, q2, q3, q4, q5])
+
+    def stream(self, loop, pose_g: np.ndarray) -> None:
+        q = np.clip(self.references(pose_g), loop.robot.lower, loop.robot.upper)
+        qd = np.zeros_like(q) if self._prev is None else (q - self._prev) / loop.period
+        self._prev = q
+        for j in range(len(q)):
+            loop.stream_reference(j, float(q[j]), float(qd[j]))

@@ -1,0 +1,509 @@
+"""The open-door task: the paper's section III.C as a state machine.
+
+Phases (each with a timeout in loop time, i.e. simulated time in lockstep):
+  prepare   every module alive and fault-free; joints enabled, holding
+  approach  locate the knob (vision), drive the base so the opening
+            configuration reaches it, move the arm in active mode (IK)
+  grasp     close the gripper on the knob and turn it (unlatches the door)
+  estimate  J2, J3 held (post-active), J1, J4, J5 passive; the base backs a
+            short way, the door follows; tool poses from the encoders and the
+            odometry are fitted (mrr_hil.door.estimation)
+  set-j2    J2 to the angle the estimated knob height needs (eq. 24 corrected),
+            J3 keeping the forearm level
+  plan      the base path to the target angle, checked against every joint
+            limit before anything moves (mrr_hil.door.planning)
+  align     with the door at rest, the base turns to the path's heading (the
+            arc planner first swings the arm square to the leaf about J5)
+  pull      the base follows the path (J1, J4, J5 passive: the arm is a rod
+            free at both ends) until the door reaches the target angle
+  hold      base stopped, every joint holding
+Cancelling (asyncio) or any failure brings the robot to a safe state: the
+base stopped and every joint holding (braked if holding fails).
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from firmware_interface.types import GripperAction, Mode
+from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
+from mrr_hil.door.estimation import DoorEstimate, fit_door
+from mrr_hil.control.joint_modes import HostMode
+from mrr_hil.robot.kinematics import ArmKinematics, IKError
+from mrr_hil.door.opening_controllers import (
+    AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
+)
+from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, plan_opening
+
+ALL = range(5)
+PASSIVE_JOINTS = (0, 3, 4)      # J1 and the double universal joint J4, J5 (paper III.C step 5)
+HELD_JOINTS = (1, 2)            # J2, J3 (post-active, step 4)
+
+PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
+HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
+HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
+HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by then fails the task
+MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
+ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
+ESTIMATION_SPEED = 0.05         # m/s
+# The passive joints' rotors (armature = I_m gamma^2, 0.23 kg m^2 at J1) must be swung by
+# the grasp: pulling gently keeps those inertial internal forces small.
+PULL_SPEED = 0.12               # m/s
+PULL_YAW_RATE = 0.4             # rad/s
+
+
+class OpenDoorRequest(BaseModel):
+    """What an operator asks for; every field has a default (`{}` opens the door as configured)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    side: Literal["left", "right"] = Field("left", description="hinge on the robot's left/right as it faces the door")
+    target_angle_deg: float = Field(90.0, ge=10.0, le=120.0, description="door angle to open to")
+    strategy: Literal["passive", "all-active"] = Field(
+        "passive", description="passive: the paper's method; all-active: every joint position-controlled (baseline)")
+    planner: Literal["arc", "shortest", "ellipse"] = Field(
+        "arc", description="base path planner: arc (arm square to the leaf), shortest (least travel), "
+                           "ellipse (the paper's)")
+    max_speed: float | None = Field(None, gt=0.0, le=5.0,
+                                    description=f"base speed limit while pulling, m/s (default {PULL_SPEED})")
+    max_yaw_rate: float | None = Field(None, gt=0.0, le=10.0,
+                                       description=f"base yaw-rate limit while pulling, rad/s (default {PULL_YAW_RATE})")
+    hinge_error_mm: float = Field(0.0, ge=-500.0, le=500.0,
+                                  description="offset the host's belief of the hinge by this much (testing)")
+    knob_position: tuple[float, float, float] | None = Field(
+        None, description="the knob's grasp point in the robot frame O (m), from a vision system; "
+                          "default: the simulator's vision")
+    timeout_scale: float = Field(1.0, ge=0.2, le=20.0, description="multiplies every phase timeout")
+
+
+@dataclass
+class Progress:
+    phase: str
+    progress: float                    # 0..1 over the whole task
+    door_angle_deg: float | None = None
+    estimate: dict | None = None
+    message: str = ""
+
+
+@dataclass
+class PhaseRecord:
+    name: str
+    started_loop_s: float
+    ended_loop_s: float | None = None
+    started_wall: float = field(default_factory=time.time)
+    ended_wall: float | None = None
+    detail: str = ""
+
+
+@dataclass
+class OpenDoorResult:
+    success: bool
+    final_door_angle_deg: float
+    target_angle_deg: float
+    strategy: str
+    estimate: dict
+    plan: dict
+    phases: list[PhaseRecord]
+    message: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class SequenceError(Exception):
+    """The task failed in `phase` because of `reason`; the robot was brought to a safe state."""
+
+    def __init__(self, phase: str, reason: str):
+        super().__init__(f"{phase}: {reason}")
+        self.phase = phase
+        self.reason = reason
+
+
+PHASES = ("prepare", "approach", "grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
+_WEIGHT = {"prepare": 0.02, "approach": 0.10, "grasp": 0.05, "estimate": 0.10, "set-j2": 0.03,
+           "plan": 0.02, "align": 0.10, "pull": 0.55, "hold": 0.03}
+#: How long past their reference's end (s) the alignment and the pull may take to reach its end pose.
+ALIGN_OVERTIME_S = 10.0
+PULL_OVERTIME_S = 15.0
+PROGRESS_S = 0.05           # loop time between progress reports while the base drives
+
+
+def estimate_dict(est: DoorEstimate) -> dict[str, float | str]:
+    return {"radius_m": est.radius, "base_x_m": est.base_xy[0], "base_y_m": est.base_xy[1],
+            "knob_height_m": est.knob_height, "radius_std_m": est.radius_std, "method": est.method,
+            "arc_deg": math.degrees(est.arc), "n_points": est.n_points}
+
+
+class OpenDoor:
+    """One run of the task on a System (see mrr_hil.service.system)."""
+
+    def __init__(self, system, request: OpenDoorRequest, on_progress: Callable[[Progress], None] | None = None):
+        self.system = system
+        self.loop = system.loop
+        self.robot = system.robot
+        self.req = request
+        self.on_progress = on_progress or (lambda p: None)
+        self.kin = ArmKinematics(self.robot)
+        self.phases: list[PhaseRecord] = []
+        self.phase = "queued"
+        self.estimate: DoorEstimate | None = None
+        self.door_angle: float | None = None
+        self.plan_info: dict[str, Any] = {}
+        self._pull: Pull | None = None
+        b = self.robot.base
+        self.limits = BaseLimits(min(b.max_speed, request.max_speed or PULL_SPEED), b.max_accel / 2,
+                                 min(b.max_yaw_rate, request.max_yaw_rate or PULL_YAW_RATE), b.max_yaw_accel / 2)
+
+    # ------------------------------------------------------------------ plumbing
+    async def _await(self, fut, what: str):
+        try:
+            return await asyncio.wrap_future(fut)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            raise SequenceError(self.phase, f"{what}: {exc}") from exc
+
+    async def _follow(self, fut, report: Callable[[], None], what: str):
+        """Await a loop future, calling report() every PROGRESS_S of loop time meanwhile (loop time,
+        not the wall clock's: in lockstep the task then acts on the same cycles in every run)."""
+        done = asyncio.wrap_future(fut)
+        while not done.done():
+            tick = asyncio.wrap_future(self.loop.after(PROGRESS_S))
+            await asyncio.wait((done, tick), return_when=asyncio.FIRST_COMPLETED)
+            if not done.done():
+                report()
+            elif not tick.done():
+                tick.cancel()       # else the loop fails it when it stops, and nobody reads that
+        return await self._await(fut, what)
+
+    async def _wait(self, predicate, timeout_s: float, what: str):
+        return await self._await(self.loop.wait_until(predicate, timeout_s * self.req.timeout_scale, what), what)
+
+    def _enter(self, name: str, detail: str = "") -> None:
+        now = self.loop.snapshot().time
+        if self.phases and self.phases[-1].ended_loop_s is None:
+            self.phases[-1].ended_loop_s = now
+            self.phases[-1].ended_wall = time.time()
+        self.phase = name
+        self.system_phase(name)
+        self.phases.append(PhaseRecord(name, now, detail=detail))
+        self._report(0.0)
+
+    def system_phase(self, name: str) -> None:
+        # Probes on the simulator's thread read this to label their samples.
+        self.system.phase = name
+
+    def _report(self, within: float, message: str = "") -> None:
+        done = sum(_WEIGHT[p] for p in PHASES[:PHASES.index(self.phase)]) if self.phase in PHASES else 0.0
+        frac = min(1.0, done + _WEIGHT.get(self.phase, 0.0) * max(0.0, min(1.0, within)))
+        est = None if self.estimate is None else estimate_dict(self.estimate)
+        angle = None if self.door_angle is None else math.degrees(self.door_angle)
+        self.on_progress(Progress(self.phase, frac, angle, est, message))
+
+    async def _switch(self, targets: dict[int, Mode], goals: dict[int, float] | None = None,
+                      duration: float | None = None, what: str = "mode switch"):
+        try:
+            fut = self.loop.switch_modes(targets, goals, duration)
+        except Exception as exc:   # refused before it was queued (illegal transition)
+            raise SequenceError(self.phase, f"{what}: {exc}") from exc
+        return await self._await(fut, what)
+
+    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float = 0.003, timeout_s: float = 20.0):
+        """Move ACTIVE joints to `goals` and wait until the TCP is within `tol` m of where they put it."""
+        await self._await(self.loop.move_joints(goals, None), what)
+        target = self.kin.tcp_position(np.array([goals[j] for j in sorted(goals)]))
+        await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - target)) < tol and
+                         float(np.max(np.abs(lp.qd))) < 0.05, timeout_s, what)
+
+    # ------------------------------------------------------------------ the task
+    async def run(self) -> OpenDoorResult:
+        try:
+            await self._prepare()
+            await self._approach()
+            await self._grasp()
+            await self._estimate()
+            await self._set_j2()
+            align, pull = await self._plan()
+            await self._align(align)
+            await self._pull_door(pull)
+            await self._hold()
+        except asyncio.CancelledError:
+            await self._make_safe("cancelled")
+            raise
+        except SequenceError as exc:
+            await self._make_safe(str(exc))
+            raise
+        except Exception as exc:   # a bug or an unexpected state: reported as the phase's failure
+            await self._make_safe(repr(exc))
+            raise SequenceError(self.phase, f"{type(exc).__name__}: {exc}") from exc
+        final = self.door_angle or 0.0
+        success = abs(math.degrees(final) - self.req.target_angle_deg) <= 2.0
+        return OpenDoorResult(success, math.degrees(final), self.req.target_angle_deg, self.req.strategy,
+                              estimate_dict(self.estimate), self.plan_info, self.phases,
+                              f"door at {math.degrees(final):.1f} deg ({self._pull.finished_by})")
+
+    async def _make_safe(self, reason: str) -> None:
+        """Base stopped, every joint holding where it is; braked if holding cannot be had."""
+        loop = self.loop
+        try:
+            loop.cancel_controller(reason)
+            loop.set_base_velocity(0.0, 0.0)
+            snap = loop.snapshot()
+            if snap.safe_stopped:
+                return
+            holdable = {j: Mode.POST_ACTIVE for j, m in enumerate(snap.modes)
+                        if m in (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)}
+            if holdable:
+                await asyncio.wait_for(asyncio.wrap_future(loop.switch_modes(holdable)), 2.0)
+        except Exception:   # holding failed or timed out: the loop's own safe stop brakes everything
+            loop.safe_stop(f"task ended ({reason}) and holding failed")
+        finally:
+            if self.phases and self.phases[-1].ended_loop_s is None:
+                self.phases[-1].ended_loop_s = loop.snapshot().time
+                self.phases[-1].ended_wall = time.time()
+                self.phases[-1].detail = reason
+
+    async def _prepare(self) -> None:
+        self._enter("prepare")
+        loop, sys_ = self.loop, self.system
+        if getattr(sys_, "estop_latched", False):
+            raise SequenceError("prepare", f"e-stop is latched ({sys_.estop_reason}): reset it first")
+
+        def heard(lp) -> bool:
+            snap = lp.snapshot()
+            return (max(snap.feedback_age) < 3 and snap.base is not None and snap.base_status is not None
+                    and all(st is not None for st in snap.joint_status))
+
+        await self._wait(heard, 5.0, "feedback and heartbeats from every joint and the base")
+        snap = loop.snapshot()
+        if snap.safe_stopped:
+            raise SequenceError("prepare", f"the control loop is safe-stopped: {snap.safe_stop_reason}")
+        timeout = sys_.settings.liveness_timeout_s
+        for j, (st, age) in enumerate(zip(snap.joint_status, snap.status_age)):
+            silent = age * loop.period
+            if st is None or silent > timeout:
+                raise SequenceError("prepare", f"J{j + 1} is not alive (no heartbeat for {silent:.2f} s)")
+            if st.faults:
+                raise SequenceError("prepare", f"J{j + 1} reports faults {st.faults!r}: clear them first")
+        modes = snap.modes
+        to_hold = {j: Mode.POST_ACTIVE for j in ALL if modes[j] is not HostMode.POST_ACTIVE}
+        if to_hold:
+            await self._switch(to_hold, what="enable every joint (hold)")
+
+    def _knob_in_O(self) -> np.ndarray:
+        if self.req.knob_position is not None:
+            return np.array(self.req.knob_position, float)
+        plant = getattr(self.system, "plant", None)
+        if plant is None:
+            raise SequenceError("approach", "no knob position given and no simulator vision to ask")
+        return np.asarray(plant.observe_knob(), float)
+
+    async def _approach(self) -> None:
+        self._enter("approach")
+        knob = self._knob_in_O()
+        lg = self.robot.gripper.length
+        try:
+            q_open, d15 = self.kin.opening_configuration(float(knob[2]))
+        except ValueError as exc:
+            raise SequenceError("approach", f"the knob is not in the workable area: {exc}") from exc
+        j5 = knob[:2] - np.array([lg, 0.0])           # the gripper approaches along the base's heading
+        if abs(j5[1]) >= d15:
+            raise SequenceError("approach", f"the knob is {j5[1]:+.3f} m to the side: outside the workable area")
+        forward = float(j5[0] - math.sqrt(d15 * d15 - j5[1] ** 2))
+        if abs(forward) > MAX_APPROACH:
+            raise SequenceError("approach", f"the base would have to move {forward:+.3f} m to reach the knob "
+                                            f"(more than {MAX_APPROACH} m): outside the workable area")
+        self._report(0.1, f"base {forward:+.3f} m")
+        if abs(forward) > 0.002:
+            await self._await(self.loop.run_controller(DriveStraight(forward, 0.1, self.robot.base.max_accel)),
+                              "drive to the knob")
+        # The knob seen from where the base now is (odometry: it moved along its heading).
+        knob_now = knob.copy()
+        knob_now[0] -= forward
+        target_yaw = 0.0      # the gripper along the base's heading, as it approached
+        try:
+            pre = knob_now - np.array([PRE_GRASP_BACKOFF, 0.0, 0.0])
+            q_pre = self.kin.inverse(pre, yaw=target_yaw, level=True, q0=q_open)
+            q_grasp = self.kin.inverse(knob_now, yaw=target_yaw, level=True, q0=q_pre)
+        except IKError as exc:
+            raise SequenceError("approach", f"no arm configuration reaches the knob: {exc}") from exc
+        self._report(0.4, "arm to the pre-grasp pose")
+        await self._switch({j: Mode.ACTIVE for j in ALL}, goals=dict(enumerate(q_pre)), what="arm active")
+        p_pre = self.kin.tcp_position(q_pre)
+        await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - p_pre)) < 0.01 and
+                         float(np.max(np.abs(lp.qd))) < 0.05, 20.0, "reach the pre-grasp pose")
+        self._report(0.8, "arm to the knob")
+        await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob")
+
+    async def _grasp(self) -> None:
+        self._enter("grasp")
+        await self._await(self.loop.gripper(GripperAction.CLOSE), "close the gripper")
+        await self._wait(lambda lp: _base_status(lp, "gripper_closed"), 1.0, "the gripper closing on the knob")
+        self._report(0.5, "turning the knob")
+        await self._await(self.loop.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle),
+                          "turn the knob")
+        await self._wait(lambda lp: _base_status(lp, "knob_turned"), 5.0, "the knob turning")
+
+    async def _estimate(self) -> None:
+        self._enter("estimate")
+        await self._switch({**{j: Mode.POST_ACTIVE for j in HELD_JOINTS}, **{j: Mode.PASSIVE for j in PASSIVE_JOINTS}},
+                           what="hold J2, J3; J1, J4, J5 passive")
+        samples = Samples()
+        drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, self.robot.base.max_accel, self.kin, samples)
+        await self._await(self.loop.run_controller(drive), "back the base while the door follows")
+        # the door is off its latch by now
+        await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
+        points, yaws = samples.arrays()
+        try:
+            est = fit_door(points, yaws)
+        except ValueError as exc:
+            raise SequenceError("estimate", f"the door could not be estimated: {exc}") from exc
+        if self.req.side != est.side:
+            raise SequenceError("estimate", f"the door turns as a {est.side}-hinged door, the task says {self.req.side}")
+        self.estimate = est
+        self.samples = samples
+        hinge = np.array(est.hinge_xy, float)
+        sign = 1.0 if est.door_angle >= 0 else -1.0
+        self.door = DoorTracker(hinge, est.closed_bearing, sign)
+        self.door_angle = self.door.angle(points[-1])
+        self._report(1.0, f"r = {est.radius:.3f} m, h = {est.knob_height:.3f} m ({est.method}, "
+                          f"{math.degrees(est.arc):.1f} deg arc)")
+
+    async def _set_j2(self) -> None:
+        self._enter("set-j2")
+        g = OpeningGeometry.from_estimate(self.robot, self.estimate, side=self.req.side)
+        q = np.array(self.loop.snapshot().q)
+        if abs(g.q2d - q[1]) < 1e-3 and abs(-g.q2d - q[2]) < 2e-3:
+            return
+        await self._switch({1: Mode.ACTIVE, 2: Mode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
+        try:
+            await self._wait(lambda lp: abs(lp.q[1] - g.q2d) < 2e-3 and abs(lp.q[2] + g.q2d) < 2e-3 and
+                             abs(lp.qd[1]) < 0.02, 3.0, "J2 to the estimated knob height")
+        except SequenceError:
+            # The grasp decides the height: hold where J2 got to, and say how far off that is.
+            q = np.array(self.loop.snapshot().q)
+            self.phases[-1].detail = f"J2 held {q[1] - g.q2d:+.4f} rad from eq. 24's angle"
+        await self._switch({1: Mode.POST_ACTIVE, 2: Mode.POST_ACTIVE}, what="hold J2, J3")
+
+    def _believed_estimate(self) -> DoorEstimate:
+        """The estimate, or with hinge_error_mm: the hinge believed that far off along G's x axis
+        (into the door). The host still knows where the knob it holds is, so the believed radius
+        and closed bearing are re-derived from the tool samples about the believed hinge."""
+        est = self.estimate
+        if not self.req.hinge_error_mm:
+            return est
+        hinge = np.array(est.hinge_xy, float) + np.array([self.req.hinge_error_mm / 1000.0, 0.0])
+        pts, _ = self.samples.arrays()
+        rel = pts[:, :2] - hinge
+        radius = float(np.mean(np.linalg.norm(rel, axis=1)))
+        bearing = float(math.atan2(rel[0, 1], rel[0, 0]))
+        return dataclasses.replace(est, hinge_xy=(float(hinge[0]), float(hinge[1])),
+                                   base_xy=(float(-hinge[0]), float(-hinge[1])), radius=radius,
+                                   closed_bearing=bearing)
+
+    async def _plan(self) -> tuple[Pull | None, Pull]:
+        self._enter("plan")
+        est = self._believed_estimate()
+        hinge = np.array(est.hinge_xy, float)
+        g = OpeningGeometry.from_estimate(self.robot, est, side=self.req.side)
+        pose = base_pose(self.loop)
+        start_g = pose[:2] - hinge
+        phi0 = abs(float(DoorTracker(hinge, est.closed_bearing, self.door.sign).angle(
+            tool_pose(self.kin, self.loop.q, pose)[0])))
+        target = math.radians(self.req.target_angle_deg)
+        try:
+            plan = plan_opening(g, start_g, float(pose[2]), target, planner=self.req.planner, start_angle=phi0)
+            check_plan(plan, self.robot)
+        except PlanError as exc:
+            raise SequenceError("plan", f"refused before moving: {exc}") from exc
+        align_traj, pull_traj = align_and_pull_trajectories(plan, self.limits, dt=self.loop.period * 5)
+        align_s = 0.0 if align_traj is None else align_traj.duration
+        self.plan_info = {"planner": plan.planner, "path_length_m": plan.path_length,
+                          "total_turning_rad": plan.total_turning, "duration_s": align_s + pull_traj.duration,
+                          "align_duration_s": align_s, "square_up_deg": math.degrees(plan.square_up),
+                          "start_angle_deg": math.degrees(phi0), "base_xy_g": plan.base_xy.tolist(),
+                          "base_yaw_g": plan.base_yaw.tolist(), "phi_deg": np.degrees(plan.phi).tolist(),
+                          "q_plan": plan.q.tolist(), "hinge_t": hinge.tolist()}
+        door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
+
+        def follower(traj, target_angle: float, overtime_s: float) -> Pull:
+            all_active = None
+            if self.req.strategy == "all-active":
+                all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
+            return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
+                        samples=self.samples, all_active=all_active, overtime_s=overtime_s)
+
+        # The alignment never ends by the door angle: the door is meant to stay where it is. Both
+        # end when the base is done (or a generous overtime: a simulator may run behind real time).
+        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S)
+        return align, follower(pull_traj, target, PULL_OVERTIME_S)
+
+    async def _all_active(self) -> None:
+        if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
+            await self._switch({j: Mode.ACTIVE for j in ALL}, what="every joint active (all-active baseline)")
+
+    async def _align(self, align: Pull | None) -> None:
+        self._enter("align", self.req.strategy)
+        if align is None:
+            return
+        await self._all_active()
+        fut = self.loop.run_controller(align)
+        duration = align.trajectory.duration + align.settle_s
+        t0 = self.loop.snapshot().time
+        await self._follow(fut, lambda: self._report((self.loop.snapshot().time - t0) / duration),
+                           "align the base and the arm with the door at rest")
+        if not math.isnan(align.door_angle):
+            self.door_angle = align.door_angle
+
+    async def _pull_door(self, pull: Pull) -> None:
+        self._enter("pull", self.req.strategy)
+        self._pull = pull
+        await self._all_active()
+        fut = self.loop.run_controller(pull)
+        start = math.degrees(pull.door.angle(tool_pose(self.kin, self.loop.q, base_pose(self.loop))[0]))
+        target = self.req.target_angle_deg
+
+        def report() -> None:
+            if not math.isnan(pull.door_angle):
+                self.door_angle = pull.door_angle
+                self._report((math.degrees(pull.door_angle) - start) / max(1e-6, target - start))
+        self.door_angle = await self._follow(fut, report, "pull the door open")
+
+    async def _hold(self) -> None:
+        self._enter("hold")
+        await self._wait(lambda lp: lp.base is not None and abs(lp.base_cmd.speed) < 1e-6, 2.0, "base stopped")
+        await self._switch({j: Mode.POST_ACTIVE for j in ALL}, what="hold every joint")
+        # Done once the arm is still: the door was moving when the joints took hold, and braking
+        # (at the service's stop) an arm still swinging against the door is a jolt through the grasp.
+        await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the arm at rest, holding")
+        self.phases[-1].ended_loop_s = self.loop.snapshot().time
+        self.phases[-1].ended_wall = time.time()
+        self._report(1.0, "done")
+
+
+async def open_door(system, request: OpenDoorRequest | None = None,
+                    on_progress: Callable[[Progress], None] | None = None) -> OpenDoorResult:
+    """Run the open-door task on `system`; raises SequenceError (robot made safe) on failure."""
+    return await OpenDoor(system, request or OpenDoorRequest(), on_progress).run()
+
+
+def _still(speed: float, cycles: int) -> Callable:
+    """A wait_until predicate: every joint slower than `speed` (rad/s) for `cycles` cycles in a row."""
+    count = [0]
+
+    def still(loop) -> bool:
+        count[0] = count[0] + 1 if float(np.max(np.abs(loop.qd))) < speed else 0
+        return count[0] >= cycles
+    return still
+
+
+def _base_status(loop, flag: str) -> bool:
+    st = loop.snapshot().base_status
+    return st is not None and bool(getattr(st, flag))

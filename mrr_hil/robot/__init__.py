@@ -1,0 +1,1 @@
+"""The robot model: its description (one TOML), kinematics, dynamics, the joint modules' friction."""

@@ -1,0 +1,146 @@
+"""The robot's nominal description, loaded from one TOML file.
+
+Both the host's model (mrr_hil.robot.kinematics, mrr_hil.robot.dynamics) and the MuJoCo
+plant (sim/) are built from this; the plant may perturb a copy per scenario.
+"""
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Vec3 = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class JointSpec(_Strict):
+    name: str
+    offset: Vec3
+    axis: Vec3
+    lower: float = Field(ge=-np.pi, le=np.pi)
+    upper: float = Field(ge=-np.pi, le=np.pi)
+    max_velocity: float = Field(gt=0, le=20)
+    max_torque: float = Field(gt=0, le=2000)
+    gear_ratio: float = Field(ge=1, le=1000)
+    rotor_inertia: float = Field(gt=0, le=1e-2)
+    b_m: float = Field(ge=0, le=1.0)
+    f_c: float = Field(ge=0, le=100)
+    f_s: float = Field(ge=0, le=100)
+    f_tau: float = Field(ge=0, le=1e4)
+    encoder_counts: int = Field(ge=256, le=1 << 24)
+    link_mass: float = Field(gt=0, le=100)
+    link_com: Vec3
+    link_length: float = Field(ge=0, le=3)
+    link_radius: float = Field(gt=0, le=0.5)
+
+    @model_validator(mode="after")
+    def _check(self) -> "JointSpec":
+        if self.lower >= self.upper:
+            raise ValueError(f"{self.name}: lower limit {self.lower} must be below upper {self.upper}")
+        if abs(np.linalg.norm(self.axis) - 1.0) > 1e-6:
+            raise ValueError(f"{self.name}: axis {self.axis} must be a unit vector")
+        return self
+
+    @property
+    def armature(self) -> float:
+        """Reflected rotor inertia at the joint: I_m * gamma^2 (what MuJoCo calls armature)."""
+        return self.rotor_inertia * self.gear_ratio**2
+
+    @property
+    def viscous(self) -> float:
+        """Joint-side viscous coefficient b_m * gamma of eq. 2 (N m s/rad)."""
+        return self.b_m * self.gear_ratio
+
+    @property
+    def encoder_resolution(self) -> float:
+        """One encoder count in radians."""
+        return 2.0 * np.pi / self.encoder_counts
+
+
+class BaseSpec(_Strict):
+    deck_height: float = Field(gt=0, le=2)
+    length: float = Field(gt=0, le=3)
+    width: float = Field(gt=0, le=3)
+    mass: float = Field(gt=0, le=2000)
+    max_speed: float = Field(gt=0, le=5)
+    max_yaw_rate: float = Field(gt=0, le=10)
+    max_accel: float = Field(gt=0, le=20)
+    max_yaw_accel: float = Field(gt=0, le=50)
+    track_gauge: float = Field(gt=0, le=3)
+
+
+class GripperSpec(_Strict):
+    length: float = Field(ge=0, le=1)
+    mass: float = Field(gt=0, le=20)
+    knob_turn_angle: float = Field(gt=0, le=3.2)
+
+
+class RobotDescription(_Strict):
+    name: str
+    protocol_node_ids: tuple[int, ...]
+    base_node_id: int = Field(ge=1, le=31)
+    base: BaseSpec
+    gripper: GripperSpec
+    joints: tuple[JointSpec, ...]
+
+    @model_validator(mode="after")
+    def _check(self) -> "RobotDescription":
+        if len(self.joints) != 5:
+            raise ValueError(f"the MRR has 5 joint modules, the description lists {len(self.joints)}")
+        ids = list(self.protocol_node_ids) + [self.base_node_id]
+        if len(set(ids)) != len(ids) or len(self.protocol_node_ids) != len(self.joints):
+            raise ValueError(f"node ids must be unique, one per joint plus the base: {ids}")
+        if any(not 1 <= i <= 31 for i in ids):
+            raise ValueError(f"node ids must be in 1..31 (5-bit node field): {ids}")
+        return self
+
+    # Convenience arrays, joint order J1..J5.
+    @property
+    def n(self) -> int:
+        return len(self.joints)
+
+    def array(self, field: str) -> np.ndarray:
+        return np.array([getattr(j, field) for j in self.joints], dtype=float)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.array("lower")
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.array("upper")
+
+    @property
+    def armature(self) -> np.ndarray:
+        return np.array([j.armature for j in self.joints])
+
+    @property
+    def viscous(self) -> np.ndarray:
+        return np.array([j.viscous for j in self.joints])
+
+    @property
+    def shoulder_height(self) -> float:
+        """Height of J2's axis above the floor (O's origin) at any J1 angle."""
+        return self.joints[0].offset[2] + self.joints[1].offset[2]
+
+
+def load_robot(path: str | Path | None = None) -> RobotDescription:
+    """Load and validate a robot description; the packaged nominal one by default."""
+    if path is None:
+        text = resources.files("mrr_hil.data").joinpath("robot.toml").read_text()
+        where = "mrr_hil/data/robot.toml"
+    else:
+        where = str(path)
+        text = Path(path).read_text()
+    try:
+        return RobotDescription.model_validate(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{where}: not valid TOML: {exc}") from exc
+    except ValidationError as exc:
+        raise ValueError(f"{where}: invalid robot description:\n{exc}") from exc
