@@ -34,7 +34,7 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
                        description="Run the open-door task on the emulated robot (lockstep, through the CAN "
                                    "protocol on python-can's virtual bus) and report what the plant measured.")
     if wanted("open-door"):
-        from mrr_hil.service.service import open_door_command
+        from mrr_hil.service import open_door_command
         open_door_command.add_arguments(o)
         o.set_defaults(func=open_door_command.main)
     w = sub.add_parser("sweep", help="open many seeded random doors (local process pool or Ray), results in Parquet",
