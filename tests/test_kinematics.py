@@ -94,7 +94,7 @@ def test_opening_configuration():
 
 def test_the_written_out_rotation_is_scipys():
     from scipy.spatial.transform import Rotation
-    from mrr_hil.kinematics import rotation
+    from mrr_hil.robot.kinematics import rotation
     rng = np.random.default_rng(3)
     for _ in range(20):
         axis = rng.normal(size=3)
