@@ -7,7 +7,7 @@ from api.auth import read_access, require_token
 from api.errors import ApiError
 from api.responses import fast_json
 from api.schemas import read_json_body, ERROR, INVALID, NOT_READY, JointModeBody, JointView
-from firmware_interface.types import Mode
+from mrr_hil.control.joint_modes import HostMode
 
 router = APIRouter(tags=["joints"])
 
@@ -44,4 +44,4 @@ async def set_mode(request: Request, joint_id: int = Path(description="1..5 (J1.
     body = await read_json_body(request, JointModeBody)
     svc = request.app.state.service
     _check(svc, joint_id)
-    return await svc.set_joint_mode(joint_id, Mode[body.mode])
+    return await svc.set_joint_mode(joint_id, HostMode[body.mode])

@@ -11,7 +11,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from firmware_interface.types import Mode
+from mrr_hil.control.joint_modes import HostMode
 
 PerJoint = tuple[float, float, float, float, float]
 
@@ -123,8 +123,8 @@ class LoopConfig(_Cfg):
         return 1.0 / self.rate_hz
 
     @property
-    def safe_mode(self) -> Mode:
-        return Mode[self.safe_stop_mode]
+    def safe_mode(self) -> HostMode:
+        return HostMode[self.safe_stop_mode]
 
 
 class ControlConfig(_Cfg):

@@ -301,14 +301,15 @@ class ControlLoop:
         self._requests.append((request, fut))
         return fut
 
-    def prepare_switch(self, targets: Mapping[int, Mode], goals: Mapping[int, float] | None = None,
+    def prepare_switch(self, targets: Mapping[int, HostMode], goals: Mapping[int, float] | None = None,
                        duration: float | None = None) -> PreparedSwitch:
-        """Validate a mode switch against the latest acknowledged modes; raises ModeTransitionError."""
+        """Validate a mode switch against the latest acknowledged modes; raises ModeTransitionError.
+        Targets are HostModes (a module Mode is taken as its HostMode: mrr_hil.control.joint_modes.switch_target)."""
         snap = self._snapshot
-        pending = {j: Mode[t] for j, t, _ in snap.pending}
+        pending = {j: HostMode[t] for j, t, _ in snap.pending}
         return JointModeManager.prepare(targets, snap.modes, pending, goals, duration)
 
-    def switch_modes(self, targets: Mapping[int, Mode], goals: Mapping[int, float] | None = None,
+    def switch_modes(self, targets: Mapping[int, HostMode], goals: Mapping[int, float] | None = None,
                      duration: float | None = None) -> concurrent.futures.Future:
         """prepare_switch + submit.  The future's result is {joint: HostMode} once acknowledged."""
         return self.submit(SwitchModes(self.prepare_switch(targets, goals, duration)))
@@ -562,7 +563,7 @@ class ControlLoop:
         self._refuse_if_safe_stopped(": clear it first")
         issue = self.modes.perform(req.switch, cycle)
         for j, m in issue:
-            await self.hw.request_mode(j, m)
+            await self.hw.request_mode(j, m.module_mode)     # the wire's mode: the hardware boundary
         self._log(ModeEvent(cycle, -1, "issued", HostMode.DISABLED,
                             f"switch {req.switch.id}: " + ", ".join(f"J{j + 1}->{m.name}" for j, m in issue),
                             req.switch.id))
@@ -825,18 +826,18 @@ class ControlLoop:
         self._safe_retry_cycle = cycle + self.modes.ack_timeout_cycles
         safe_mode = self.cfg.loop.safe_mode
         for j in range(self.n):
-            target = Mode.POST_ACTIVE if j in self._brake_failed else safe_mode
+            target = HostMode.POST_ACTIVE if j in self._brake_failed else safe_mode
             cur = self.modes.modes[j]
-            if cur in (HostMode.of(target), HostMode.FAULT, HostMode.ESTOPPED):
+            if cur in (target, HostMode.FAULT, HostMode.ESTOPPED):
                 continue
-            if target == Mode.POST_ACTIVE and cur in (HostMode.DISABLED, HostMode.BRAKED) \
+            if target is HostMode.POST_ACTIVE and cur in (HostMode.DISABLED, HostMode.BRAKED) \
                     and j not in self._brake_failed:
                 continue   # already not moving; holding them is not needed
             p = self.modes.pending.get(j)
             if p is not None and p.target == target:
                 continue
             self.modes.perform(PreparedSwitch({j: target}), cycle, force=True)
-            await self.hw.request_mode(j, target)
+            await self.hw.request_mode(j, target.module_mode)
 
     async def _exit_safely(self) -> None:
         if not self._have_fb[0] and self._last_commands is None:

@@ -74,9 +74,8 @@ class ModeTransitionError(ValueError):
         self.reason = reason
 
 
-def transition_refusal(joint: int, current: HostMode, target: Mode) -> str | None:
-    """None if current -> target is legal (or a no-op), else the reason."""
-    to = HostMode.of(target)
+def transition_refusal(joint: int, current: HostMode, to: HostMode) -> str | None:
+    """None if current -> to is legal (or a no-op), else the reason."""
     if to == current:
         return None
     if to not in TRANSITIONS[current]:
@@ -84,6 +83,23 @@ def transition_refusal(joint: int, current: HostMode, target: Mode) -> str | Non
         extra = " (clear it on the bus first)" if current in (_M.FAULT, _M.ESTOPPED) else ""
         return f"J{joint + 1}: {current.name} -> {to.name} is not allowed{extra}; from {current.name}: {allowed}"
     return None
+
+
+def switch_target(joint: int, mode: HostMode | Mode | str) -> HostMode:
+    """A switch's target as the host's mode: a HostMode, or a module Mode (the wire's type, which some
+    callers hold) or its name.  FAULT and ESTOPPED are states a module falls into, never targets."""
+    try:
+        if isinstance(mode, HostMode):
+            to = mode
+        elif isinstance(mode, str):
+            to = HostMode[mode]
+        else:
+            to = HostMode.of(Mode(mode))
+    except (KeyError, ValueError):
+        raise ModeTransitionError(joint, f"J{joint + 1}: {mode!r} is not a module mode") from None
+    if to.module_mode is None:
+        raise ModeTransitionError(joint, f"J{joint + 1}: {to.name} is not a module mode")
+    return to
 
 
 def observed_mode(status: JointStatus | None) -> HostMode:
@@ -106,7 +122,7 @@ _ids = itertools.count(1)
 class PreparedSwitch:
     """A validated switch, ready to be performed by the loop."""
 
-    targets: Mapping[int, Mode]
+    targets: Mapping[int, HostMode]
     goals: Mapping[int, float] = field(default_factory=dict)   # for joints entering ACTIVE
     duration: float | None = None
     id: int = field(default_factory=lambda: next(_ids))
@@ -115,7 +131,7 @@ class PreparedSwitch:
 @dataclass(slots=True)
 class Pending:
     joint: int
-    target: Mode
+    target: HostMode
     issued_cycle: int
     deadline_cycle: int
     switch_id: int
@@ -143,19 +159,17 @@ class JointModeManager:
 
     # ----------------------------------------------------------- prepare
     @staticmethod
-    def prepare(targets: Mapping[int, Mode], modes: Sequence[HostMode], pending: Mapping[int, Mode] | None = None,
-                goals: Mapping[int, float] | None = None, duration: float | None = None) -> PreparedSwitch:
+    def prepare(targets: Mapping[int, HostMode | Mode | str], modes: Sequence[HostMode],
+                pending: Mapping[int, HostMode] | None = None, goals: Mapping[int, float] | None = None,
+                duration: float | None = None) -> PreparedSwitch:
         """Validate a switch against acknowledged `modes` (and pending requests); raise if illegal."""
         pending = pending or {}
         n = len(modes)
-        norm: dict[int, Mode] = {}
+        norm: dict[int, HostMode] = {}
         for j, m in targets.items():
             if not 0 <= int(j) < n:
                 raise ModeTransitionError(j, f"joint index {j} out of range 0..{n - 1}")
-            try:
-                m = Mode(m) if not isinstance(m, str) else Mode[m]
-            except (KeyError, ValueError):
-                raise ModeTransitionError(j, f"J{j + 1}: {m!r} is not a module mode") from None
+            m = switch_target(j, m)
             if j in pending and pending[j] != m:
                 raise ModeTransitionError(j, f"J{j + 1}: a switch to {pending[j].name} is still pending")
             reason = transition_refusal(j, modes[j], m)
@@ -163,19 +177,19 @@ class JointModeManager:
                 raise ModeTransitionError(j, reason)
             norm[int(j)] = m
         for j in (goals or {}):
-            if norm.get(j, modes[j].module_mode) != Mode.ACTIVE:
+            if norm.get(j, modes[j]) is not HostMode.ACTIVE:
                 raise ModeTransitionError(j, f"J{j + 1}: a goal needs the joint to be or become ACTIVE")
         return PreparedSwitch(norm, dict(goals or {}), duration)
 
     # ----------------------------------------------------------- perform
-    def perform(self, switch: PreparedSwitch, cycle: int, force: bool = False) -> list[tuple[int, Mode]]:
+    def perform(self, switch: PreparedSwitch, cycle: int, force: bool = False) -> list[tuple[int, HostMode]]:
         """Re-validate and register `switch`; returns the (joint, mode) requests to issue."""
         pend = {j: p.target for j, p in self.pending.items()}
         if not force:
             JointModeManager.prepare(switch.targets, self.modes, pend, switch.goals, switch.duration)
         issue = []
         for j, m in switch.targets.items():
-            if HostMode.of(m) == self.modes[j] and j not in self.pending:
+            if m == self.modes[j] and j not in self.pending:
                 continue
             self.pending[j] = Pending(j, m, cycle, cycle + self.ack_timeout_cycles, switch.id)
             issue.append((j, m))
@@ -195,7 +209,7 @@ class JointModeManager:
             p = self.pending.get(j)
             if now != before:
                 self.modes[j] = now
-                if p is not None and HostMode.of(p.target) == now:
+                if p is not None and p.target == now:
                     del self.pending[j]
                     events.append(ModeEvent(cycle, j, "entered", now,
                                             f"J{j + 1}: {before.name} -> {now.name} acknowledged after "
@@ -213,7 +227,7 @@ class JointModeManager:
                     events.append(ModeEvent(cycle, j, "entered", now,
                                             f"J{j + 1}: unrequested change {before.name} -> {now.name} "
                                             f"reported by the module"))
-            elif p is not None and HostMode.of(p.target) == now:
+            elif p is not None and p.target == now:
                 del self.pending[j]   # requested the mode it was already in
                 events.append(ModeEvent(cycle, j, "entered", now, f"J{j + 1}: already {now.name}", p.switch_id))
             p = self.pending.get(j)

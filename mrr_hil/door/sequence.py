@@ -32,7 +32,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_interface.types import GripperAction, Mode
+from firmware_interface.types import GripperAction
 from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
 from mrr_hil.door.estimation import DoorEstimate, fit_door
 from mrr_hil.control.joint_modes import HostMode
@@ -207,7 +207,7 @@ class OpenDoor:
         angle = None if self.door_angle is None else math.degrees(self.door_angle)
         self.on_progress(Progress(self.phase, frac, angle, est, message))
 
-    async def _switch(self, targets: dict[int, Mode], goals: dict[int, float] | None = None,
+    async def _switch(self, targets: dict[int, HostMode], goals: dict[int, float] | None = None,
                       duration: float | None = None, what: str = "mode switch"):
         try:
             fut = self.loop.switch_modes(targets, goals, duration)
@@ -258,7 +258,7 @@ class OpenDoor:
             snap = loop.snapshot()
             if snap.safe_stopped:
                 return
-            holdable = {j: Mode.POST_ACTIVE for j, m in enumerate(snap.modes)
+            holdable = {j: HostMode.POST_ACTIVE for j, m in enumerate(snap.modes)
                         if m in (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)}
             if holdable:
                 await asyncio.wait_for(asyncio.wrap_future(loop.switch_modes(holdable)), 2.0)
@@ -293,7 +293,7 @@ class OpenDoor:
             if st.faults:
                 raise SequenceError("prepare", f"J{j + 1} reports faults {st.faults!r}: clear them first")
         modes = snap.modes
-        to_hold = {j: Mode.POST_ACTIVE for j in ALL if modes[j] is not HostMode.POST_ACTIVE}
+        to_hold = {j: HostMode.POST_ACTIVE for j in ALL if modes[j] is not HostMode.POST_ACTIVE}
         if to_hold:
             await self._switch(to_hold, what="enable every joint (hold)")
 
@@ -335,7 +335,7 @@ class OpenDoor:
         except IKError as exc:
             raise SequenceError("approach", f"no arm configuration reaches the knob: {exc}") from exc
         self._report(0.4, "arm to the pre-grasp pose")
-        await self._switch({j: Mode.ACTIVE for j in ALL}, goals=dict(enumerate(q_pre)), what="arm active")
+        await self._switch({j: HostMode.ACTIVE for j in ALL}, goals=dict(enumerate(q_pre)), what="arm active")
         p_pre = self.kin.tcp_position(q_pre)
         await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - p_pre)) < 0.01 and
                          float(np.max(np.abs(lp.qd))) < 0.05, 20.0, "reach the pre-grasp pose")
@@ -353,7 +353,7 @@ class OpenDoor:
 
     async def _estimate(self) -> None:
         self._enter("estimate")
-        await self._switch({**{j: Mode.POST_ACTIVE for j in HELD_JOINTS}, **{j: Mode.PASSIVE for j in PASSIVE_JOINTS}},
+        await self._switch({**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.PASSIVE for j in PASSIVE_JOINTS}},
                            what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, self.robot.base.max_accel, self.kin, samples)
@@ -382,7 +382,7 @@ class OpenDoor:
         q = np.array(self.loop.snapshot().q)
         if abs(g.q2d - q[1]) < 1e-3 and abs(-g.q2d - q[2]) < 2e-3:
             return
-        await self._switch({1: Mode.ACTIVE, 2: Mode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
+        await self._switch({1: HostMode.ACTIVE, 2: HostMode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
         try:
             await self._wait(lambda lp: abs(lp.q[1] - g.q2d) < 2e-3 and abs(lp.q[2] + g.q2d) < 2e-3 and
                              abs(lp.qd[1]) < 0.02, 3.0, "J2 to the estimated knob height")
@@ -390,7 +390,7 @@ class OpenDoor:
             # The grasp decides the height: hold where J2 got to, and say how far off that is.
             q = np.array(self.loop.snapshot().q)
             self.phases[-1].detail = f"J2 held {q[1] - g.q2d:+.4f} rad from eq. 24's angle"
-        await self._switch({1: Mode.POST_ACTIVE, 2: Mode.POST_ACTIVE}, what="hold J2, J3")
+        await self._switch({1: HostMode.POST_ACTIVE, 2: HostMode.POST_ACTIVE}, what="hold J2, J3")
 
     def _believed_estimate(self) -> DoorEstimate:
         """The estimate, or with hinge_error_mm: the hinge believed that far off along G's x axis
@@ -447,7 +447,7 @@ class OpenDoor:
 
     async def _all_active(self) -> None:
         if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
-            await self._switch({j: Mode.ACTIVE for j in ALL}, what="every joint active (all-active baseline)")
+            await self._switch({j: HostMode.ACTIVE for j in ALL}, what="every joint active (all-active baseline)")
 
     async def _align(self, align: Pull | None) -> None:
         self._enter("align", self.req.strategy)
@@ -479,7 +479,7 @@ class OpenDoor:
     async def _hold(self) -> None:
         self._enter("hold")
         await self._wait(lambda lp: lp.base is not None and abs(lp.base_cmd.speed) < 1e-6, 2.0, "base stopped")
-        await self._switch({j: Mode.POST_ACTIVE for j in ALL}, what="hold every joint")
+        await self._switch({j: HostMode.POST_ACTIVE for j in ALL}, what="hold every joint")
         # Done once the arm is still: the door was moving when the joints took hold, and braking
         # (at the service's stop) an arm still swinging against the door is a jolt through the grasp.
         await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the arm at rest, holding")

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from firmware_interface.bus import BusConfig
-from firmware_interface.types import Mode
+from mrr_hil.control.joint_modes import HostMode
 from mrr_hil.service.system import SimMode, System, SystemSettings
 
 FAULT_AT_S = 0.3          # the rigs' fault starts here (simulated s; the hold is settled by then)
@@ -174,9 +174,9 @@ async def _rig(system: System, row: Row) -> None:
     await _done(loop.wait_until(lambda lp: max(lp.snapshot().feedback_age) < 3 and lp.base is not None and
                                 all(j.status is not None for j in owner.joints) and owner.base.status is not None,
                                 5.0, "feedback and heartbeats"))
-    await _done(loop.switch_modes({j: Mode.POST_ACTIVE for j in range(loop.n)}))
+    await _done(loop.switch_modes({j: HostMode.POST_ACTIVE for j in range(loop.n)}))
     if row.rig == "passive":
-        await _done(loop.switch_modes({0: Mode.PASSIVE}))
+        await _done(loop.switch_modes({0: HostMode.PASSIVE}))
     now = loop.snapshot().time
     await _done(loop.after(max(0.0, FAULT_AT_S - now)))
     if row.rig == "brake":

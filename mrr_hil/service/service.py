@@ -24,8 +24,8 @@ from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
 
 from firmware_interface.bus_load import frame_time
-from firmware_interface.types import Fault, Mode
-from mrr_hil.control.joint_modes import ModeTransitionError
+from firmware_interface.types import Fault
+from mrr_hil.control.joint_modes import HostMode, ModeTransitionError
 from mrr_hil.service.records import RecordStore, TaskRecorder, _clean
 from mrr_hil import __version__
 from mrr_hil.service.settings import ServiceSettings
@@ -423,7 +423,7 @@ class Service:
             "pending": next(({"target": t, "cycles_left": c} for j, t, c in snap.pending if j == i), None),
         }
 
-    async def set_joint_mode(self, joint_id: int, mode: Mode, timeout_s: float = 2.0) -> dict[str, Any]:
+    async def set_joint_mode(self, joint_id: int, mode: HostMode, timeout_s: float = 2.0) -> dict[str, Any]:
         sys_ = self._sys()
         a = self.tasks.active
         if a is not None:
