@@ -21,6 +21,7 @@ import httpx
 import pytest
 
 from mrr_hil.service.service import ROBOT_AFTER_HOST_FILE
+from realtime_gate import MIN_HEADROOM, robot_headroom
 
 REPO = Path(__file__).resolve().parent.parent
 TOKEN = "kill-test-token"
@@ -96,6 +97,12 @@ def _start_moving(url: str, attempts: int = 3) -> str:
 
 
 def test_kill_9_mid_motion_leaves_the_robot_braked_and_reported(tmp_path):
+    # The robot must be driven when the host dies: in real time, which a machine slowed several times
+    # by its neighbours cannot hold at 500 Hz (the loop safe-stops, braking the arm before the kill).
+    headroom = robot_headroom()
+    if headroom < MIN_HEADROOM:
+        pytest.skip(f"the emulated robot runs at {headroom:.2f}x real time in lockstep on this machine now "
+                    f"(needs >= {MIN_HEADROOM}x for 500 Hz in real time beside the host): too slow for the test")
     data = tmp_path / "data"
     data.mkdir()
     err = tmp_path / "serve.stderr"

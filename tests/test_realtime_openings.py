@@ -13,35 +13,15 @@ _bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_bench)
 run_mode = _bench.run_mode
 
+from realtime_gate import MIN_HEADROOM, robot_headroom
+
 pytestmark = [pytest.mark.timeout(400), pytest.mark.realtime]
-
-
-# x real time the emulated robot must reach in lockstep to keep 500 Hz beside the host: ~2.8x on this
-# machine quiet (the openings passed), 1.8x when the shared host slowed it 2.3x (they safe-stopped)
-MIN_HEADROOM = 2.3
-
-
-def _robot_headroom() -> float:
-    """The emulated robot's speed in lockstep (5 COMMAND + SYNC in, the firmware on the plant, the
-    feedback out: bench/plant.py's `firmware` layer) over 1 simulated second, as a real-time factor."""
-    import time
-    plant_spec = importlib.util.spec_from_file_location(
-        "bench_plant", Path(__file__).resolve().parent.parent / "bench" / "plant.py")
-    bench_plant = importlib.util.module_from_spec(plant_spec)
-    plant_spec.loader.exec_module(bench_plant)
-    def wall(seconds: float) -> float:
-        t0 = time.perf_counter()
-        bench_plant.run_firmware(bench_plant.make_plant, seconds, 0.002)
-        return time.perf_counter() - t0
-
-    short = wall(0.2)           # the plant's build and the codec's set-up, and a warm-up
-    return 1.0 / max(1e-6, wall(1.2) - short)
 
 
 def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_trip():
     # A shared machine can be several times slower than its quiet self: then no real-time robot keeps
     # its 500 Hz, and the opening rightly safe-stops. Say so, with the figure, rather than fail on it.
-    headroom = _robot_headroom()
+    headroom = robot_headroom()
     if headroom < MIN_HEADROOM:
         pytest.skip(f"the emulated robot runs at {headroom:.2f}x real time in lockstep on this machine now "
                     f"(needs >= {MIN_HEADROOM}x for 500 Hz in real time beside the host): too slow for the test")
