@@ -31,7 +31,7 @@ test: $(STAMP)
 test-unit: $(STAMP)
 	@tools/ensure_chromium.sh
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -q -m "not vcan and not realtime"
+	$(PY) -m pytest -q -m "not vcan and not realtime" --durations=15
 
 test-realtime: $(STAMP)
 	$(PY) -m pytest -q -m realtime

@@ -1,11 +1,14 @@
 """A short lockstep opening over vcan: the host here, the emulated robot in its own process.
 
 The whole sequence (approach, grasp, estimate, set J2, plan, align, pull) runs
-at the loop's 500 Hz: about 10,700 SYNC cycles of some 14 frames each. In the
+at 250 Hz (below): about 5,600 SYNC cycles of some 14 frames each. In the
 TCG guest that is the slowest test of the suite (minutes), so it has its own
 time limit and prints each phase with the wall time it was reached. The base
 turns at its full yaw rate: the alignment's turns in place are most of the
-loop time, and what is tested here is the bus, not the forces.
+loop time, and what is tested here is the bus, not the forces.  For the same
+reason the loop runs at 250 Hz (half the cycles of the default 500 Hz, the same
+frames per cycle), J1's damping gain k_r lowered from 60 to 50 so that the
+discrete-time check (k_r dt / armature < 1) holds at the longer period.
 """
 import asyncio
 import sys
@@ -14,6 +17,7 @@ import time
 import pytest
 
 from firmware_interface.bus import BusConfig
+from mrr_hil.control.config import ActiveGains, ControlConfig
 from mrr_hil.robot.robot_description import load_robot
 from mrr_hil.door.sequence import OpenDoorRequest, open_door
 from mrr_hil.service.system import SimMode, System, SystemSettings
@@ -24,6 +28,8 @@ from .conftest import SLOW, SimProcess
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(2400 if SLOW > 1 else 300)]
 TARGET_DEG = 25.0          # the estimation arc ends near 15 deg: ten degrees of passive pulling
+RATE_HZ = 250.0
+CONTROL = ControlConfig(active=ActiveGains(k_r=(50.0, 80.0, 40.0, 6.0, 6.0)))
 
 
 def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
@@ -31,7 +37,7 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
     # What a vision system would report: the knob in the robot's frame (the sim's default scenario).
     knob = Plant(load_robot(), load_scenario()).truth.knob_in_O()
     sim = SimProcess(vcan_channel, clock="lockstep").start()
-    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep",
+    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, control=CONTROL,
                                    bus=BusConfig(interface="socketcan", channel=vcan_channel),
                                    liveness_timeout_s=min(60.0, 5.0 * SLOW),
                                    feedback_timeout_s=min(60.0, 2.0 * SLOW)))

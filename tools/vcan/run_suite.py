@@ -85,7 +85,7 @@ def pytest_cmd(python: str, extra: list[str]) -> list[str]:
     # Explicit test paths/node ids in the extra args replace the default tests/vcan.
     names_path = any(not a.startswith("-") and (REPO / a.split("::")[0]).exists() for a in extra)
     where = [] if names_path else [TEST_DIR]
-    return [python, "-m", "pytest", "-m", "vcan", *where, "-p", "no:cacheprovider", *extra]
+    return [python, "-m", "pytest", "-m", "vcan", *where, "-p", "no:cacheprovider", "--durations=8", *extra]
 
 
 # ----------------------------------------------------------------------- native path
