@@ -93,7 +93,8 @@ def _gains_for(rate_hz: float) -> ControlConfig:
     kd = tuple(float(x) for x in 0.3 * arm / dt)
     kp = tuple(float(x) for x in (0.25 / dt) ** 2 * arm)
     loop = LoopConfig(rate_hz=rate_hz, pacing="realtime", stale_feedback_cycles=5, startup_grace_cycles=50,
-                      mode_ack_timeout_s=0.5)
+                      mode_ack_timeout_s=0.5 * max(1.0, SLOW / 2.5))   # a robot just forked in a loaded
+    # guest can take longer than 25 cycles to answer its first SET_MODE (seen once: "not acknowledged")
     return ControlConfig(loop=loop, post_active=PostActiveGains(kp=kp, kd=kd), active=ActiveGains(k_r=kd))
 
 
