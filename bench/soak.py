@@ -103,7 +103,9 @@ def soak(n: int, body: dict, warmup: int, verbose: bool = True) -> dict:
     svc = Service("500", data, ["--sim", "lockstep"])
     out: dict = {"n": n, "request": body, "openings": [], "usage": []}
     try:
-        with httpx.Client(timeout=60.0) as c:
+        # Connection: close: a kept-alive connection is one more socket open in the service at one sample and
+        # not the next, which reads as a file leak in a short soak
+        with httpx.Client(timeout=60.0, headers={"Connection": "close"}) as c:
             svc.wait_ready(c)
             out["usage_at_start"] = process_usage(svc.proc.pid)
             t0 = time.monotonic()
