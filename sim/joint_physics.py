@@ -43,6 +43,7 @@ import numpy as np
 # plain ints: comparing numpy arrays with the pybind enum objects is slow
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+_FRICTION_TENDON = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON)
 
 from mrr_hil.robot.robot_description import JointSpec
 
@@ -64,6 +65,22 @@ def equality_rows(model: mujoco.MjModel) -> list[tuple[int, int]]:
     active ones at the head of the efc arrays (connect 3, weld 6, joint/tendon 1)."""
     dims = {int(mujoco.mjtEq.mjEQ_CONNECT): 3, int(mujoco.mjtEq.mjEQ_WELD): 6}
     return [(e, dims.get(int(model.eq_type[e]), 1)) for e in range(model.neq)]
+
+
+def clamp(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi), the same result for every input (NaN, signed zeros) at a quarter of
+    the cost: the builtins take the generic iterable path for two arguments."""
+    m = lo if lo > x else x           # max(x, lo) keeps x unless lo > x
+    return hi if hi < m else m        # min(m, hi) keeps m unless hi < m
+
+
+def _index(ids: np.ndarray) -> slice | np.ndarray:
+    """A slice for ascending contiguous ids (the arm's dofs, qpos addresses and actuators are):
+    indexing a numpy array with it makes a view, cheaper than a fancy-indexed copy."""
+    ids = np.asarray(ids, int)
+    if ids.size and (np.diff(ids) == 1).all():
+        return slice(int(ids[0]), int(ids[-1]) + 1)
+    return ids
 
 
 def eq2_friction(qdot, b_m, gamma, f_c, f_s, f_tau):
@@ -110,10 +127,11 @@ class JointModules:
         self._dof_lut = np.full(model.nv, -1, int)
         self._dof_lut[self.dof] = np.arange(self.n)
         self._efc_key = None
-        self._efc_cache = (np.zeros(self.n), np.zeros(self.n))
-        self.command = np.zeros(self.n)
+        self._efc_cache = ([0.0] * self.n, [0.0] * self.n)
+        self.command = [0.0] * self.n              # N m per joint, saturated
         self.window = max(1, int(velocity_window_steps))
-        self._hist = np.zeros((self.window + 1, self.n))
+        # ring of window + 1 quantised positions (lists, replaced whole, never mutated)
+        self._hist = [[0.0] * self.n] * (self.window + 1)
         self._hist_i = 0
         self.latched: list[JointSensors] = []     # the sensors after the last sample(), per joint
         self._torque = [0.0] * self.n
@@ -125,6 +143,13 @@ class JointModules:
         self._hold = self.hold.tolist()
         self._bound: mujoco.MjData | None = None
         self._eq_dims = equality_rows(model)
+        # For the per-substep work, plain floats and slices: five joints are cheaper in Python
+        # than in numpy calls (one ufunc on five elements costs about what the whole loop does).
+        self._dof_ix, self._qadr_ix, self._act_ix = _index(self.dof), _index(self.qadr), _index(self.act)
+        self._f_c_l, self._f_s_l, self._neg_f_tau_l = self.f_c.tolist(), self.f_s.tolist(), (-self.f_tau).tolist()
+        self._neg_viscous_l, self._armature_l = (-self.viscous).tolist(), self.armature.tolist()
+        self._res_l = self.resolution.tolist()
+        self._eq_lut_l, self._dof_lut_l = self._eq_lut.tolist(), self._dof_lut.tolist()
         self._update_slipping()
 
     # -- commands ------------------------------------------------------------------------
@@ -133,7 +158,7 @@ class JointModules:
         if not math.isfinite(t):
             raise ValueError(f"joint {i + 1}: torque command {torque!r} is not finite")
         tmax = self._max_torque[i]
-        self.command[i] = min(max(t, -tmax), tmax)
+        self.command[i] = clamp(t, -tmax, tmax)
 
     def actuate(self, torques: list[float], brakes: list[bool], data: mujoco.MjData | None = None) -> None:
         """Every joint's torque (saturated) and brake at once: the firmware tick's one call a substep."""
@@ -142,8 +167,8 @@ class JointModules:
             t = float(t)
             if not math.isfinite(t):
                 raise ValueError(f"joint {i + 1}: torque command {t!r} is not finite")
-            out[i] = min(max(t, -tmax), tmax)
-        self.command[:] = out
+            out[i] = clamp(t, -tmax, tmax)
+        self.command = out
         if brakes != self.brake:
             for i, b in enumerate(brakes):
                 self.set_brake(i, b, data)
@@ -194,46 +219,47 @@ class JointModules:
 
     def before_step(self, data: mujoco.MjData) -> None:
         """Set the dry friction for the coming substep and the motor torques."""
-        qpos, qvel, ctrl, _, _, _, frictionloss = self._views(data)
-        qdot = qvel[self.dof]
-        dry = self.f_c + self.f_s * np.exp(-self.f_tau * qdot * qdot)
+        _, qvel, ctrl, _, _, _, frictionloss = self._views(data)
+        exp = math.exp
+        # f_c + f_s*exp(-f_tau*qdot*qdot), the same operations in the same order as numpy's
+        dry = [fc + fs * exp(nft * qd * qd)
+               for fc, fs, nft, qd in zip(self._f_c_l, self._f_s_l, self._neg_f_tau_l, qvel[self._dof_ix].tolist())]
         if self._any_slipping:
-            dry = np.where(self._slipping, self.hold, dry)
-        frictionloss[self.dof] = dry
-        ctrl[self.act] = self.command
+            dry = [h if slipping else f for f, h, slipping in zip(dry, self._hold, self._slipping)]
+        frictionloss[self._dof_ix] = dry
+        ctrl[self._act_ix] = self.command
 
     def after_step(self, data: mujoco.MjData) -> None:
         """Brake slip / re-lock, then record the quantised position for the velocity estimate."""
         qpos, qvel, _, _, _, eq_active, _ = self._views(data)
         if True in self.locked:
-            for i, f in self._lock_forces(data, eq_active):
+            for i, f in self._lock_forces(data):
                 if abs(f) > self._hold[i]:
                     self.locked[i] = False
                     eq_active[self.brake_eq[i]] = 0
                     self._update_slipping()
         if self._any_slipping:
-            speed = np.abs(qvel[self.dof]).tolist()
+            qdot = qvel[self._dof_ix].tolist()
             for i, slipping in enumerate(self._slipping):
-                if slipping and speed[i] < 1e-3:
+                if slipping and abs(qdot[i]) < 1e-3:
                     self._lock(i, data)
         self._hist_i = (self._hist_i + 1) % (self.window + 1)
-        self._hist[self._hist_i] = self.quantised(qpos[self.qadr])
+        self._hist[self._hist_i] = self._quantised_floats(qpos[self._qadr_ix].tolist())
 
     def reset_history(self, data: mujoco.MjData) -> None:
-        self._hist[:] = self.quantised(data.qpos[self.qadr])
+        self._hist = [self.quantised(data.qpos[self.qadr]).tolist()] * (self.window + 1)
 
     def sample(self, data: mujoco.MjData, torque: bool = True) -> None:
         """Latch the sensors after a substep: encoders and switches always; the torque sensor
         (one noise draw) only with `torque`, else it keeps its last reading."""
         if torque:
-            tau = self.coupling_torque(data)
+            tau = self._coupling_floats(data)
             if self.noise_std > 0:
-                tau = tau + self.rng.normal(0.0, self.noise_std, self.n)
-            self._torque = tau.tolist()
-        # Plain floats: five joints are cheaper in Python than in numpy calls.
-        q = self._views(data)[0][self.qadr].tolist()
-        now = self._hist[self._hist_i].tolist()
-        then = self._hist[(self._hist_i + 1) % (self.window + 1)].tolist()
+                tau = [t + e for t, e in zip(tau, self.rng.normal(0.0, self.noise_std, self.n).tolist())]
+            self._torque = tau
+        q = self._views(data)[0][self._qadr_ix].tolist()
+        now = self._hist[self._hist_i]
+        then = self._hist[(self._hist_i + 1) % (self.window + 1)]
         inv, home = self._inv_window, self.home_window
         self.latched = [JointSensors(p, (p - p0) * inv, tau, qi <= lo, qi >= up, abs(qi) < home)
                          for p, p0, tau, qi, lo, up in zip(now, then, self._torque, q, self._lower_switch_l,
@@ -243,13 +269,45 @@ class JointModules:
     def quantised(self, q: np.ndarray) -> np.ndarray:
         return np.round(q / self.resolution) * self.resolution
 
-    def _efc_forces(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+    def _quantised_floats(self, q: list[float]) -> list[float]:
+        """quantised() in plain floats, bit for bit: round() rounds half to even as np.round does,
+        and a zero count takes the sign np.round gives it (0.0 * x)."""
+        try:
+            return [n * r if (n := round(x / r)) else 0.0 * x for x, r in zip(q, self._res_l)]
+        except (ValueError, OverflowError):         # a NaN or infinite angle: numpy's way
+            return self.quantised(np.array(q)).tolist()
+
+    def _efc_forces(self, data: mujoco.MjData) -> tuple[list[float], list[float]]:
         """(brake torque, dry-friction force) per arm joint from the last substep's efc rows.
 
-        Cached per substep (keyed by data.time): after_step and sample share one pass.
+        MuJoCo puts the ne equality rows first, then the nf friction rows: only those are read.
+        Cached per substep (keyed by data.time).
         """
         if self._efc_key == data.time:
             return self._efc_cache
+        head = data.ne + data.nf
+        typ, ids, force = (a[:head].tolist() for a in (data.efc_type, data.efc_id, data.efc_force))
+        brake, dry = [0.0] * self.n, [0.0] * self.n
+        eq_lut, dof_lut = self._eq_lut_l, self._dof_lut_l
+        # a joint equality's / a dof friction's Jacobian row is +1 on the joint's dof:
+        # the row's force is the generalised force on that joint
+        for t, e, f in zip(typ, ids, force):
+            if t == _EQUALITY:
+                k = eq_lut[e]
+                if k >= 0:
+                    brake[k] = f
+            elif t == _FRICTION_DOF:
+                k = dof_lut[e]
+                if k >= 0:
+                    dry[k] = f
+            elif t != _FRICTION_TENDON:             # not MuJoCo's layout: the general way
+                brake, dry = (a.tolist() for a in self._efc_forces_general(data))
+                break
+        self._efc_key, self._efc_cache = data.time, (brake, dry)
+        return brake, dry
+
+    def _efc_forces_general(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """_efc_forces by masks over all the efc rows, whatever their order."""
         brake, dry = np.zeros(self.n), np.zeros(self.n)
         nefc = data.nefc
         if nefc:
@@ -268,44 +326,46 @@ class JointModules:
                 k = self._dof_lut[ids[fr]]
                 ok = k >= 0
                 dry[k[ok]] = force[fr][ok]
-        self._efc_key, self._efc_cache = data.time, (brake, dry)
         return brake, dry
 
-    def _lock_forces(self, data: mujoco.MjData, eq_active) -> list[tuple[int, float]]:
+    def _lock_forces(self, data: mujoco.MjData) -> list[tuple[int, float]]:
         """(joint, torque) of every locked brake in the last substep, straight from its row:
-        equality constraints come first among the efc rows, active ones in id order."""
+        the ne equality rows come first among the efc rows, one per active brake lock."""
+        ne = data.ne
+        typ, ids, force = (a[:ne].tolist() for a in (data.efc_type, data.efc_id, data.efc_force))
+        eq_lut, locked = self._eq_lut_l, self.locked
         out = []
-        row = 0
-        force = None
-        for e, dim in self._eq_dims:
-            if not eq_active[e]:
-                continue
-            i = self._eq_lut[e]
-            if i >= 0 and self.locked[i]:
-                if force is None:
-                    force, typ, ids = data.efc_force, data.efc_type, data.efc_id
-                if typ[row] != _EQUALITY or ids[row] != e:     # not MuJoCo's order: the general way
-                    f = self._brake_forces(data)
-                    return [(k, float(f[k])) for k in range(self.n) if self.locked[k]]
-                out.append((int(i), float(force[row])))
-            row += dim
+        for t, e, f in zip(typ, ids, force):
+            if t != _EQUALITY:                      # not MuJoCo's layout: the general way
+                brake = self._efc_forces_general(data)[0]
+                return [(k, float(brake[k])) for k in range(self.n) if locked[k]]
+            i = eq_lut[e]
+            if i >= 0 and locked[i]:
+                out.append((i, f))
         return out
 
     def _brake_forces(self, data: mujoco.MjData) -> np.ndarray:
         """Torque each brake lock applied in the last substep (0 if not locked)."""
-        return self._efc_forces(data)[0]
+        return np.array(self._efc_forces(data)[0])
 
     def dry_friction_force(self, data: mujoco.MjData) -> np.ndarray:
         """Generalised force of the drive-side dry friction and the brake on each arm dof."""
         brake, dry = self._efc_forces(data)
-        return brake + dry
+        return np.array(brake) + np.array(dry)
 
     def coupling_torque(self, data: mujoco.MjData) -> np.ndarray:
         """tau_s: motor torque minus friction minus rotor-inertia reaction (noise-free)."""
+        return np.array(self._coupling_floats(data))
+
+    def _coupling_floats(self, data: mujoco.MjData) -> list[float]:
+        # tau_m + (-viscous*qdot) + (brake + dry) - armature*qddot, in numpy's order, in plain floats
         _, qvel, _, actuator_force, qacc, _, _ = self._views(data)
-        tau_m = actuator_force[self.act]
-        viscous = -self.viscous * qvel[self.dof]
-        return tau_m + viscous + self.dry_friction_force(data) - self.armature * qacc[self.dof]
+        dof = self._dof_ix
+        brake, dry = self._efc_forces(data)
+        return [tm + nv * qd + (b + f) - a * qa
+                for tm, nv, qd, b, f, a, qa in zip(actuator_force[self._act_ix].tolist(), self._neg_viscous_l,
+                                                   qvel[dof].tolist(), brake, dry, self._armature_l,
+                                                   qacc[dof].tolist())]
 
     def read(self, i: int, data: mujoco.MjData) -> JointSensors:
         """The module's sensors as latched by the last sample()."""
