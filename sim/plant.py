@@ -20,7 +20,7 @@ _FRICTION_DOF = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
 from mrr_hil.robot.robot_description import RobotDescription
 
 from . import scene as S
-from .joint_physics import JointModules, JointSensors, equality_rows
+from .joint_physics import JointModules, JointSensors, clamp, equality_rows
 from .probes import GroundTruth
 from .scenario import Scenario, opening_configuration
 from mrr_hil.robot.angles import wrap_angle
@@ -114,11 +114,14 @@ class Plant:
         b, pc = robot.base, scenario.plant
         self._base_limits = (b.max_accel * self.timestep, b.max_yaw_accel * self.timestep,
                              pc.traction_force_n, pc.traction_torque_nm)
+        # the anchor's anti-windup: it never pulls harder than the traction limit
+        self._anchor_limits = (pc.traction_force_n / BASE_KP, pc.traction_torque_nm / BASE_KPW)
         self._cmd_v = self._cmd_w = 0.0
         self._track_v = self._track_w = 0.0
         self._meas_v = self._meas_w = 0.0
-        self._odo = np.zeros(3)
-        self._base_ref = np.array(self.start_pose, float)   # where the tracks would put the base (G)
+        # plain floats (x, y, yaw): three numbers are cheaper in Python than in a numpy array
+        self._odo = [0.0, 0.0, 0.0]
+        self._base_ref = [float(v) for v in self.start_pose]   # where the tracks would put the base (G)
         self._odo_noise = (0.0, 0.0)
         # Gripper / knob state.
         self._grasped = False
@@ -267,12 +270,13 @@ class Plant:
         b = self.robot.base
         if not (math.isfinite(speed) and math.isfinite(yaw_rate)):
             raise ValueError("base velocity command must be finite")
-        self._cmd_v = min(max(float(speed), -b.max_speed), b.max_speed)
-        self._cmd_w = min(max(float(yaw_rate), -b.max_yaw_rate), b.max_yaw_rate)
+        self._cmd_v = clamp(float(speed), -b.max_speed, b.max_speed)
+        self._cmd_w = clamp(float(yaw_rate), -b.max_yaw_rate, b.max_yaw_rate)
 
     def base_odometry(self) -> tuple[float, float, float]:
         """(x, y, yaw) of O in the odometry frame (the true start pose is (0, 0, 0))."""
-        return float(self._odo[0]), float(self._odo[1]), float(self._odo[2])
+        x, y, yaw = self._odo
+        return x, y, yaw
 
     def base_speeds(self) -> tuple[float, float]:
         """Measured forward speed and yaw rate (the tracks' encoders)."""
@@ -287,37 +291,34 @@ class Plant:
         """
         dt = self.timestep
         dv_max, dw_max, F, T = self._base_limits
-        dv = self._cmd_v - self._track_v
-        self._track_v += min(max(dv, -dv_max), dv_max)
-        dw = self._cmd_w - self._track_w
-        self._track_w += min(max(dw, -dw_max), dw_max)
+        track_v = self._track_v = self._track_v + clamp(self._cmd_v - self._track_v, -dv_max, dv_max)
+        track_w = self._track_w = self._track_w + clamp(self._cmd_w - self._track_w, -dw_max, dw_max)
         ref = self._base_ref
-        ref[2] += self._track_w * dt
-        ref[0] += self._track_v * math.cos(ref[2]) * dt
-        ref[1] += self._track_v * math.sin(ref[2]) * dt
-        qpos, qvel = self._qpos, self._qvel
-        x, y, yaw = float(qpos[self._bq[0]]), float(qpos[self._bq[1]]), float(qpos[self._bq[2]])
+        ref[2] += track_w * dt
+        ref[0] += track_v * math.cos(ref[2]) * dt
+        ref[1] += track_v * math.sin(ref[2]) * dt
+        qpos, qvel, bq, bd = self._qpos, self._qvel, self._bq, self._bd
+        x, y, yaw = float(qpos[bq[0]]), float(qpos[bq[1]]), float(qpos[bq[2]])
         c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy, w = float(qvel[self._bd[0]]), float(qvel[self._bd[1]]), float(qvel[self._bd[2]])
+        vx, vy, w = float(qvel[bd[0]]), float(qvel[bd[1]]), float(qvel[bd[2]])
         v_long = vx * c + vy * s
         v_lat = -vx * s + vy * c
         ex, ey = ref[0] - x, ref[1] - y
         e_long = ex * c + ey * s
         e_lat = -ex * s + ey * c
         e_yaw = ref[2] - yaw
-        # anti-windup: the anchor never pulls harder than the traction limit
-        lim, lim_w = F / BASE_KP, T / BASE_KPW
-        e_long_c = min(max(e_long, -lim), lim)
-        e_lat_c = min(max(e_lat, -lim), lim)
-        e_yaw_c = min(max(e_yaw, -lim_w), lim_w)
+        lim, lim_w = self._anchor_limits
+        e_long_c = clamp(e_long, -lim, lim)
+        e_lat_c = clamp(e_lat, -lim, lim)
+        e_yaw_c = clamp(e_yaw, -lim_w, lim_w)
         if e_long_c != e_long or e_lat_c != e_lat:
             ref[0] = x + e_long_c * c - e_lat_c * s
             ref[1] = y + e_long_c * s + e_lat_c * c
         if e_yaw_c != e_yaw:
             ref[2] = yaw + e_yaw_c
-        f_long = min(max(BASE_KP * e_long_c + BASE_KV * (self._track_v - v_long), -F), F)
-        f_lat = min(max(BASE_KP * e_lat_c - BASE_KV * v_lat, -F), F)
-        tq = min(max(BASE_KPW * e_yaw_c + BASE_KW * (self._track_w - w), -T), T)
+        f_long = clamp(BASE_KP * e_long_c + BASE_KV * (track_v - v_long), -F, F)
+        f_lat = clamp(BASE_KP * e_lat_c - BASE_KV * v_lat, -F, F)
+        tq = clamp(BASE_KPW * e_yaw_c + BASE_KW * (track_w - w), -T, T)
         ctrl, ba = self._ctrl, self._ba
         ctrl[ba[0]] = f_long * c - f_lat * s
         ctrl[ba[1]] = f_long * s + f_lat * c
@@ -331,15 +332,16 @@ class Plant:
 
     def _integrate_odometry(self) -> None:
         o = self.scenario.odometry
-        moving = self._track_v != 0.0 or self._track_w != 0.0
-        nv, nw = self._odo_noise if moving else (0.0, 0.0)
-        self._meas_v = self._track_v * (1 + o.speed_scale_error) + nv
-        self._meas_w = self._track_w * (1 + o.yaw_rate_scale_error) + nw
+        track_v, track_w = self._track_v, self._track_w
+        nv, nw = self._odo_noise if track_v != 0.0 or track_w != 0.0 else (0.0, 0.0)
+        meas_v = self._meas_v = track_v * (1 + o.speed_scale_error) + nv
+        meas_w = self._meas_w = track_w * (1 + o.yaw_rate_scale_error) + nw
         dt = self.timestep
-        yaw_mid = self._odo[2] + 0.5 * self._meas_w * dt
-        self._odo[0] += self._meas_v * math.cos(yaw_mid) * dt
-        self._odo[1] += self._meas_v * math.sin(yaw_mid) * dt
-        self._odo[2] += self._meas_w * dt
+        odo = self._odo
+        yaw_mid = odo[2] + 0.5 * meas_w * dt
+        odo[0] += meas_v * math.cos(yaw_mid) * dt
+        odo[1] += meas_v * math.sin(yaw_mid) * dt
+        odo[2] += meas_w * dt
 
     # -- door, knob, grasp -----------------------------------------------------------------
     def _door_and_knob(self) -> None:
@@ -349,7 +351,7 @@ class Plant:
             self._qfrc_applied[self._hinge_dof] = -(preload + k * qpos[self._hinge_qadr])
         if self._grasped and self._roll != self._roll_target:
             step = self.scenario.plant.knob_turn_rate * self.timestep
-            self._roll += min(max(self._roll_target - self._roll, -step), step)
+            self._roll += clamp(self._roll_target - self._roll, -step, step)
             self._set_weld_roll(self._roll)
         knob = abs(qpos[self._knob_qadr])
         thr = self.scenario.door.latch_threshold_rad
