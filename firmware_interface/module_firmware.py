@@ -31,6 +31,13 @@ HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
 HOMING_TIMEOUT = 30.0         # s
 
 
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi), the same result for every input (NaN, signed zeros) at a quarter of
+    the cost, in the drive's tick: the builtins take the generic iterable path for two arguments."""
+    m = lo if lo > x else x           # max(x, lo) keeps x unless lo > x
+    return hi if hi < m else m        # min(m, hi) keeps m unless hi < m
+
+
 class Sensors(TypingProtocol):
     """What a module reads from its hardware each tick."""
 
@@ -353,7 +360,7 @@ class JointFirmware(_Node):
             self._trip(Fault.BAD_COMMAND)
             return 0.0
         tmax = self.params["max_torque"]
-        torque = min(max(torque, -tmax), tmax)
+        torque = _clamp(torque, -tmax, tmax)
         if (s.limit_lower or q <= self.params["position_lower"]) and torque < 0:
             torque = 0.0
         if (s.limit_upper or q >= self.params["position_upper"]) and torque > 0:
@@ -452,7 +459,8 @@ class BaseFirmware(_Node):
 
     def actuate(self, now: float) -> tuple[float, float]:
         """The body speed and yaw rate the track controller drives now (ramped, limited)."""
-        dt = 0.0 if self._last_tick is None else max(0.0, now - self._last_tick)
+        since = 0.0 if self._last_tick is None else now - self._last_tick
+        dt = since if since > 0.0 else 0.0       # max(0.0, since), without the builtin's cost
         self._last_tick = now
         if self.state is ModuleState.READY and self.command.enable and \
                 now - self._last_command > self.params["watchdog_timeout"]:
@@ -461,8 +469,8 @@ class BaseFirmware(_Node):
         want_v = want_w = 0.0
         if self.state is ModuleState.READY and c.enable:
             vmax, wmax = self.params["max_speed"], self.params["max_yaw_rate"]
-            want_v = min(max(c.speed, -vmax), vmax)
-            want_w = min(max(c.yaw_rate, -wmax), wmax)
+            want_v = _clamp(c.speed, -vmax, vmax)
+            want_w = _clamp(c.yaw_rate, -wmax, wmax)
         self.speed = _ramp(self.speed, want_v, self.max_accel * dt)
         self.yaw_rate = _ramp(self.yaw_rate, want_w, self.max_yaw_accel * dt)
         if self.state is ModuleState.ESTOP:
@@ -484,6 +492,9 @@ class BaseFirmware(_Node):
 
 
 def _ramp(current: float, target: float, step: float) -> float:
+    # min(target, current + step) and max(target, current - step), without the builtins' cost
     if target > current:
-        return min(target, current + step)
-    return max(target, current - step)
+        up = current + step
+        return up if up < target else target
+    down = current - step
+    return down if down > target else target
