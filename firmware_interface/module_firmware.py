@@ -31,6 +31,14 @@ HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
 HOMING_TIMEOUT = 30.0         # s
 
 
+# The members the drive's tick compares with, as module constants: an attribute of an Enum
+# class costs ~0.3 us to look up (the metaclass), a global a few ns; the objects are the same.
+_READY, _ESTOP, _FAULT = ModuleState.READY, ModuleState.ESTOP, ModuleState.FAULT
+_PASSIVE, _POST_ACTIVE = Mode.PASSIVE, Mode.POST_ACTIVE
+_HOLDING_MODES = (Mode.DISABLED, Mode.BRAKED)       # the brake holds, the drive is off
+_WATCHDOG, _OVER_VELOCITY, _BAD_COMMAND = Fault.WATCHDOG, Fault.OVER_VELOCITY, Fault.BAD_COMMAND
+
+
 def _clamp(x: float, lo: float, hi: float) -> float:
     """min(max(x, lo), hi), the same result for every input (NaN, signed zeros) at a quarter of
     the cost, in the drive's tick: the builtins take the generic iterable path for two arguments."""
@@ -329,14 +337,14 @@ class JointFirmware(_Node):
         """The torque and brake the module applies now, given its sensors."""
         q = s.position - self.position_offset
         self._last_position = q
-        if self.state is ModuleState.READY and self.mode in ENABLED_MODES:
+        if self.state is _READY and self.mode in ENABLED_MODES:
             if now - self._last_command > self.params["watchdog_timeout"]:
-                self._trip(Fault.WATCHDOG)
+                self._trip(_WATCHDOG)
             elif abs(s.velocity) > OVER_VELOCITY_FACTOR * self.params["max_velocity"]:
-                self._trip(Fault.OVER_VELOCITY)
-        if self.state is ModuleState.ESTOP or self.mode in (Mode.DISABLED, Mode.BRAKED) and not self._reaction_damped:
+                self._trip(_OVER_VELOCITY)
+        if self.state is _ESTOP or self.mode in _HOLDING_MODES and not self._reaction_damped:
             return Actuation(0.0, self.brake)
-        if self.state is ModuleState.FAULT:
+        if self.state is _FAULT:
             if self._reaction_damped:
                 return Actuation(self._limit(-self.params["hold_damping"] * s.velocity, q, s), False)
             return Actuation(0.0, True)
@@ -349,15 +357,15 @@ class JointFirmware(_Node):
         kp, kd = self.params["kp"], self.params["kd"]
         if c is None:
             # Entered the mode, no setpoint yet: hold (if gains are set) or stay limp.
-            return kp * (self.hold_position - q) - kd * s.velocity if self.mode is Mode.POST_ACTIVE else 0.0
-        if self.mode is Mode.PASSIVE:
+            return kp * (self.hold_position - q) - kd * s.velocity if self.mode is _POST_ACTIVE else 0.0
+        if self.mode is _PASSIVE:
             return c.torque
         return c.torque + kp * (c.position - q) + kd * (c.velocity - s.velocity)
 
     def _limit(self, torque: float, q: float, s: Sensors) -> float:
         """Saturate, and never push further into a limit."""
         if not math.isfinite(torque):
-            self._trip(Fault.BAD_COMMAND)
+            self._trip(_BAD_COMMAND)
             return 0.0
         tmax = self.params["max_torque"]
         torque = _clamp(torque, -tmax, tmax)
@@ -462,18 +470,18 @@ class BaseFirmware(_Node):
         since = 0.0 if self._last_tick is None else now - self._last_tick
         dt = since if since > 0.0 else 0.0       # max(0.0, since), without the builtin's cost
         self._last_tick = now
-        if self.state is ModuleState.READY and self.command.enable and \
+        if self.state is _READY and self.command.enable and \
                 now - self._last_command > self.params["watchdog_timeout"]:
-            self._trip(Fault.WATCHDOG)
+            self._trip(_WATCHDOG)
         c = self.command
         want_v = want_w = 0.0
-        if self.state is ModuleState.READY and c.enable:
+        if self.state is _READY and c.enable:
             vmax, wmax = self.params["max_speed"], self.params["max_yaw_rate"]
             want_v = _clamp(c.speed, -vmax, vmax)
             want_w = _clamp(c.yaw_rate, -wmax, wmax)
         self.speed = _ramp(self.speed, want_v, self.max_accel * dt)
         self.yaw_rate = _ramp(self.yaw_rate, want_w, self.max_yaw_accel * dt)
-        if self.state is ModuleState.ESTOP:
+        if self.state is _ESTOP:
             self.speed = self.yaw_rate = 0.0          # e-stop: the tracks' brakes, at once
         return self.speed, self.yaw_rate
 
