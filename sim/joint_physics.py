@@ -233,8 +233,11 @@ class JointModules:
         """Brake slip / re-lock, then record the quantised position for the velocity estimate."""
         qpos, qvel, _, _, _, eq_active, _ = self._views(data)
         if True in self.locked:
-            for i, f in self._lock_forces(data):
-                if abs(f) > self._hold[i]:
+            # a locked brake's row holds its torque (0 if it has none: the lock was not active);
+            # the pass is cached for this substep's torque sensor
+            brake = self._efc_forces(data)[0]
+            for i, f in enumerate(brake):
+                if self.locked[i] and abs(f) > self._hold[i]:
                     self.locked[i] = False
                     eq_active[self.brake_eq[i]] = 0
                     self._update_slipping()
@@ -286,7 +289,7 @@ class JointModules:
         if self._efc_key == data.time:
             return self._efc_cache
         head = data.ne + data.nf
-        typ, ids, force = (a[:head].tolist() for a in (data.efc_type, data.efc_id, data.efc_force))
+        typ, ids, force = data.efc_type[:head].tolist(), data.efc_id[:head].tolist(), data.efc_force[:head].tolist()
         brake, dry = [0.0] * self.n, [0.0] * self.n
         eq_lut, dof_lut = self._eq_lut_l, self._dof_lut_l
         # a joint equality's / a dof friction's Jacobian row is +1 on the joint's dof:
@@ -327,22 +330,6 @@ class JointModules:
                 ok = k >= 0
                 dry[k[ok]] = force[fr][ok]
         return brake, dry
-
-    def _lock_forces(self, data: mujoco.MjData) -> list[tuple[int, float]]:
-        """(joint, torque) of every locked brake in the last substep, straight from its row:
-        the ne equality rows come first among the efc rows, one per active brake lock."""
-        ne = data.ne
-        typ, ids, force = (a[:ne].tolist() for a in (data.efc_type, data.efc_id, data.efc_force))
-        eq_lut, locked = self._eq_lut_l, self.locked
-        out = []
-        for t, e, f in zip(typ, ids, force):
-            if t != _EQUALITY:                      # not MuJoCo's layout: the general way
-                brake = self._efc_forces_general(data)[0]
-                return [(k, float(brake[k])) for k in range(self.n) if locked[k]]
-            i = eq_lut[e]
-            if i >= 0 and locked[i]:
-                out.append((i, f))
-        return out
 
     def _brake_forces(self, data: mujoco.MjData) -> np.ndarray:
         """Torque each brake lock applied in the last substep (0 if not locked)."""

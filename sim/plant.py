@@ -132,7 +132,7 @@ class Plant:
 
         imp, pc = S.GRASP_IMPEDANCE, scenario.plant
         self._grasp_solref_per_a = (-pc.grasp_stiffness * (1 - imp) / imp**2, -pc.grasp_damping * (1 - imp) / imp)
-        self._eq_solref = m.eq_solref
+        self._grasp_solref = m.eq_solref[self._grasp_eq]      # a view: the model's arrays stay put
         # Views of the arrays the substep touches (each attribute access builds a new one).
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
@@ -424,12 +424,12 @@ class Plant:
         row = self._grasp_row()
         if row is None:
             return
-        diag = self.data.efc_diagA
-        a = (float(diag[row]) + float(diag[row + 1]) + float(diag[row + 2])) / 3.0
+        a0, a1, a2 = self.data.efc_diagA[row:row + 3].tolist()
+        a = (a0 + a1 + a2) / 3.0
         k_per_a, b_per_a = self._grasp_solref_per_a
-        solref = self._eq_solref
-        solref[self._grasp_eq, 0] = k_per_a * a
-        solref[self._grasp_eq, 1] = b_per_a * a
+        solref = self._grasp_solref
+        solref[0] = k_per_a * a
+        solref[1] = b_per_a * a
 
     def _grasp_row(self) -> int | None:
         """The grasp weld's first constraint row: equality rows come first, in equality order."""
