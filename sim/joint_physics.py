@@ -35,7 +35,9 @@ Switches: limit switches close within `limit_margin` of the MJCF range ends;
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -81,6 +83,16 @@ def _index(ids: np.ndarray) -> slice | np.ndarray:
     if ids.size and (np.diff(ids) == 1).all():
         return slice(int(ids[0]), int(ids[-1]) + 1)
     return ids
+
+
+def _picker(ids: np.ndarray) -> Callable[[list], list]:
+    """A function taking these ids' items out of a whole array's tolist(): after a MuJoCo step,
+    arr.tolist() of a ten-element array and a list slice cost half of arr[ids].tolist()."""
+    ix = _index(ids)
+    if isinstance(ix, slice):
+        return operator.itemgetter(ix)
+    ids = ix.tolist()
+    return lambda values: [values[i] for i in ids]
 
 
 def eq2_friction(qdot, b_m, gamma, f_c, f_s, f_tau):
@@ -145,7 +157,8 @@ class JointModules:
         self._eq_dims = equality_rows(model)
         # For the per-substep work, plain floats and slices: five joints are cheaper in Python
         # than in numpy calls (one ufunc on five elements costs about what the whole loop does).
-        self._dof_ix, self._qadr_ix, self._act_ix = _index(self.dof), _index(self.qadr), _index(self.act)
+        self._dof_ix, self._act_ix = _index(self.dof), _index(self.act)
+        self._pick_dof, self._pick_qadr, self._pick_act = _picker(self.dof), _picker(self.qadr), _picker(self.act)
         self._f_c_l, self._f_s_l, self._neg_f_tau_l = self.f_c.tolist(), self.f_s.tolist(), (-self.f_tau).tolist()
         self._neg_viscous_l, self._armature_l = (-self.viscous).tolist(), self.armature.tolist()
         self._res_l = self.resolution.tolist()
@@ -223,7 +236,7 @@ class JointModules:
         exp = math.exp
         # f_c + f_s*exp(-f_tau*qdot*qdot), the same operations in the same order as numpy's
         dry = [fc + fs * exp(nft * qd * qd)
-               for fc, fs, nft, qd in zip(self._f_c_l, self._f_s_l, self._neg_f_tau_l, qvel[self._dof_ix].tolist())]
+               for fc, fs, nft, qd in zip(self._f_c_l, self._f_s_l, self._neg_f_tau_l, self._pick_dof(qvel.tolist()))]
         if self._any_slipping:
             dry = [h if slipping else f for f, h, slipping in zip(dry, self._hold, self._slipping)]
         frictionloss[self._dof_ix] = dry
@@ -242,12 +255,12 @@ class JointModules:
                     eq_active[self.brake_eq[i]] = 0
                     self._update_slipping()
         if self._any_slipping:
-            qdot = qvel[self._dof_ix].tolist()
+            qdot = self._pick_dof(qvel.tolist())
             for i, slipping in enumerate(self._slipping):
                 if slipping and abs(qdot[i]) < 1e-3:
                     self._lock(i, data)
         self._hist_i = (self._hist_i + 1) % (self.window + 1)
-        self._hist[self._hist_i] = self._quantised_floats(qpos[self._qadr_ix].tolist())
+        self._hist[self._hist_i] = self._quantised_floats(self._pick_qadr(qpos.tolist()))
 
     def reset_history(self, data: mujoco.MjData) -> None:
         self._hist = [self.quantised(data.qpos[self.qadr]).tolist()] * (self.window + 1)
@@ -260,7 +273,7 @@ class JointModules:
             if self.noise_std > 0:
                 tau = [t + e for t, e in zip(tau, self.rng.normal(0.0, self.noise_std, self.n).tolist())]
             self._torque = tau
-        q = self._views(data)[0][self._qadr_ix].tolist()
+        q = self._pick_qadr(self._views(data)[0].tolist())
         now = self._hist[self._hist_i]
         then = self._hist[(self._hist_i + 1) % (self.window + 1)]
         inv, home = self._inv_window, self.home_window
@@ -347,12 +360,12 @@ class JointModules:
     def _coupling_floats(self, data: mujoco.MjData) -> list[float]:
         # tau_m + (-viscous*qdot) + (brake + dry) - armature*qddot, in numpy's order, in plain floats
         _, qvel, _, actuator_force, qacc, _, _ = self._views(data)
-        dof = self._dof_ix
+        dof = self._pick_dof
         brake, dry = self._efc_forces(data)
         return [tm + nv * qd + (b + f) - a * qa
-                for tm, nv, qd, b, f, a, qa in zip(actuator_force[self._act_ix].tolist(), self._neg_viscous_l,
-                                                   qvel[dof].tolist(), brake, dry, self._armature_l,
-                                                   qacc[dof].tolist())]
+                for tm, nv, qd, b, f, a, qa in zip(self._pick_act(actuator_force.tolist()), self._neg_viscous_l,
+                                                   dof(qvel.tolist()), brake, dry, self._armature_l,
+                                                   dof(qacc.tolist()))]
 
     def read(self, i: int, data: mujoco.MjData) -> JointSensors:
         """The module's sensors as latched by the last sample()."""

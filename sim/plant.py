@@ -276,7 +276,7 @@ class Plant:
     def base_odometry(self) -> tuple[float, float, float]:
         """(x, y, yaw) of O in the odometry frame (the true start pose is (0, 0, 0))."""
         x, y, yaw = self._odo
-        return x, y, yaw
+        return float(x), float(y), float(yaw)
 
     def base_speeds(self) -> tuple[float, float]:
         """Measured forward speed and yaw rate (the tracks' encoders)."""
@@ -297,10 +297,11 @@ class Plant:
         ref[2] += track_w * dt
         ref[0] += track_v * math.cos(ref[2]) * dt
         ref[1] += track_v * math.sin(ref[2]) * dt
-        qpos, qvel, bq, bd = self._qpos, self._qvel, self._bq, self._bd
-        x, y, yaw = float(qpos[bq[0]]), float(qpos[bq[1]]), float(qpos[bq[2]])
+        # whole arrays to lists: after a MuJoCo step one tolist() costs less than three element reads
+        qpos, qvel, bq, bd = self._qpos.tolist(), self._qvel.tolist(), self._bq, self._bd
+        x, y, yaw = qpos[bq[0]], qpos[bq[1]], qpos[bq[2]]
         c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy, w = float(qvel[bd[0]]), float(qvel[bd[1]]), float(qvel[bd[2]])
+        vx, vy, w = qvel[bd[0]], qvel[bd[1]], qvel[bd[2]]
         v_long = vx * c + vy * s
         v_lat = -vx * s + vy * c
         ex, ey = ref[0] - x, ref[1] - y
@@ -327,7 +328,7 @@ class Plant:
     def _draw_odometry_noise(self) -> None:
         o = self.scenario.odometry
         if o.speed_noise_std > 0 or o.yaw_rate_noise_std > 0:
-            e = self._rng_odo.normal(0.0, 1.0, 2)
+            e = self._rng_odo.normal(0.0, 1.0, 2).tolist()    # floats: the substeps' odometry stays in Python floats
             self._odo_noise = (o.speed_noise_std * e[0], o.yaw_rate_noise_std * e[1])
 
     def _integrate_odometry(self) -> None:
@@ -347,18 +348,19 @@ class Plant:
     def _door_and_knob(self) -> None:
         qpos, eq_active = self._qpos, self._eq_active
         preload, k = self._closer
+        hinge = qpos.item(self._hinge_qadr)       # item(): a Python float, cheaper than a numpy scalar
         if preload or k:
-            self._qfrc_applied[self._hinge_dof] = -(preload + k * qpos[self._hinge_qadr])
+            self._qfrc_applied[self._hinge_dof] = -(preload + k * hinge)
         if self._grasped and self._roll != self._roll_target:
             step = self.scenario.plant.knob_turn_rate * self.timestep
             self._roll += clamp(self._roll_target - self._roll, -step, step)
             self._set_weld_roll(self._roll)
-        knob = abs(qpos[self._knob_qadr])
+        knob = abs(qpos.item(self._knob_qadr))
         thr = self.scenario.door.latch_threshold_rad
         if eq_active[self._latch_eq]:
             if knob >= thr:
                 eq_active[self._latch_eq] = 0
-        elif knob < thr and qpos[self._hinge_qadr] < 0.005:
+        elif knob < thr and hinge < 0.005:
             eq_active[self._latch_eq] = 1          # the latch bolt springs back into a closed door
 
     def _set_weld_roll(self, roll: float) -> None:
@@ -443,7 +445,7 @@ class Plant:
                 row += dim
         if not active[self._grasp_eq] or row + 3 > d.nefc:
             return None
-        if d.efc_type[row] != _EQUALITY or d.efc_id[row] != self._grasp_eq:   # MuJoCo's order changed
+        if d.efc_type.item(row) != _EQUALITY or d.efc_id.item(row) != self._grasp_eq:   # MuJoCo's order changed
             rows = np.nonzero((d.efc_type[:d.nefc] == _EQUALITY) & (d.efc_id[:d.nefc] == self._grasp_eq))[0]
             return int(rows[0]) if rows.size >= 3 else None
         return row
