@@ -156,11 +156,11 @@ class JointModules:
         self._bound: mujoco.MjData | None = None
         # For the per-substep work, plain floats and slices: five joints are cheaper in Python
         # than in numpy calls (one ufunc on five elements costs about what the whole loop does).
-        self._dof_ix, self._qadr_ix, self._act_ix = _index(self.dof), _index(self.qadr), _index(self.act)
+        self._dof_ix, self._act_ix = _index(self.dof), _index(self.act)
         self._pick_dof, self._pick_qadr, self._pick_act = _picker(self.dof), _picker(self.qadr), _picker(self.act)
         self._f_c_l, self._f_s_l, self._neg_f_tau_l = self.f_c.tolist(), self.f_s.tolist(), (-self.f_tau).tolist()
         self._neg_viscous_l, self._armature_l = (-self.viscous).tolist(), self.armature.tolist()
-        self._qbuf = np.zeros(self.n)
+        self._res_l = self.resolution.tolist()
         self._eq_lut_l, self._dof_lut_l = self._eq_lut.tolist(), self._dof_lut.tolist()
         self._update_slipping()
 
@@ -259,10 +259,7 @@ class JointModules:
                 if slipping and abs(qdot[i]) < 1e-3:
                     self._lock(i, data)
         self._hist_i = (self._hist_i + 1) % (self.window + 1)
-        # quantised(), in place in a kept buffer: three ufunc calls without temporaries
-        b, res = self._qbuf, self.resolution
-        np.multiply(np.rint(np.divide(qpos[self._qadr_ix], res, out=b), out=b), res, out=b)
-        self._hist[self._hist_i] = b.tolist()
+        self._hist[self._hist_i] = self._quantised_floats(self._pick_qadr(qpos.tolist()))
 
     def reset_history(self, data: mujoco.MjData) -> None:
         self._hist = [self.quantised(data.qpos[self.qadr]).tolist()] * (self.window + 1)
@@ -285,8 +282,16 @@ class JointModules:
 
     # -- sensors -----------------------------------------------------------------------------
     def quantised(self, q: np.ndarray) -> np.ndarray:
-        # np.round to 0 decimals is np.rint (after_step's in-place copy relies on it)
         return np.round(q / self.resolution) * self.resolution
+
+    def _quantised_floats(self, q: list[float]) -> list[float]:
+        """quantised() in plain floats, bit for bit (measured in the substep loop: a fifth cheaper
+        than three ufunc calls in place): round() rounds half to even as np.round does, and a zero
+        count keeps the sign np.round gives it (0.0 * x)."""
+        try:
+            return [n * r if (n := round(x / r)) else 0.0 * x for x, r in zip(q, self._res_l)]
+        except (ValueError, OverflowError):         # a NaN or infinite angle: numpy's way
+            return self.quantised(np.array(q)).tolist()
 
     def _efc_forces(self, data: mujoco.MjData) -> tuple[list[float], list[float]]:
         """(brake torque, dry-friction force) per arm joint from the last substep's efc rows.

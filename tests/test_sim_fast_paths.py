@@ -29,6 +29,20 @@ def test_clamp_is_min_max_for_every_input(fn):
                 assert _same(fn(x, lo, hi), min(max(x, lo), hi)), (x, lo, hi)
 
 
+def test_quantised_floats_match_numpy_bit_for_bit():
+    p = Plant(load_robot(), load_scenario())
+    j = p.joints
+    r = j.resolution[0]
+    rng = np.random.default_rng(0)
+    values = [r * k for k in (0.0, -0.0, 0.5, -0.5, 1.5, -1.5, 2.5, 0.49999, -0.49999)]
+    values += rng.uniform(-4.0, 4.0, 2000).tolist() + [math.nan, math.inf, -math.inf]
+    for k in range(0, len(values) - j.n + 1, j.n):
+        q = values[k:k + j.n]
+        fast = j._quantised_floats(q)
+        slow = j.quantised(np.array(q)).tolist()
+        assert all(_same(a, b) for a, b in zip(fast, slow)), q
+
+
 def test_efc_head_matches_the_general_masks_while_grasped_and_braked():
     p = Plant(load_robot(), load_scenario())
     p.set_arm_configuration(p.grasp_configuration())
