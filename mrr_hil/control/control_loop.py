@@ -287,6 +287,7 @@ class ControlLoop:
         self._to_settle: list = []
         self._fest: dict | None = None
         self._fest_cycle = 0
+        self._masks: _ModeMasks | None = None
         self._last_commands: HardwareCommands | None = None
         self._wrote = False
         self._stop = False
@@ -339,8 +340,9 @@ class ControlLoop:
     # Loop-thread only: for CycleControllers.
     def command_base(self, speed: float, yaw_rate: float) -> None:
         b = self.robot.base
-        self.base_cmd = BaseCommand(float(np.clip(speed, -b.max_speed, b.max_speed)),
-                                    float(np.clip(yaw_rate, -b.max_yaw_rate, b.max_yaw_rate)), True)
+        # min/max: np.clip on a scalar costs ~20x more, every cycle of a pull
+        self.base_cmd = BaseCommand(min(max(float(speed), -b.max_speed), b.max_speed),
+                                    min(max(float(yaw_rate), -b.max_yaw_rate), b.max_yaw_rate), True)
 
     def stream_reference(self, joint: int, q: float, qd: float = 0.0, qdd: float = 0.0) -> None:
         """Set an ACTIVE joint's reference for this cycle (replaces its trajectory)."""
@@ -858,13 +860,14 @@ class ControlLoop:
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
         q, qd = self.q, self.qd
-        active = np.array([m is HostMode.ACTIVE for m in modes]) & (not safe)
+        masks = self._mode_masks(modes, safe)
+        active = masks.active
         self.q_ref[:] = np.where(active, self.q_ref, q)
         self.qd_ref[:] = np.where(active, self.qd_ref, qd)
         self.qdd_ref[:] = np.where(active, self.qdd_ref, 0.0)
-        if active.any():
+        if masks.active_joints:
             sampled: dict[int, tuple] = {}
-            for j in np.nonzero(active)[0]:
+            for j in masks.active_joints:
                 tr = self._traj[j]
                 if tr is None:
                     self._plan_from_measured([j], {}, None, t)
@@ -876,9 +879,8 @@ class ControlLoop:
                 p, v, a = sampled[key]
                 self.q_ref[j], self.qd_ref[j], self.qdd_ref[j] = p[col], v[col], a[col]
         if not safe:
-            for j, m in enumerate(modes):
-                if m is HostMode.POST_ACTIVE:
-                    self.q_ref[j] = self.q_hold[j]
+            for j in masks.post_active_joints:
+                self.q_ref[j] = self.q_hold[j]
 
     def _commands(self) -> HardwareCommands:
         """This cycle's commands from the state and the references (`_update_references`): each mode's law
@@ -890,15 +892,15 @@ class ControlLoop:
         safe = self.safe_stop_reason is not None
         g = self.dyn.gravity(q)
         tau = np.zeros(n)
-        active = np.array([m is HostMode.ACTIVE for m in modes]) & (not safe)
-        if active.any():
-            tau = self.active_law.torques(active, q, qd, self.q_ref, self.qd_ref, self.qdd_ref, g, self.tau_meas,
-                                          self.constraint_torque)
+        masks = self._mode_masks(modes, safe)
+        if masks.active_joints:
+            tau = self.active_law.torques(masks.active, q, qd, self.q_ref, self.qd_ref, self.qdd_ref, g,
+                                          self.tau_meas, self.constraint_torque)
         hold = passive = tau
-        if safe or HostMode.POST_ACTIVE in modes:
+        if safe or masks.post_active_joints:
             hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
-        if HostMode.PASSIVE in modes:
-            passive = self.passive_law.torques(np.array([m is HostMode.PASSIVE for m in modes]), qd, g, self.tau_meas)
+        if masks.passive_joints:
+            passive = self.passive_law.torques(masks.passive, qd, g, self.tau_meas)
         else:
             self.passive_law.idle()
         ctx = _CommandInputs(tau.tolist(), hold.tolist(), passive.tolist(), q.tolist(), qd.tolist(),
@@ -915,6 +917,14 @@ class ControlLoop:
         self.tau_cmd = np.array(out)
         base = BaseCommand(0.0, 0.0, True) if safe else self.base_cmd
         return HardwareCommands(cmds, base)
+
+    def _mode_masks(self, modes: list[HostMode], safe: bool) -> "_ModeMasks":
+        """The joints in each mode, rebuilt only when a mode changes (modes change a few times an
+        opening; the laws read the masks every cycle)."""
+        m = self._masks
+        if m is None or m.safe != safe or m.modes != modes:
+            m = self._masks = _ModeMasks.of(modes, safe)
+        return m
 
     # ----------------------------------------------------------- snapshot
     def _friction_estimate(self, cycle: int) -> dict[str, tuple[float, ...]]:
@@ -948,6 +958,28 @@ _HANDLERS: dict[type, Callable] = {
     ResetFaults: ControlLoop._on_reset_faults, SafeStop: ControlLoop._on_safe_stop,
     ClearSafeStop: ControlLoop._on_clear_safe_stop,
 }
+
+
+@dataclass(frozen=True, slots=True)
+class _ModeMasks:
+    """Which joints each mode has, for one list of modes (a safe stop makes no joint active)."""
+
+    modes: list[HostMode]               # a copy: the mode manager updates its list in place
+    safe: bool
+    active: np.ndarray                  # bool, read only
+    passive: np.ndarray                 # bool, read only
+    active_joints: tuple[int, ...]
+    passive_joints: tuple[int, ...]
+    post_active_joints: tuple[int, ...]
+
+    @classmethod
+    def of(cls, modes: list[HostMode], safe: bool) -> "_ModeMasks":
+        active = np.array([m is HostMode.ACTIVE and not safe for m in modes])
+        passive = np.array([m is HostMode.PASSIVE for m in modes])
+        active.flags.writeable = passive.flags.writeable = False
+        return cls(list(modes), safe, active, passive, tuple(j for j, a in enumerate(active) if a),
+                   tuple(j for j, m in enumerate(modes) if m is HostMode.PASSIVE),
+                   tuple(j for j, m in enumerate(modes) if m is HostMode.POST_ACTIVE))
 
 
 @dataclass(slots=True)

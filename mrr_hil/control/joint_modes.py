@@ -42,6 +42,10 @@ class HostMode(enum.Enum):
     FAULT = "FAULT"
     ESTOPPED = "ESTOPPED"
 
+    # Members are singletons: identity hashing is exact, and Enum's own __hash__ (hash of the name,
+    # in Python) is the dearest part of a dict lookup by mode, done per joint every cycle.
+    __hash__ = object.__hash__
+
     @classmethod
     def of(cls, mode: Mode) -> "HostMode":
         return cls[mode.name]

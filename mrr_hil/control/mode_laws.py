@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from mrr_hil.control.config import PassiveConfig
-from mrr_hil.control.control_laws import ActiveAdaptiveLaw, passive_law, post_active_law
+from mrr_hil.control.control_laws import ActiveAdaptiveLaw, clip_torque, passive_law, post_active_law
 from mrr_hil.robot.dynamics import ArmDynamics
 from mrr_hil.robot.friction import FrictionParams, passive_trend_torque
 
@@ -87,4 +87,4 @@ class PassiveLaw:
                                              pc.trend_gain)
         if pc.gravity_ff:
             tau = tau + gravity
-        return np.clip(tau, -self.max_torque, self.max_torque)
+        return clip_torque(tau, self.max_torque)

@@ -99,7 +99,8 @@ def passive_trend_torque(qd, external, p: FrictionParams, kappa_c=0.8, kappa_s=0
     qd = np.asarray(qd, float)
     level = kappa_c * p.f_c + kappa_s * p.f_s
     at_rest = 1.0 - np.abs(np.tanh(qd / v_eps))
-    return np.clip(gain * np.asarray(external, float), -level, level) * at_rest
+    # np.minimum/np.maximum: the same values as np.clip, without its dispatch (~3 us on 5-vectors)
+    return np.minimum(np.maximum(gain * np.asarray(external, float), -level), level) * at_rest
 
 
 # ------------------------------------------------------------ identification
