@@ -173,3 +173,36 @@ def _unicycle_step(p: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
     r = v / w
     th1 = th + w * dt
     return np.array([p[0] + r * (np.sin(th1) - np.sin(th)), p[1] - r * (np.cos(th1) - np.cos(th)), th1])
+
+
+# --------------------------------------------------------------------------- the heading's spline
+@pytest.mark.parametrize("seed", range(6))
+def test_monotone_cubic_equals_scipy_pchip(seed):
+    """Our PCHIP (no scipy.interpolate import at run time) is scipy's, to rounding: values and both
+    derivatives, inside and beyond the nodes, flat stretches and reversals included."""
+    from scipy.interpolate import PchipInterpolator
+    from mrr_hil.door.monotone_cubic import MonotoneCubic
+    rng = np.random.default_rng(seed)
+    n = 2 if seed == 0 else int(rng.integers(3, 40))
+    x = np.cumsum(rng.uniform(0.001, 0.3, n))
+    y = np.cumsum(rng.normal(0.0, 0.2, n))
+    if seed % 2:
+        y[n // 3: n // 2] = y[n // 3]            # a flat stretch: zero secants
+    s = np.linspace(x[0] - 0.1, x[-1] + 0.1, 997)
+    ref, ours = PchipInterpolator(x, y), MonotoneCubic(x, y)
+    scale = 1.0 + np.max(np.abs(y))
+    np.testing.assert_allclose(ours(s), ref(s), rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(ours.derivative(s), ref.derivative()(s), rtol=1e-9, atol=1e-9 * scale)
+    np.testing.assert_allclose(ours.second_derivative(s), ref.derivative(2)(s), rtol=1e-8, atol=1e-7 * scale)
+
+
+def test_monotone_cubic_keeps_monotone_data_monotone_and_refuses_bad_nodes():
+    from mrr_hil.door.monotone_cubic import MonotoneCubic
+    x = np.array([0.0, 0.1, 0.15, 0.6, 0.61, 1.0])
+    y = np.array([0.0, 0.0, 0.5, 0.55, 2.0, 2.0])
+    s = np.linspace(0.0, 1.0, 2001)
+    assert np.all(np.diff(MonotoneCubic(x, y)(s)) >= -1e-15)      # no overshoot between the nodes
+    with pytest.raises(ValueError, match="strictly increasing"):
+        MonotoneCubic([0.0, 0.0, 1.0], [0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match="same length"):
+        MonotoneCubic([0.0, 1.0], [0.0])

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
+from mrr_hil.door.monotone_cubic import MonotoneCubic
 from mrr_hil.robot.robot_description import BaseSpec
 from mrr_hil.robot.angles import wrap_angle
 
@@ -124,21 +124,19 @@ class _Heading:
     def __init__(self, s_nodes: np.ndarray, yaw: np.ndarray) -> None:
         keep = np.r_[True, np.diff(s_nodes) > 1e-9]
         if keep.sum() >= 2:
-            self._f = PchipInterpolator(s_nodes[keep], yaw[keep])
-            self._df = self._f.derivative()
-            self._ddf = self._f.derivative(2)
+            self._f = MonotoneCubic(s_nodes[keep], yaw[keep])
         else:
-            self._f = self._df = self._ddf = None
+            self._f = None
             self._yaw0 = float(yaw[0])
 
     def yaw(self, s: np.ndarray) -> np.ndarray:
         return self._f(s) if self._f is not None else np.full(np.shape(s), self._yaw0)
 
     def curvature(self, s: np.ndarray) -> np.ndarray:
-        return self._df(s) if self._df is not None else np.zeros(np.shape(s))
+        return self._f.derivative(s) if self._f is not None else np.zeros(np.shape(s))
 
     def curvature_rate(self, s: np.ndarray) -> np.ndarray:
-        return self._ddf(s) if self._ddf is not None else np.zeros(np.shape(s))
+        return self._f.second_derivative(s) if self._f is not None else np.zeros(np.shape(s))
 
 
 def _speed_caps(s: np.ndarray, heading: _Heading, lim: BaseLimits) -> tuple[np.ndarray, np.ndarray]:
