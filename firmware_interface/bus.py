@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from firmware_interface.bus_load import FrameSpec, LoadReport, cycle_load, require_fits
 from firmware_interface.codec import Codec, UnknownFrame
-from firmware_interface.filters import install_node_filters, node_of
+from firmware_interface.filters import install_node_filters
 from firmware_interface.protocol import FrameError, NODE_SHIFT
 from firmware_interface.unix_datagram_bus import INTERFACE_NAME, register as register_unix_datagram
 from firmware_interface.types import (
@@ -336,7 +336,7 @@ class BusOwner:
         if msg.is_error_frame:
             c.error_frames += 1
             return
-        if not self.kernel_filters and node_of(msg) not in self._clients:
+        if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._clients:
             c.frames_in -= 1        # what a kernel filter would have kept out
             c.filtered += 1
             return

@@ -6,11 +6,11 @@ is; the bit layouts come from `protocol.Protocol` (the DBC).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import can
 
-from firmware_interface.frames import make_message
+from firmware_interface.frames import codec_frame
 from firmware_interface.protocol import (
     BROADCAST_NODE, FrameError, MessageLayout, Protocol, arbitration_id, default_protocol, split_id,
 )
@@ -61,21 +61,29 @@ class Codec:
         self._bc = p.broadcast
         self._param_id = {name: pid for name, (pid, _) in p.params.items()}
         self._param_name = p.param_names
-        self._by_id: dict[int, tuple[int, str, MessageLayout]] = {}
+        self._by_id: dict[int, tuple[int, str, str, Callable[[bytes | bytearray], dict[str, float]]]] = {}
+        self._ids: dict[tuple[int, int], int] = {}
 
     # -- frame construction -------------------------------------------------
     def _msg(self, node: int, layout: MessageLayout, values: dict[str, float]) -> can.Message:
-        return make_message(arbitration_id(node, layout.cmd), layout.encode(values), is_fd=self.fd,
-                            bitrate_switch=self.fd)
+        return self._frame(node, layout, layout.encode(values))
+
+    def _frame(self, node: int, layout: MessageLayout, data: bytes) -> can.Message:
+        """The frame of encoded data; the identifier checked once per (node, message), then looked up."""
+        key = (node, layout.cmd)
+        aid = self._ids.get(key)
+        if aid is None:
+            aid = self._ids[key] = arbitration_id(node, layout.cmd)
+        return codec_frame(aid, data, self.fd)
 
     def role(self, node: int) -> str | None:
         return self._role.get(node)
 
     # -- host -> joint -------------------------------------------------------
     def command(self, node: int, c: JointCommand) -> can.Message:
-        return self._msg(node, self._joint["COMMAND"], {
-            "mode": int(c.mode), "brake": int(c.brake), "torque": c.torque,
-            "position": c.position, "velocity": c.velocity})
+        layout = self._joint["COMMAND"]
+        return self._frame(node, layout, layout.encode_fields(
+            mode=int(c.mode), brake=int(c.brake), torque=c.torque, position=c.position, velocity=c.velocity))
 
     def set_mode(self, node: int, mode: Mode, token: int) -> can.Message:
         return self._msg(node, self._joint["SET_MODE"], {"mode": int(mode), "token": token & 0xFF})
@@ -106,14 +114,16 @@ class Codec:
 
     # -- host -> base and broadcast -----------------------------------------
     def base_command(self, c: BaseCommand) -> can.Message:
-        return self._msg(self.base_node, self._base["COMMAND"],
-                         {"speed": c.speed, "yaw_rate": c.yaw_rate, "enable": int(c.enable)})
+        layout = self._base["COMMAND"]
+        return self._frame(self.base_node, layout,
+                           layout.encode_fields(speed=c.speed, yaw_rate=c.yaw_rate, enable=int(c.enable)))
 
     def gripper(self, action: GripperAction, angle: float = 0.0) -> can.Message:
         return self._msg(self.base_node, self._base["GRIPPER"], {"action": int(action), "angle": angle})
 
     def sync(self, counter: int, period: float) -> can.Message:
-        return self._msg(BROADCAST_NODE, self._bc["SYNC"], {"counter": counter & 0xFF, "period": period})
+        layout = self._bc["SYNC"]
+        return self._frame(BROADCAST_NODE, layout, layout.encode_fields(counter=counter & 0xFF, period=period))
 
     def estop(self, reason: int = 0) -> can.Message:
         return self._msg(BROADCAST_NODE, self._bc["ESTOP"], {"reason": reason})
@@ -123,16 +133,16 @@ class Codec:
 
     # -- module -> host ------------------------------------------------------
     def feedback(self, node: int, f: JointFeedback) -> can.Message:
-        return self._msg(node, self._joint["FEEDBACK"], {
-            "position": f.position, "velocity": f.velocity, "torque": f.torque,
-            "limit_lower": int(f.limit_lower), "limit_upper": int(f.limit_upper),
-            "home_switch": int(f.home_switch), "seq": f.seq % SEQ_MODULO_FEEDBACK})
+        layout = self._joint["FEEDBACK"]
+        return self._frame(node, layout, layout.encode_fields(
+            position=f.position, velocity=f.velocity, torque=f.torque, limit_lower=int(f.limit_lower),
+            limit_upper=int(f.limit_upper), home_switch=int(f.home_switch), seq=f.seq % SEQ_MODULO_FEEDBACK))
 
     def heartbeat(self, node: int, s: JointStatus) -> can.Message:
-        return self._msg(node, self._joint["HEARTBEAT"], {
-            "state": int(s.state), "mode": int(s.mode), "faults": int(s.faults),
-            "brake_engaged": int(s.brake_engaged), "homed": int(s.homed),
-            "counter": s.counter & 0xFF, "protocol_version": s.protocol_version})
+        layout = self._joint["HEARTBEAT"]
+        return self._frame(node, layout, layout.encode_fields(
+            state=int(s.state), mode=int(s.mode), faults=int(s.faults), brake_engaged=int(s.brake_engaged),
+            homed=int(s.homed), counter=s.counter & 0xFF, protocol_version=s.protocol_version))
 
     def mode_ack(self, node: int, a: ModeAck) -> can.Message:
         return self._msg(node, self._joint["MODE_ACK"], {
@@ -145,18 +155,20 @@ class Codec:
         return self._msg(node, table["PARAM_VALUE"], {"param_id": pid, "status": int(p.status), p.name: p.value})
 
     def odometry(self, o: BaseOdometry) -> can.Message:
-        return self._msg(self.base_node, self._base["ODOMETRY"],
-                         {"x": o.x, "y": o.y, "yaw": o.yaw, "seq": o.seq % SEQ_MODULO_ODOMETRY})
+        layout = self._base["ODOMETRY"]
+        return self._frame(self.base_node, layout,
+                           layout.encode_fields(x=o.x, y=o.y, yaw=o.yaw, seq=o.seq % SEQ_MODULO_ODOMETRY))
 
     def base_speeds(self, s: BaseSpeeds) -> can.Message:
-        return self._msg(self.base_node, self._base["SPEEDS"], {
-            "left_track": s.left_track, "right_track": s.right_track, "speed": s.speed, "yaw_rate": s.yaw_rate})
+        layout = self._base["SPEEDS"]
+        return self._frame(self.base_node, layout, layout.encode_fields(
+            left_track=s.left_track, right_track=s.right_track, speed=s.speed, yaw_rate=s.yaw_rate))
 
     def base_heartbeat(self, s: BaseStatus) -> can.Message:
-        return self._msg(self.base_node, self._base["HEARTBEAT"], {
-            "state": int(s.state), "faults": int(s.faults), "gripper_closed": int(s.gripper_closed),
-            "knob_turned": int(s.knob_turned), "counter": s.counter & 0xFF,
-            "protocol_version": s.protocol_version})
+        layout = self._base["HEARTBEAT"]
+        return self._frame(self.base_node, layout, layout.encode_fields(
+            state=int(s.state), faults=int(s.faults), gripper_closed=int(s.gripper_closed),
+            knob_turned=int(s.knob_turned), counter=s.counter & 0xFF, protocol_version=s.protocol_version))
 
     # -- decoding ------------------------------------------------------------
     def decode(self, msg: can.Message, stamp: float = 0.0) -> Decoded:
@@ -166,10 +178,10 @@ class Codec:
                                f"(extended={msg.is_extended_id}, remote={msg.is_remote_frame})")
         entry = self._by_id.get(msg.arbitration_id)
         if entry is None:
-            entry = self._by_id[msg.arbitration_id] = self._lookup(msg.arbitration_id)
-        node, role, layout = entry
-        v = layout.decode(msg.data)
-        return Decoded(node, layout.kind, role, self._typed(role, layout.kind, v, stamp))
+            node, role, layout = self._lookup(msg.arbitration_id)
+            entry = self._by_id[msg.arbitration_id] = (node, role, layout.kind, layout.decode_fast)
+        node, role, kind, decode = entry
+        return Decoded(node, kind, role, self._typed(role, kind, decode(msg.data), stamp))
 
     def _lookup(self, arbitration_id: int) -> tuple[int, str, MessageLayout]:
         """(node, role, layout) of an identifier; cached by decode(), a dict lookup a frame."""

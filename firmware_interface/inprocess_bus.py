@@ -24,6 +24,7 @@ through.
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from typing import Callable
@@ -32,9 +33,19 @@ import can
 
 from firmware_interface.frames import received_copy
 
-_channels: dict[str, list["InProcessBus"]] = {}
-_locks: dict[str, threading.RLock] = {}
+class _Channel:
+    """A channel's members and delivery lock. `members` is a tuple replaced (under the registry
+    lock) when one joins or leaves, never changed in place: a send reads it once, without a copy."""
+
+    def __init__(self) -> None:
+        self.members: tuple["InProcessBus", ...] = ()
+        self.lock = threading.RLock()
+
+
+_channels: dict[str, _Channel] = {}
 _registry_lock = threading.Lock()
+# python-can's BusABC.recv logs every frame it returns at this logger and level; our recv does too.
+_LOG = logging.getLogger("can.bus")
 
 Handler = Callable[[can.Message], None]
 
@@ -55,9 +66,9 @@ class InProcessBus(can.BusABC):
         self._waiting = 0
         self._open = True
         with _registry_lock:
-            self._members = _channels.setdefault(self.channel, [])
-            self._lock = _locks.setdefault(self.channel, threading.RLock())
-            self._members.append(self)
+            self._chan = _channels.setdefault(self.channel, _Channel())
+            self._lock = self._chan.lock
+            self._chan.members += (self,)
 
     # The handler ------------------------------------------------------------
     def set_handler(self, handler: Handler | None) -> None:
@@ -76,22 +87,37 @@ class InProcessBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info}: a CAN FD frame on a classic bus")
         stamp = time.time()
         with self._lock:
-            for peer in tuple(self._members):
+            for peer in self._chan.members:
                 if peer is self and not self.receive_own_messages:
                     continue
-                peer._deliver(received_copy(msg, stamp, peer.channel))
+                copy = received_copy(msg, stamp, peer.channel)
+                handler = peer._handler
+                if handler is None:
+                    peer._enqueue(copy)
+                elif peer._filters is None or peer._matches_filters(copy):
+                    handler(copy)
 
-    def _deliver(self, msg: can.Message) -> None:
-        if self._handler is not None:
-            if self._matches_filters(msg):
-                self._handler(msg)
-            return
+    def _enqueue(self, msg: can.Message) -> None:
         self._queue.append(msg)
         # Only a receiver blocked in recv(timeout) needs waking (another thread's); it counts itself
         # as waiting before it looks at the queue, so a frame appended first is seen either way.
         if self._waiting:
             with self._arrived:
                 self._arrived.notify()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """BusABC.recv, with its common case first: a frame queued and no software filter.
+
+        BusABC.recv costs a clock read, a filter test and a log call around _recv_internal; the host
+        polls every frame of a cycle through here. Anything else (filters, waiting) is BusABC's own.
+        """
+        q = self._queue
+        if q and self._filters is None:
+            msg = q.popleft()
+            if _LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                _LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+            return msg
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         q = self._queue
@@ -116,12 +142,10 @@ class InProcessBus(can.BusABC):
         with self._arrived:
             self._arrived.notify_all()
         with _registry_lock:
-            members = _channels.get(self.channel, [])
-            if self in members:
-                members.remove(self)
-            if not members:
+            chan = self._chan
+            chan.members = tuple(m for m in chan.members if m is not self)
+            if not chan.members and _channels.get(self.channel) is chan:
                 _channels.pop(self.channel, None)
-                _locks.pop(self.channel, None)
         super().shutdown()
 
     @property

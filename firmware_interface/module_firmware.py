@@ -154,7 +154,7 @@ class _Node:
             self.state = ModuleState.READY
             self._last_command = now
         if now + 1e-12 < self._next_heartbeat:
-            return []
+            return _NO_REPLY
         self._next_heartbeat = now + 1.0 / max(self.params["heartbeat_rate"], 1e-3)
         frame = self.status_frame()
         self.heartbeat_counter = (self.heartbeat_counter + 1) & 0xFF
@@ -200,6 +200,7 @@ class JointFirmware(_Node):
         self._feedback_layout = codec.protocol.joint["FEEDBACK"]
         self._feedback_range = {name: (sig.minimum, sig.maximum)
                                 for name, sig in self._feedback_layout.by_name.items()}
+        self._sensor_ranges = tuple(self._feedback_range[n] for n in ("position", "velocity", "torque"))
 
     # Frames in ---------------------------------------------------------------
     def receive(self, d: Decoded, now: float) -> list[can.Message]:
@@ -379,11 +380,21 @@ class JointFirmware(_Node):
     def on_sync(self, counter: int, now: float, s: Sensors) -> list[can.Message]:
         """Feedback after a SYNC (every feedback_divider-th)."""
         if self.state is ModuleState.BOOT or not self._sync_due(counter):
-            return []
-        # A real sensor saturates at its range; so does the frame.
-        fb = JointFeedback(self._saturate("position", s.position - self.position_offset),
-                           self._saturate("velocity", s.velocity), self._saturate("torque", s.torque),
-                           s.limit_lower, s.limit_upper, s.home_switch, self.feedback_seq)
+            return _NO_REPLY
+        # A real sensor saturates at its range; so does the frame. A value inside its range is its own
+        # saturation (the usual case, tested inline: three calls a frame saved); NaN fails the test.
+        (p_lo, p_hi), (v_lo, v_hi), (t_lo, t_hi) = self._sensor_ranges
+        position = s.position - self.position_offset
+        if not p_lo <= position <= p_hi:
+            position = self._saturate("position", position)
+        velocity = s.velocity
+        if not v_lo <= velocity <= v_hi:
+            velocity = self._saturate("velocity", velocity)
+        torque = s.torque
+        if not t_lo <= torque <= t_hi:
+            torque = self._saturate("torque", torque)
+        fb = JointFeedback(position, velocity, torque, s.limit_lower, s.limit_upper, s.home_switch,
+                           self.feedback_seq)
         self.feedback_seq = (self.feedback_seq + 1) % 32
         return [self.codec.feedback(self.node, fb)]
 
@@ -472,7 +483,7 @@ class BaseFirmware(_Node):
     def on_sync(self, counter: int, now: float, odometry: tuple[float, float, float],
                 speeds: BaseSpeeds) -> list[can.Message]:
         if self.state is ModuleState.BOOT or not self._sync_due(counter):
-            return []
+            return _NO_REPLY
         x, y, yaw = odometry
         frames = [self.codec.odometry(BaseOdometry(x, y, yaw, self.odometry_seq)), self.codec.base_speeds(speeds)]
         self.odometry_seq = (self.odometry_seq + 1) % 256

@@ -13,11 +13,13 @@ of the default robot decodes with cantools and nothing else.
 """
 from __future__ import annotations
 
+import keyword
 import math
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
+from typing import Callable
 
 import cantools
 
@@ -108,6 +110,25 @@ class MessageLayout:
     def _fast(self):
         return _compile(self) if self.multiplexer is None else None
 
+    @cached_property
+    def encode_fields(self) -> Callable[..., bytes]:
+        """encode() taking the signals as keyword arguments: what the codec calls for every frame.
+
+        Generated from the DBC with the straight-line encoder (no dict to build and index); a value
+        it cannot pack goes to encode(), which raises the same FrameError. A multiplexed layout, or
+        one whose signal names are not identifiers, gets a wrapper round encode().
+        """
+        if self._fast is not None and self._fast[2] is not None:
+            return self._fast[2]
+        return lambda **values: self.encode(values)
+
+    @cached_property
+    def decode_fast(self) -> Callable[[bytes | bytearray], dict[str, float]]:
+        """decode() itself, the length check and fast path in one generated function."""
+        if self._fast is not None:
+            return self._fast[3]
+        return self.decode
+
     def encode(self, values: dict[str, float]) -> bytes:
         """Pack SI values into the frame's bytes; FrameError on NaN or out-of-range."""
         if self._fast is not None:
@@ -117,6 +138,9 @@ class MessageLayout:
                 raise FrameError(f"{self.kind}: missing signal {exc}") from None
             except (FrameError, TypeError, ValueError, OverflowError):
                 pass    # the general path below says precisely what is wrong
+        return self._encode_general(values)
+
+    def _encode_general(self, values: dict[str, float]) -> bytes:
         word = 0
         for s in self.signals:
             try:
@@ -142,6 +166,9 @@ class MessageLayout:
                 return self._fast[1](data)
             except _OutOfRange:
                 pass    # the general path below names the signal
+        return self._decode_general(data)
+
+    def _decode_general(self, data: bytes | bytearray) -> dict[str, float]:
         word = int.from_bytes(data, "little")
         out = {s.name: s.from_raw(word) for s in self.signals}
         if self.multiplexer is not None:
@@ -172,28 +199,59 @@ def _compile(layout: "MessageLayout"):
 
     Generated source, as dataclasses and namedtuple do: a cycle encodes and
     decodes a dozen frames, and loops over signal descriptions cost more
-    than the arithmetic itself.
+    than the arithmetic itself. Four functions:
+      encode(v)          v a dict; raises (FrameError, KeyError, TypeError, ...) for encode() to sort out
+      decode(data)       no length check; raises _OutOfRange for decode() to name the signal
+      encode_fields(**)  keyword arguments; anything it cannot pack goes to the general encoder
+      decode_fast(data)  the whole of MessageLayout.decode: length check, fallback on _OutOfRange
+    encode_fields is None where a signal's name is no Python identifier.
     """
-    env = {"_isfinite": math.isfinite, "_Err": FrameError, "_OutOfRange": _OutOfRange}
-    enc = ["def encode(v):", "    w = 0"]
-    dec = ["def decode(data):", "    w = int.from_bytes(data, 'little')"]
-    names = []
+    env = {"_Err": FrameError, "_OutOfRange": _OutOfRange,
+           "_encode_general": layout._encode_general, "_decode_slow": layout.decode}
+    names = [s.name for s in layout.signals]
     for i, s in enumerate(layout.signals):
-        names.append(s.name)
         env[f"lo{i}"], env[f"hi{i}"] = s.minimum - abs(s.scale) * 0.5, s.maximum + abs(s.scale) * 0.5
-        enc += [f"    x = float(v[{s.name!r}])",
-                f"    if not (lo{i} <= x <= hi{i}): raise _Err()",
-                f"    w |= (round((x - {s.offset!r}) / {s.scale!r}) & {s.mask}) << {s.start}"]
-        dec.append(f"    r = (w >> {s.start}) & {s.mask}")
+
+    def pack(source_of: Callable[[int, str], str]) -> list[str]:
+        lines = ["w = 0"]
+        for i, s in enumerate(layout.signals):
+            lines += [f"x = float({source_of(i, s.name)})",
+                      f"if not (lo{i} <= x <= hi{i}): raise _Err()",
+                      f"w |= (round((x - {s.offset!r}) / {s.scale!r}) & {s.mask}) << {s.start}"]
+        return lines
+
+    unpack = ["w = int.from_bytes(data, 'little')"]
+    for i, s in enumerate(layout.signals):
+        unpack.append(f"r = (w >> {s.start}) & {s.mask}")
         if s.signed:
-            dec.append(f"    if r >> {s.length - 1}: r -= {1 << s.length}")
-        dec.append(f"    x{i} = r * {s.scale!r} + {s.offset!r}")
+            unpack.append(f"if r >> {s.length - 1}: r -= {1 << s.length}")
+        unpack.append(f"x{i} = r * {s.scale!r} + {s.offset!r}")
         if _needs_range_check(s):
-            dec.append(f"    if not (lo{i} <= x{i} <= hi{i}): raise _OutOfRange()")
-    enc.append(f"    return w.to_bytes({layout.length}, 'little')")
-    dec.append("    return {" + ", ".join(f"{n!r}: x{i}" for i, n in enumerate(names)) + "}")
-    exec("\n".join(enc) + "\n" + "\n".join(dec), env)   # noqa: S102 - generated from the DBC only
-    return env["encode"], env["decode"]
+            unpack.append(f"if not (lo{i} <= x{i} <= hi{i}): raise _OutOfRange()")
+    packed = f"return w.to_bytes({layout.length}, 'little')"
+    result = "return {" + ", ".join(f"{n!r}: x{i}" for i, n in enumerate(names)) + "}"
+    src = [*_function("encode(v)", pack(lambda i, n: f"v[{n!r}]") + [packed]),
+           *_function("decode(data)", unpack + [result]),
+           *_function("decode_fast(data)", [f"if len(data) != {layout.length}: return _decode_slow(data)",
+                                            "try:", *_indent(unpack), "except _OutOfRange:",
+                                            "    return _decode_slow(data)", result])]
+    fields = len(set(names)) == len(names) and all(n.isidentifier() and not keyword.iskeyword(n) for n in names)
+    if fields:
+        values = "{" + ", ".join(f"{n!r}: {n}" for n in names) + "}"
+        signature = f"encode_fields(*, {', '.join(names)})" if names else "encode_fields()"
+        src += _function(signature, ["try:", *_indent(pack(lambda i, n: n)),
+                                     "except (_Err, TypeError, ValueError, OverflowError):",
+                                     f"    return _encode_general({values})", packed])
+    exec("\n".join(src), env)   # noqa: S102 - generated from the DBC only
+    return env["encode"], env["decode"], env.get("encode_fields"), env["decode_fast"]
+
+
+def _indent(lines: list[str]) -> list[str]:
+    return ["    " + line for line in lines]
+
+
+def _function(signature: str, lines: list[str]) -> list[str]:
+    return [f"def {signature}:", *_indent(lines)]
 
 
 def _signal(sig) -> SignalLayout:

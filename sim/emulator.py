@@ -25,8 +25,8 @@ import can
 
 from firmware_interface.codec import Codec, UnknownFrame
 from firmware_interface.module_firmware import BaseFirmware, JointFirmware
-from firmware_interface.filters import install_node_filters, node_of
-from firmware_interface.protocol import FrameError
+from firmware_interface.filters import install_node_filters
+from firmware_interface.protocol import NODE_SHIFT, FrameError
 from firmware_interface.types import BaseSpeeds, GripperAction, Sync
 from mrr_hil.robot.robot_description import RobotDescription
 from sim.faults import FaultInjector, FaultSpec
@@ -218,7 +218,7 @@ class Emulator:
         if msg.is_error_frame:
             self.stats.error_frames += 1
             return
-        if not self.kernel_filters and node_of(msg) not in self._listen:
+        if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._listen:
             self.stats.frames_in -= 1
             return
         try:
@@ -230,16 +230,23 @@ class Emulator:
             self.stats.malformed += 1
             self.last_error = str(exc)
             return
-        now = self.now
         if isinstance(d.payload, Sync):
             self._on_sync(d.payload)    # the simulation's clock: never lost (its answers may be)
             return
-        broadcast = d.role == "broadcast"
-        if self._drop_in is not None and self._drop_in(None if broadcast else d.node):
+        now = self.plant.time
+        if d.role != "broadcast":
+            # A node's own frame (the cycle's COMMANDs): to that node alone.
+            if self._drop_in is not None and self._drop_in(d.node):
+                return
+            fw = self._by_node.get(d.node)
+            if fw is not None:
+                for reply in fw.receive(d, now):
+                    self._send(reply)
             return
-        targets = self._by_node.values() if broadcast else [self._by_node.get(d.node)]
-        for fw in targets:
-            if fw is None or broadcast and self._drop_in is not None and self.faults.deaf(fw.node):
+        if self._drop_in is not None and self._drop_in(None):
+            return
+        for fw in self._by_node.values():
+            if self._drop_in is not None and self.faults.deaf(fw.node):
                 continue
             for reply in fw.receive(d, now):
                 self._send(reply)
