@@ -93,17 +93,17 @@ class InProcessBus(can.BusABC):
                 copy = received_copy(msg, stamp, peer.channel)
                 handler = peer._handler
                 if handler is None:
-                    peer._enqueue(copy)
+                    peer._queue.append(copy)
+                    # Only a receiver blocked in recv(timeout) needs waking (another thread's); it counts
+                    # itself as waiting before it looks at the queue, so a frame appended first is seen.
+                    if peer._waiting:
+                        peer._wake()
                 elif peer._filters is None or peer._matches_filters(copy):
                     handler(copy)
 
-    def _enqueue(self, msg: can.Message) -> None:
-        self._queue.append(msg)
-        # Only a receiver blocked in recv(timeout) needs waking (another thread's); it counts itself
-        # as waiting before it looks at the queue, so a frame appended first is seen either way.
-        if self._waiting:
-            with self._arrived:
-                self._arrived.notify()
+    def _wake(self) -> None:
+        with self._arrived:
+            self._arrived.notify()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """BusABC.recv, with its common case first: a frame queued and no software filter.

@@ -209,25 +209,30 @@ def _compile(layout: "MessageLayout"):
     env = {"_Err": FrameError, "_OutOfRange": _OutOfRange,
            "_encode_general": layout._encode_general, "_decode_slow": layout.decode}
     names = [s.name for s in layout.signals]
+    bounds = []     # the accepted range of each signal, as literals where finite (faster than globals)
     for i, s in enumerate(layout.signals):
-        env[f"lo{i}"], env[f"hi{i}"] = s.minimum - abs(s.scale) * 0.5, s.maximum + abs(s.scale) * 0.5
+        lo, hi = s.minimum - abs(s.scale) * 0.5, s.maximum + abs(s.scale) * 0.5
+        env[f"lo{i}"], env[f"hi{i}"] = lo, hi
+        bounds.append((repr(lo) if math.isfinite(lo) else f"lo{i}", repr(hi) if math.isfinite(hi) else f"hi{i}"))
 
     def pack(source_of: Callable[[int, str], str]) -> list[str]:
         lines = ["w = 0"]
         for i, s in enumerate(layout.signals):
+            lo, hi = bounds[i]
             lines += [f"x = float({source_of(i, s.name)})",
-                      f"if not (lo{i} <= x <= hi{i}): raise _Err()",
-                      f"w |= (round((x - {s.offset!r}) / {s.scale!r}) & {s.mask}) << {s.start}"]
+                      f"if not ({lo} <= x <= {hi}): raise _Err()",
+                      f"w |= (round({_to_raw_expr(s)}) & {s.mask}){_shift('<<', s.start)}"]
         return lines
 
     unpack = ["w = int.from_bytes(data, 'little')"]
     for i, s in enumerate(layout.signals):
-        unpack.append(f"r = (w >> {s.start}) & {s.mask}")
+        unpack.append(f"r = (w{_shift('>>', s.start)}) & {s.mask}")
         if s.signed:
             unpack.append(f"if r >> {s.length - 1}: r -= {1 << s.length}")
-        unpack.append(f"x{i} = r * {s.scale!r} + {s.offset!r}")
+        unpack.append(f"x{i} = {_from_raw_expr(s)}")
         if _needs_range_check(s):
-            unpack.append(f"if not (lo{i} <= x{i} <= hi{i}): raise _OutOfRange()")
+            lo, hi = bounds[i]
+            unpack.append(f"if not ({lo} <= x{i} <= {hi}): raise _OutOfRange()")
     packed = f"return w.to_bytes({layout.length}, 'little')"
     result = "return {" + ", ".join(f"{n!r}: x{i}" for i, n in enumerate(names)) + "}"
     src = [*_function("encode(v)", pack(lambda i, n: f"v[{n!r}]") + [packed]),
@@ -244,6 +249,24 @@ def _compile(layout: "MessageLayout"):
                                      f"    return _encode_general({values})", packed])
     exec("\n".join(src), env)   # noqa: S102 - generated from the DBC only
     return env["encode"], env["decode"], env.get("encode_fields"), env["decode_fast"]
+
+
+def _shift(op: str, bits: int) -> str:
+    return f" {op} {bits}" if bits else ""
+
+
+def _to_raw_expr(s: SignalLayout) -> str:
+    """(x - offset) / scale, without the terms that cannot change round()'s result: x - 0.0 is x
+    (-0.0 - 0.0 is -0.0; x + 0.0 turns -0.0 into 0.0, which rounds the same), x / 1.0 is x."""
+    x = "x" if s.offset == 0 else f"(x - {s.offset!r})"
+    return x if s.scale == 1.0 else f"{x} / {s.scale!r}"
+
+
+def _from_raw_expr(s: SignalLayout) -> str:
+    """r * scale + offset; a zero offset left out where the product cannot be -0.0 (r is an int, so
+    with scale > 0 it is not): adding 0.0 to anything else leaves it as it is."""
+    product = f"r * {s.scale!r}"
+    return product if s.offset == 0 and s.scale > 0 else f"{product} + {s.offset!r}"
 
 
 def _indent(lines: list[str]) -> list[str]:
