@@ -171,3 +171,43 @@ def test_malformed_dbc_fails_with_file_and_reason(tmp_path):
         load_protocol(inconsistent)
     with pytest.raises(ProtocolError, match="cannot read"):
         load_protocol(tmp_path / "missing.dbc")
+
+
+def _all_plain_layouts():
+    p = default_protocol()
+    return [(f"{role}.{kind}", layout) for role, table in (("broadcast", p.broadcast), ("joint", p.joint),
+                                                            ("base", p.base))
+            for kind, layout in table.items() if layout.multiplexer is None]
+
+
+def _outcome(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except Exception as exc:  # the kind of failure is what must agree
+        return type(exc).__name__
+
+
+@pytest.mark.parametrize("name,layout", _all_plain_layouts())
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_generated_encoders_and_decoders_are_the_general_ones(name, layout, data):
+    """encode_fields / decode_fast (generated, the codec's hot path) give what the general
+    per-signal code gives, bit for bit and error for error: -0.0, NaN, range ends, half quanta."""
+    values = {}
+    for s in layout.signals:
+        quantum = abs(s.scale)
+        values[s.name] = data.draw(st.one_of(
+            st.sampled_from([-0.0, 0.0, math.nan, s.minimum, s.maximum, s.minimum - quantum / 2,
+                             s.maximum + quantum / 2, s.maximum + quantum]),
+            st.floats(s.minimum - quantum, s.maximum + quantum, allow_nan=False),
+            st.integers(-3, 3).map(lambda k, s=s: (round(s.maximum / s.scale / 2) + k + 0.5) * s.scale)))
+    general = _outcome(layout._encode_general, values)
+    assert _outcome(layout.encode_fields, **values) == general
+    assert _outcome(layout.encode, values) == general
+    raw = data.draw(st.binary(min_size=layout.length, max_size=layout.length))
+    expected = _outcome(layout._decode_general, raw)
+    got = _outcome(layout.decode_fast, raw)
+    assert got == expected and _outcome(layout.decode, raw) == expected
+    if isinstance(got, dict):
+        assert [math.copysign(1.0, got[k]) for k in got] == [math.copysign(1.0, expected[k]) for k in got]
+    assert _outcome(layout.decode_fast, raw + b"\0") == "FrameError"      # the length checked too
