@@ -437,8 +437,11 @@ class BusOwner:
     def send_cycle(self, frames: Iterable[can.Message]) -> int:
         """Send one control cycle's frames back to back (under one hold of send_lock); how many went out."""
         send = self._send
+        sent = 0
         with self.send_lock:
-            return sum(send(f) for f in frames)
+            for f in frames:        # a plain loop: sum() over a generator costs a frame's worth of calls
+                sent += send(f)
+        return sent
 
     def estop(self, reason: int = 0) -> bool:
         return self.send(self.codec.estop(reason))

@@ -133,10 +133,17 @@ class Codec:
 
     # -- module -> host ------------------------------------------------------
     def feedback(self, node: int, f: JointFeedback) -> can.Message:
+        return self.feedback_frame(node, f.position, f.velocity, f.torque, f.limit_lower, f.limit_upper,
+                                   f.home_switch, f.seq)
+
+    def feedback_frame(self, node: int, position: float, velocity: float, torque: float, limit_lower: bool,
+                       limit_upper: bool, home_switch: bool, seq: int) -> can.Message:
+        """feedback() from the values themselves: the module sends one a joint a cycle, and has no use
+        for the JointFeedback object it would build only to hand over."""
         layout = self._joint["FEEDBACK"]
         return self._frame(node, layout, layout.encode_fields(
-            position=f.position, velocity=f.velocity, torque=f.torque, limit_lower=int(f.limit_lower),
-            limit_upper=int(f.limit_upper), home_switch=int(f.home_switch), seq=f.seq % SEQ_MODULO_FEEDBACK))
+            position=position, velocity=velocity, torque=torque, limit_lower=int(limit_lower),
+            limit_upper=int(limit_upper), home_switch=int(home_switch), seq=seq % SEQ_MODULO_FEEDBACK))
 
     def heartbeat(self, node: int, s: JointStatus) -> can.Message:
         layout = self._joint["HEARTBEAT"]

@@ -20,7 +20,7 @@ import can
 from firmware_interface.codec import Codec, Decoded
 from firmware_interface.types import (
     BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, BrakeRequest, ClearFaults, Estop, EstopClear, Fault,
-    GripperCommand, HomingRequest, JointCommand, JointFeedback, JointStatus, Mode, ModeAck, ModeResult,
+    GripperCommand, HomingRequest, JointCommand, JointStatus, Mode, ModeAck, ModeResult,
     ModuleState, ParamRead, ParamStatus, ParamValue, ParamWrite, SetMode, WatchdogReaction,
 )
 
@@ -393,10 +393,10 @@ class JointFirmware(_Node):
         torque = s.torque
         if not t_lo <= torque <= t_hi:
             torque = self._saturate("torque", torque)
-        fb = JointFeedback(position, velocity, torque, s.limit_lower, s.limit_upper, s.home_switch,
-                           self.feedback_seq)
-        self.feedback_seq = (self.feedback_seq + 1) % 32
-        return [self.codec.feedback(self.node, fb)]
+        seq = self.feedback_seq
+        self.feedback_seq = (seq + 1) % 32
+        return [self.codec.feedback_frame(self.node, position, velocity, torque, s.limit_lower, s.limit_upper,
+                                          s.home_switch, seq)]
 
     def _saturate(self, signal: str, value: float) -> float:
         lo, hi = self._feedback_range[signal]
