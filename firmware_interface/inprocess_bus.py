@@ -33,6 +33,7 @@ import can
 
 from firmware_interface.frames import received_copy
 
+
 class _Channel:
     """A channel's members and delivery lock. `members` is a tuple replaced (under the registry
     lock) when one joins or leaves, never changed in place: a send reads it once, without a copy."""
