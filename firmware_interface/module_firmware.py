@@ -25,6 +25,11 @@ from firmware_interface.types import (
 )
 
 ENABLED_MODES = frozenset({Mode.PASSIVE, Mode.ACTIVE, Mode.POST_ACTIVE})
+# Members the frame handlers test on every frame, bound once: `ModuleState.READY` is an attribute
+# lookup through the enum's metaclass (~0.3 us on the shared machine, several a frame). The same
+# objects, so `is` tests are unchanged.
+_BOOT, _READY = ModuleState.BOOT, ModuleState.READY
+_ACTIVE, _POST_ACTIVE = Mode.ACTIVE, Mode.POST_ACTIVE
 OVER_VELOCITY_FACTOR = 1.5
 _NO_REPLY: list = []          # shared, never appended to: what most frames are answered with
 HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
@@ -150,8 +155,8 @@ class _Node:
 
     def poll(self, now: float) -> list[can.Message]:
         """The heartbeat, when it is due."""
-        if self.state is ModuleState.BOOT:
-            self.state = ModuleState.READY
+        if self.state is _BOOT:
+            self.state = _READY
             self._last_command = now
         if now + 1e-12 < self._next_heartbeat:
             return _NO_REPLY
@@ -227,16 +232,16 @@ class JointFirmware(_Node):
         return []
 
     def _on_command(self, c: JointCommand, now: float) -> None:
-        if self.state is not ModuleState.READY or c.mode != self.mode or self.mode not in ENABLED_MODES:
+        if self.state is not _READY or c.mode != self.mode or self.mode not in ENABLED_MODES:
             self.refused += 1
             return
         lo, hi = self.params["position_lower"], self.params["position_upper"]
-        if self.mode is Mode.ACTIVE and not (lo - 0.05 <= c.position <= hi + 0.05):
+        if self.mode is _ACTIVE and not (lo - 0.05 <= c.position <= hi + 0.05):
             self._trip(Fault.BAD_COMMAND)
             return
         self.command = c
         self._last_command = now
-        if self.mode is Mode.POST_ACTIVE:
+        if self.mode is _POST_ACTIVE:
             self.brake = c.brake
 
     def _mode_result(self, target: Mode) -> ModeResult:
@@ -379,7 +384,7 @@ class JointFirmware(_Node):
     # Frames out --------------------------------------------------------------
     def on_sync(self, counter: int, now: float, s: Sensors) -> list[can.Message]:
         """Feedback after a SYNC (every feedback_divider-th)."""
-        if self.state is ModuleState.BOOT or not self._sync_due(counter):
+        if self.state is _BOOT or not self._sync_due(counter):
             return _NO_REPLY
         # A real sensor saturates at its range; so does the frame. A value inside its range is its own
         # saturation (the usual case, tested inline: three calls a frame saved); NaN fails the test.
@@ -482,7 +487,7 @@ class BaseFirmware(_Node):
 
     def on_sync(self, counter: int, now: float, odometry: tuple[float, float, float],
                 speeds: BaseSpeeds) -> list[can.Message]:
-        if self.state is ModuleState.BOOT or not self._sync_due(counter):
+        if self.state is _BOOT or not self._sync_due(counter):
             return _NO_REPLY
         x, y, yaw = odometry
         frames = [self.codec.odometry(BaseOdometry(x, y, yaw, self.odometry_seq)), self.codec.base_speeds(speeds)]
