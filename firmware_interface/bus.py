@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from firmware_interface.bus_load import FrameSpec, LoadReport, cycle_load, require_fits
 from firmware_interface.codec import Codec, UnknownFrame
-from firmware_interface.filters import install_node_filters, node_of
+from firmware_interface.filters import install_node_filters
 from firmware_interface.protocol import FrameError, NODE_SHIFT
 from firmware_interface.unix_datagram_bus import INTERFACE_NAME, register as register_unix_datagram
 from firmware_interface.types import (
@@ -336,7 +336,7 @@ class BusOwner:
         if msg.is_error_frame:
             c.error_frames += 1
             return
-        if not self.kernel_filters and node_of(msg) not in self._clients:
+        if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._clients:
             c.frames_in -= 1        # what a kernel filter would have kept out
             c.filtered += 1
             return
@@ -437,8 +437,11 @@ class BusOwner:
     def send_cycle(self, frames: Iterable[can.Message]) -> int:
         """Send one control cycle's frames back to back (under one hold of send_lock); how many went out."""
         send = self._send
+        sent = 0
         with self.send_lock:
-            return sum(send(f) for f in frames)
+            for f in frames:        # a plain loop: sum() over a generator costs a frame's worth of calls
+                sent += send(f)
+        return sent
 
     def estop(self, reason: int = 0) -> bool:
         return self.send(self.codec.estop(reason))

@@ -20,11 +20,16 @@ import can
 from firmware_interface.codec import Codec, Decoded
 from firmware_interface.types import (
     BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, BrakeRequest, ClearFaults, Estop, EstopClear, Fault,
-    GripperCommand, HomingRequest, JointCommand, JointFeedback, JointStatus, Mode, ModeAck, ModeResult,
+    GripperCommand, HomingRequest, JointCommand, JointStatus, Mode, ModeAck, ModeResult,
     ModuleState, ParamRead, ParamStatus, ParamValue, ParamWrite, SetMode, WatchdogReaction,
 )
 
 ENABLED_MODES = frozenset({Mode.PASSIVE, Mode.ACTIVE, Mode.POST_ACTIVE})
+# Members the frame handlers test on every frame, bound once: `ModuleState.READY` is an attribute
+# lookup through the enum's metaclass (~0.3 us on the shared machine, several a frame). The same
+# objects, so `is` tests are unchanged.
+_BOOT, _READY = ModuleState.BOOT, ModuleState.READY
+_ACTIVE, _POST_ACTIVE = Mode.ACTIVE, Mode.POST_ACTIVE
 OVER_VELOCITY_FACTOR = 1.5
 _NO_REPLY: list = []          # shared, never appended to: what most frames are answered with
 HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
@@ -165,11 +170,11 @@ class _Node:
 
     def poll(self, now: float) -> list[can.Message]:
         """The heartbeat, when it is due."""
-        if self.state is ModuleState.BOOT:
-            self.state = ModuleState.READY
+        if self.state is _BOOT:
+            self.state = _READY
             self._last_command = now
         if now + 1e-12 < self._next_heartbeat:
-            return []
+            return _NO_REPLY
         self._next_heartbeat = now + 1.0 / max(self.params["heartbeat_rate"], 1e-3)
         frame = self.status_frame()
         self.heartbeat_counter = (self.heartbeat_counter + 1) & 0xFF
@@ -215,6 +220,7 @@ class JointFirmware(_Node):
         self._feedback_layout = codec.protocol.joint["FEEDBACK"]
         self._feedback_range = {name: (sig.minimum, sig.maximum)
                                 for name, sig in self._feedback_layout.by_name.items()}
+        self._sensor_ranges = tuple(self._feedback_range[n] for n in ("position", "velocity", "torque"))
 
     # Frames in ---------------------------------------------------------------
     def receive(self, d: Decoded, now: float) -> list[can.Message]:
@@ -241,16 +247,16 @@ class JointFirmware(_Node):
         return []
 
     def _on_command(self, c: JointCommand, now: float) -> None:
-        if self.state is not ModuleState.READY or c.mode != self.mode or self.mode not in ENABLED_MODES:
+        if self.state is not _READY or c.mode != self.mode or self.mode not in ENABLED_MODES:
             self.refused += 1
             return
         lo, hi = self.params["position_lower"], self.params["position_upper"]
-        if self.mode is Mode.ACTIVE and not (lo - 0.05 <= c.position <= hi + 0.05):
+        if self.mode is _ACTIVE and not (lo - 0.05 <= c.position <= hi + 0.05):
             self._trip(Fault.BAD_COMMAND)
             return
         self.command = c
         self._last_command = now
-        if self.mode is Mode.POST_ACTIVE:
+        if self.mode is _POST_ACTIVE:
             self.brake = c.brake
 
     def _mode_result(self, target: Mode) -> ModeResult:
@@ -393,14 +399,24 @@ class JointFirmware(_Node):
     # Frames out --------------------------------------------------------------
     def on_sync(self, counter: int, now: float, s: Sensors) -> list[can.Message]:
         """Feedback after a SYNC (every feedback_divider-th)."""
-        if self.state is ModuleState.BOOT or not self._sync_due(counter):
-            return []
-        # A real sensor saturates at its range; so does the frame.
-        fb = JointFeedback(self._saturate("position", s.position - self.position_offset),
-                           self._saturate("velocity", s.velocity), self._saturate("torque", s.torque),
-                           s.limit_lower, s.limit_upper, s.home_switch, self.feedback_seq)
-        self.feedback_seq = (self.feedback_seq + 1) % 32
-        return [self.codec.feedback(self.node, fb)]
+        if self.state is _BOOT or not self._sync_due(counter):
+            return _NO_REPLY
+        # A real sensor saturates at its range; so does the frame. A value inside its range is its own
+        # saturation (the usual case, tested inline: three calls a frame saved); NaN fails the test.
+        (p_lo, p_hi), (v_lo, v_hi), (t_lo, t_hi) = self._sensor_ranges
+        position = s.position - self.position_offset
+        if not p_lo <= position <= p_hi:
+            position = self._saturate("position", position)
+        velocity = s.velocity
+        if not v_lo <= velocity <= v_hi:
+            velocity = self._saturate("velocity", velocity)
+        torque = s.torque
+        if not t_lo <= torque <= t_hi:
+            torque = self._saturate("torque", torque)
+        seq = self.feedback_seq
+        self.feedback_seq = (seq + 1) % 32
+        return [self.codec.feedback_frame(self.node, position, velocity, torque, s.limit_lower, s.limit_upper,
+                                          s.home_switch, seq)]
 
     def _saturate(self, signal: str, value: float) -> float:
         lo, hi = self._feedback_range[signal]
@@ -487,8 +503,8 @@ class BaseFirmware(_Node):
 
     def on_sync(self, counter: int, now: float, odometry: tuple[float, float, float],
                 speeds: BaseSpeeds) -> list[can.Message]:
-        if self.state is ModuleState.BOOT or not self._sync_due(counter):
-            return []
+        if self.state is _BOOT or not self._sync_due(counter):
+            return _NO_REPLY
         x, y, yaw = odometry
         frames = [self.codec.odometry(BaseOdometry(x, y, yaw, self.odometry_seq)), self.codec.base_speeds(speeds)]
         self.odometry_seq = (self.odometry_seq + 1) % 256
