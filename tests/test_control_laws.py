@@ -249,3 +249,104 @@ def test_min_jerk_respects_limits_and_boundaries():
     assert np.all(vp <= vmax * 1.01) and np.all(ap <= amax * 1.01)
     with pytest.raises(ValueError):
         Quintic.between(q0, q1, 0.0)
+
+
+# ------------------------------------------------- the float loop equals the vectorised formula
+def _reference_compute(law, q, qd, q_d, qd_d, qdd_d, M, ctimes, gravity, dt, active=None, tau_s=None,
+                       constraint_torque=None):
+    """The active law as numpy vector formulas (eq. 35-41): what ActiveAdaptiveLaw.evaluate must equal
+    bit for bit.  Updates law.u_p like the law does."""
+    from mrr_hil.control.control_laws import clip_torque
+    from mrr_hil.robot.friction import smooth_sign
+    lam, nom = law.lam, law.nominal
+    if active is None or np.all(active):
+        active = None
+        e, edot = q - q_d, qd - qd_d
+        u, udot = qd_d - lam * e, qdd_d - lam * edot
+    else:
+        e = np.where(active, q - q_d, 0.0)
+        edot = np.where(active, qd - qd_d, 0.0)
+        u = np.where(active, qd_d - lam * e, qd)
+        udot = np.where(active, qdd_d - lam * edot, 0.0)
+    r = edot + lam * e
+    s = smooth_sign(qd, law.gains.v_eps)
+    rho = np.exp(-nom.f_tau * qd * qd)
+    rs = rho * s
+    D = np.column_stack([qd, s, rs, -nom.f_s * qd * qd * rs])
+    tau0 = M @ udot + ctimes(u) + gravity + nom.viscous * qd + nom.f_c * s + nom.f_s * rs
+    adaptive = (D * law.u_p).sum(axis=1)
+    feedback = -law.k_r * r
+    tau = tau0 + adaptive + feedback
+    if law.gains.use_torque_sensor and tau_s is not None:
+        tau = tau + law.gamma_inv * tau_s
+    if constraint_torque is not None:
+        tau = tau - constraint_torque
+    saturated = np.abs(tau) > law.max_torque
+    tau = clip_torque(tau, law.max_torque)
+    if law.gains.adapt:
+        mask = ~saturated & (np.abs(r) > law.gains.adapt_deadzone)
+        if active is not None:
+            mask &= active
+        if mask.any():
+            step = (-dt * r)[:, None] * law.k[None, :] * D
+            law.u_p[mask] = np.clip(law.u_p[mask] + step[mask], law._lo[mask], law._hi[mask])
+    if active is not None:
+        tau = np.where(active, tau, 0.0)
+    return tau, tau0, adaptive, feedback, e, r, saturated
+
+
+def _same_bits(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("sensor", [False, True])
+def test_active_float_loop_equals_vector_formula_bit_for_bit(sensor):
+    rng = np.random.default_rng(7)
+    fast, ref = make_law(use_torque_sensor=sensor), make_law(use_torque_sensor=sensor)
+    for trial in range(300):
+        q = rng.uniform(-1, 1, 5)
+        qd = rng.normal(0, 0.5, 5) * 10.0 ** rng.integers(-4, 1, 5)
+        qd[rng.random(5) < 0.15] = 0.0
+        if trial % 37 == 5:
+            qd[rng.integers(5)] = np.nan
+        if trial % 41 == 7:
+            qd[rng.integers(5)] = -0.0
+        q_d, qd_d, qdd_d = q + rng.normal(0, 0.05, 5), rng.normal(0, 0.3, 5), rng.normal(0, 1, 5)
+        M = DYN.mass_matrix(q)
+        g = DYN.gravity(q)
+        tau_s = rng.normal(0, 20, 5)
+        cons = rng.normal(0, 2, 5) if trial % 3 == 0 else None
+        active = None if trial % 4 == 0 else rng.random(5) < 0.7
+        qdn = np.nan_to_num(qd)
+        ctimes = lambda u: DYN.coriolis_times(q, qdn, u)
+        want = _reference_compute(ref, q, qd, q_d, qd_d, qdd_d, M, ctimes, g, 0.001, active, tau_s, cons)
+        got = fast.compute(q, qd, q_d, qd_d, qdd_d, M, ctimes, g, 0.001, active=active, tau_s=tau_s,
+                           constraint_torque=cons)
+        names = ("tau", "tau0", "adaptive", "feedback", "e", "r", "saturated")
+        for name, w in zip(names, want):
+            assert _same_bits(getattr(got, name), w), (trial, name, getattr(got, name), w)
+        assert _same_bits(fast.u_p, ref.u_p), trial
+    assert np.any(ref.u_p != 0)      # the adaptation ran
+
+
+def test_clip_like_numpy_keeps_numpys_signed_zeros_and_nan():
+    """As the law's projection calls np.clip: (joints x 4) arrays with array bounds (numpy's scalar-bound
+    path breaks signed-zero ties the other way)."""
+    from mrr_hil.control.control_laws import _clip_like_numpy
+    vals = [-0.0, 0.0, -1.0, 1.0, 2.0, -2.0, np.nan, np.inf, -np.inf]
+    bounds = [(-0.0, 0.0), (0.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (-1.0, 1.0), (-0.0, 2.0), (-0.0, -0.0)]
+    for rows in range(1, 6):
+        for x in vals:
+            for lo, hi in bounds:
+                want = np.clip(np.full((rows, 4), x), np.full((rows, 4), lo), np.full((rows, 4), hi))
+                assert _same_bits(np.full((rows, 4), _clip_like_numpy(x, lo, hi)), want), (rows, x, lo, hi)
+
+
+def test_coriolis_times_floats_equals_the_array_version():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q, qd, u = rng.uniform(-1, 1, 5), rng.normal(0, 1, 5), rng.normal(0, 1, 5)
+        want = 0.25 * (DYN.bias(q, qd + u) - DYN.bias(q, qd - u))
+        assert _same_bits(DYN.coriolis_times_floats(q, qd.tolist(), u.tolist()), want)
+        assert _same_bits(DYN.coriolis_times(q, qd, u), want)

@@ -14,7 +14,9 @@ projection of nominal + u_p onto [adapt_lo, adapt_hi] x nominal.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -64,6 +66,20 @@ class ActiveTerms:
     saturated: np.ndarray
 
 
+def _per_joint(x, n: int) -> list[float]:
+    return np.broadcast_to(np.asarray(x, float), (n,)).tolist()
+
+
+def _clip_like_numpy(x: float, lo: float, hi: float) -> float:
+    """np.clip(x, lo, hi) for one float, bit for bit: NaN passes, and max/min keep the bound on a tie
+    (so np.clip(-0.0, 0.0, hi) is +0.0, as numpy's (a > b ? a : b) gives)."""
+    if not (x != x or x > lo):
+        x = lo
+    if not (x != x or x < hi):
+        x = hi
+    return x
+
+
 class ActiveAdaptiveLaw:
     """Eq. 39: tau = tau_0 + D(qdot) u_p + Gamma^-1 tau_s - J_c^T lambda_d - K_r r.
 
@@ -71,6 +87,13 @@ class ActiveAdaptiveLaw:
     the joint-wise structure of D makes the regressor block-diagonal, so each
     joint adapts its own 4 friction parameters.  `estimates` gives
     nominal + u_p, the current friction estimate.
+
+    The law is evaluated joint by joint on plain Python floats (`evaluate`): for five joints that
+    is several times cheaper than numpy's per-call dispatch on 5-vectors (~1-2 us a call, ~35 calls),
+    and it gives the same bits as the vectorised formula (same elementwise operations in the same
+    order; tests/test_control_laws.py checks it against that formula).  Only the tanh of the
+    smooth sign (numpy's SIMD tanh differs from math.tanh in the last digit) and M(q) udot (BLAS
+    summation order) stay in numpy.
     """
 
     def __init__(self, nominal: FrictionParams, gains: ActiveGains, max_torque, gear_ratio):
@@ -86,6 +109,15 @@ class ActiveAdaptiveLaw:
         nom = np.column_stack([nominal.viscous, nominal.f_c, nominal.f_s, nominal.f_tau])
         self._lo = (gains.adapt_lo - 1.0) * nom
         self._hi = (gains.adapt_hi - 1.0) * nom
+        # The per-joint constants as floats, once (the gains are frozen, the nominal model too).
+        self._consts = list(zip(
+            _per_joint(self.lam, n), _per_joint(-self.k_r, n), _per_joint(self.max_torque, n),
+            _per_joint(self.gamma_inv, n), _per_joint(nominal.viscous, n), _per_joint(nominal.f_c, n),
+            _per_joint(nominal.f_s, n), _per_joint(-np.asarray(nominal.f_tau, float), n),
+            _per_joint(-np.asarray(nominal.f_s, float), n)))
+        self._k4 = np.broadcast_to(self.k, (4,)).tolist()
+        self._lo_rows = self._lo.tolist()
+        self._hi_rows = self._hi.tolist()
 
     @property
     def estimates(self) -> FrictionParams:
@@ -111,50 +143,86 @@ class ActiveAdaptiveLaw:
         Adaptation (eq. 41, explicit Euler over dt) runs for active,
         unsaturated joints with |r| above the deadzone.
         """
-        q = np.asarray(q, float)
-        qd = np.asarray(qd, float)
-        n = q.size
-        lam = self.lam
-        if active is None or np.all(active):
-            active = None
-            e = q - q_d
-            edot = qd - qd_d
-            u = qd_d - lam * e                                   # eq. 35 (corrected)
-            udot = qdd_d - lam * edot
-        else:
-            active = np.asarray(active, bool)
-            e = np.where(active, q - q_d, 0.0)
-            edot = np.where(active, qd - qd_d, 0.0)
-            u = np.where(active, qd_d - lam * e, qd)
-            udot = np.where(active, qdd_d - lam * edot, 0.0)
-        r = edot + lam * e                                       # eq. 36
-        nom = self.nominal
-        s = smooth_sign(qd, self.gains.v_eps)
-        rho = np.exp(-nom.f_tau * qd * qd)
-        rs = rho * s
-        D = np.empty((n, 4))                                     # eq. 37, one row per joint
-        D[:, 0] = qd
-        D[:, 1] = s
-        D[:, 2] = rs
-        D[:, 3] = -nom.f_s * qd * qd * rs
-        tau0 = M @ udot + coriolis_times(u) + gravity + nom.viscous * qd + nom.f_c * s + nom.f_s * rs
-        adaptive = (D * self.u_p).sum(axis=1)
-        feedback = -self.k_r * r
-        tau = tau0 + adaptive + feedback
-        if self.gains.use_torque_sensor and tau_s is not None:
-            tau = tau + self.gamma_inv * np.asarray(tau_s, float)
-        if constraint_torque is not None:
-            tau = tau - np.asarray(constraint_torque, float)
-        saturated = np.abs(tau) > self.max_torque
-        tau = clip_torque(tau, self.max_torque)
+        n = self.lam.size
+        terms = self.evaluate(
+            _per_joint(q, n), np.asarray(qd, float), _per_joint(q_d, n), _per_joint(qd_d, n),
+            _per_joint(qdd_d, n), M, lambda u: _per_joint(coriolis_times(np.array(u)), n),
+            _per_joint(gravity, n), dt, None if active is None else np.asarray(active, bool).tolist(),
+            None if tau_s is None else _per_joint(tau_s, n),
+            None if constraint_torque is None else _per_joint(constraint_torque, n), adapt)
+        tau, tau0, adaptive, feedback, e, r, saturated = terms
+        return ActiveTerms(np.array(tau), np.array(tau0), np.array(adaptive), np.array(feedback),
+                           np.array(e), np.array(r), np.array(saturated, bool))
+
+    def evaluate(self, q: list[float], qd: np.ndarray, q_d: list[float], qd_d: list[float], qdd_d: list[float],
+                 M: np.ndarray, coriolis_times: Callable[[list[float]], Sequence[float]], gravity: list[float],
+                 dt: float, active: Sequence[bool] | None = None, tau_s: Sequence[float] | None = None,
+                 constraint_torque: Sequence[float] | None = None, adapt: bool | None = None) -> tuple[list, ...]:
+        """`compute` on plain floats (the loop's path): lists in (qd also as an array, for the smooth
+        sign), and lists out: (tau, tau0, adaptive, feedback, e, r, saturated).  coriolis_times takes
+        and returns a list.  Inactive rows of tau are 0.0."""
+        n = len(q)
+        qdl = qd.tolist()
+        s = smooth_sign(qd, self.gains.v_eps).tolist()
+        e = [0.0] * n
+        edot = [0.0] * n
+        u = list(qdl)
+        udot = [0.0] * n
+        consts = self._consts
+        for j in range(n):
+            if active is None or active[j]:
+                lam = consts[j][0]
+                e[j] = ej = q[j] - q_d[j]
+                edot[j] = edj = qdl[j] - qd_d[j]
+                u[j] = qd_d[j] - lam * ej                        # eq. 35 (corrected)
+                udot[j] = qdd_d[j] - lam * edj
+        Mu = (M @ np.array(udot)).tolist()
+        cu = coriolis_times(u)
+        up = self.u_p.tolist()
+        use_sensor = self.gains.use_torque_sensor and tau_s is not None
+        tau = [0.0] * n
+        tau0 = [0.0] * n
+        adaptive = [0.0] * n
+        feedback = [0.0] * n
+        r = [0.0] * n
+        saturated = [False] * n
+        rows = []                                                # D of eq. 37, one row per joint
+        for j in range(n):
+            lam, neg_kr, tmax, g_inv, visc, f_c, f_s, neg_ftau, neg_fs = consts[j]
+            v = qdl[j]
+            sj = s[j]
+            rj = r[j] = edot[j] + lam * e[j]                     # eq. 36
+            rho = math.exp(neg_ftau * v * v)                  # f_tau >= 0 (validated): no overflow
+            rs = rho * sj
+            d = (v, sj, rs, neg_fs * v * v * rs)
+            rows.append(d)
+            t0 = tau0[j] = Mu[j] + cu[j] + gravity[j] + visc * v + f_c * sj + f_s * rs
+            # numpy's row sum, term for term: it starts from 0.0 (so four -0.0 terms sum to +0.0)
+            a = adaptive[j] = 0.0 + d[0] * up[j][0] + d[1] * up[j][1] + d[2] * up[j][2] + d[3] * up[j][3]
+            fb = feedback[j] = neg_kr * rj
+            t = t0 + a + fb
+            if use_sensor:
+                t = t + g_inv * tau_s[j]
+            if constraint_torque is not None:
+                t = t - constraint_torque[j]
+            saturated[j] = abs(t) > tmax
+            tau[j] = -tmax if t < -tmax else tmax if t > tmax else t   # clip_torque; NaN passes
         do_adapt = self.gains.adapt if adapt is None else adapt
         if do_adapt:
-            mask = ~saturated & (np.abs(r) > self.gains.adapt_deadzone)
-            if active is not None:
-                mask &= active
-            if mask.any():
-                step = (-dt * r)[:, None] * self.k[None, :] * D            # eq. 41
-                self.u_p[mask] = np.clip(self.u_p[mask] + step[mask], self._lo[mask], self._hi[mask])
+            self._adapt(rows, r, saturated, active, dt, up)
         if active is not None:
-            tau = np.where(active, tau, 0.0)
-        return ActiveTerms(tau, tau0, adaptive, feedback, e, r, saturated)
+            tau = [t if a else 0.0 for t, a in zip(tau, active)]
+        return tau, tau0, adaptive, feedback, e, r, saturated
+
+    def _adapt(self, rows: list[tuple[float, ...]], r: list[float], saturated: list[bool],
+               active: Sequence[bool] | None, dt: float, up: list[list[float]]) -> None:
+        """Eq. 41 (explicit Euler), projected onto [lo, hi], for the active, unsaturated joints with
+        |r| above the deadzone."""
+        dz = self.gains.adapt_deadzone
+        k4 = self._k4
+        for j, d in enumerate(rows):
+            if saturated[j] or not abs(r[j]) > dz or (active is not None and not active[j]):
+                continue
+            c = -dt * r[j]
+            row, lo, hi = up[j], self._lo_rows[j], self._hi_rows[j]
+            self.u_p[j] = [_clip_like_numpy(row[i] + c * k4[i] * d[i], lo[i], hi[i]) for i in range(4)]

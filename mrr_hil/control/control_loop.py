@@ -891,19 +891,19 @@ class ControlLoop:
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
         g = self.dyn.gravity(q)
-        tau = np.zeros(n)
+        tau = [0.0] * n
         masks = self._mode_masks(modes, safe)
         if masks.active_joints:
-            tau = self.active_law.torques(masks.active, q, qd, self.q_ref, self.qd_ref, self.qdd_ref, g,
-                                          self.tau_meas, self.constraint_torque)
+            tau = self.active_law.torques(masks.active_flags, q, qd, self.q_ref, self.qd_ref, self.qdd_ref,
+                                          g.tolist(), self.tau_meas, self.constraint_torque)
         hold = passive = tau
         if safe or masks.post_active_joints:
-            hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
+            hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe).tolist()
         if masks.passive_joints:
-            passive = self.passive_law.torques(masks.passive, qd, g, self.tau_meas)
+            passive = self.passive_law.torques(masks.passive, qd, g, self.tau_meas).tolist()
         else:
             self.passive_law.idle()
-        ctx = _CommandInputs(tau.tolist(), hold.tolist(), passive.tolist(), q.tolist(), qd.tolist(),
+        ctx = _CommandInputs(tau, hold, passive, q.tolist(), qd.tolist(),
                              self.q_ref.tolist(), self.qd_ref.tolist(), self._q_safe.tolist(), self.q_hold.tolist(),
                              self.cfg.post_active.brake, safe)
         cmds: list[JointCommand] = []
@@ -968,6 +968,7 @@ class _ModeMasks:
     safe: bool
     active: np.ndarray                  # bool, read only
     passive: np.ndarray                 # bool, read only
+    active_flags: tuple[bool, ...]      # `active` as plain bools (the active law's per-joint loop)
     active_joints: tuple[int, ...]
     passive_joints: tuple[int, ...]
     post_active_joints: tuple[int, ...]
@@ -977,7 +978,7 @@ class _ModeMasks:
         active = np.array([m is HostMode.ACTIVE and not safe for m in modes])
         passive = np.array([m is HostMode.PASSIVE for m in modes])
         active.flags.writeable = passive.flags.writeable = False
-        return cls(list(modes), safe, active, passive, tuple(j for j, a in enumerate(active) if a),
+        return cls(list(modes), safe, active, passive, tuple(active.tolist()), tuple(j for j, a in enumerate(active) if a),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.PASSIVE),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.POST_ACTIVE))
 

@@ -8,6 +8,8 @@ mrr_hil.control.control_laws and mrr_hil.robot.friction; docs/control.md says wh
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from mrr_hil.control.config import PassiveConfig
@@ -28,14 +30,17 @@ class ActiveLaw:
     def estimates(self) -> FrictionParams:
         return self.adaptive.estimates
 
-    def torques(self, mask: np.ndarray, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray,
-                qdd_ref: np.ndarray, gravity: np.ndarray, tau_s: np.ndarray,
-                constraint_torque: np.ndarray | None) -> np.ndarray:
+    def torques(self, mask: Sequence[bool], q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray,
+                qdd_ref: np.ndarray, gravity: list[float], tau_s: np.ndarray,
+                constraint_torque: np.ndarray | None) -> list[float]:
+        """The active joints' torques (0.0 for the others), as plain floats (ActiveAdaptiveLaw.evaluate)."""
         dyn = self.dyn
-        terms = self.adaptive.compute(q, qd, q_ref, qd_ref, qdd_ref, dyn.mass_matrix(q),
-                                      lambda u: dyn.coriolis_times(q, qd, u), gravity, self.period, active=mask,
-                                      tau_s=tau_s, constraint_torque=constraint_torque)
-        return np.where(mask, terms.tau, 0.0)
+        qdl = qd.tolist()
+        tau = self.adaptive.evaluate(
+            q.tolist(), qd, q_ref.tolist(), qd_ref.tolist(), qdd_ref.tolist(), dyn.mass_matrix(q),
+            lambda u: dyn.coriolis_times_floats(q, qdl, u), gravity, self.period, active=mask,
+            tau_s=tau_s.tolist(), constraint_torque=None if constraint_torque is None else constraint_torque.tolist())[0]
+        return tau
 
 
 class HoldLaw:

@@ -89,10 +89,21 @@ class ArmDynamics:
 
     def coriolis_times(self, q, qd, u) -> np.ndarray:
         """C(q, qdot) u (Christoffel form) by polarisation."""
+        return np.array(self.coriolis_times_floats(q, np.asarray(qd, float).tolist(), np.asarray(u, float).tolist()))
+
+    def coriolis_times_floats(self, q, qd: list[float], u: list[float]) -> list[float]:
+        """`coriolis_times` on plain floats (the control loop's path: five joints are cheaper in Python
+        than in numpy's per-call dispatch; the same elementwise operations, so the same bits)."""
         self._set_q(q)
-        qd = np.asarray(qd, float)
-        u = np.asarray(u, float)
-        return 0.25 * (self._rne(qd + u) - self._rne(qd - u))
+        m, d, res = self.model, self.data, self._res
+        d.qvel[:] = [a + b for a, b in zip(qd, u)]
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, res)
+        plus = res.tolist()
+        d.qvel[:] = [a - b for a, b in zip(qd, u)]
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, res)
+        return [0.25 * (a - b) for a, b in zip(plus, res.tolist())]
 
     def coriolis_matrix(self, q, qd) -> np.ndarray:
         """C(q, qdot) as an n x n matrix (Christoffel form)."""
