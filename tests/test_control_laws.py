@@ -350,3 +350,69 @@ def test_coriolis_times_floats_equals_the_array_version():
         want = 0.25 * (DYN.bias(q, qd + u) - DYN.bias(q, qd - u))
         assert _same_bits(DYN.coriolis_times_floats(q, qd.tolist(), u.tolist()), want)
         assert _same_bits(DYN.coriolis_times(q, qd, u), want)
+
+
+def test_quintic_float_sample_equals_the_vector_polynomial_bit_for_bit():
+    from mrr_hil.control.trajectory import Quintic
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        tr = Quintic.between(rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5), rng.uniform(0.2, 3),
+                             rng.normal(0, 0.3, 5), rng.normal(0, 1, 5), t0=rng.uniform(0, 5))
+        c = tr.coeffs
+        for t in np.concatenate([tr.t0 + rng.uniform(-0.1, tr.duration + 0.1, 20), [tr.t0, tr.t_end]]):
+            tau = min(max(t - tr.t0, 0.0), tr.duration)
+            if t - tr.t0 >= tr.duration:
+                want = (tr.q1, np.zeros(5), np.zeros(5))
+            else:
+                want = (c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5])))),
+                        c[1] + tau * (2 * c[2] + tau * (3 * c[3] + tau * (4 * c[4] + tau * 5 * c[5]))),
+                        2 * c[2] + tau * (6 * c[3] + tau * (12 * c[4] + tau * 20 * c[5])))
+            for got, w in zip(tr.sample(t), want):
+                assert _same_bits(got, w)
+
+
+def test_hold_law_floats_equal_post_active_law_bit_for_bit():
+    from mrr_hil.control.mode_laws import HoldLaw
+    rng = np.random.default_rng(2)
+    cfg = ControlConfig().post_active
+    for ff in (False, True):
+        law = HoldLaw(cfg.kp, cfg.kd, MAXT, ff)
+        for _ in range(200):
+            q, hold = rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5)
+            qd = rng.normal(0, 1, 5)
+            qd[rng.random(5) < 0.2] = -0.0
+            if rng.random() < 0.1:
+                qd[rng.integers(5)] = np.nan
+            g = rng.normal(0, 30, 5)
+            for safe in (False, True):
+                want = post_active_law(q, qd, hold, cfg.kp, cfg.kd, MAXT, g if ff or safe else None)
+                assert _same_bits(law.torques(q, qd, hold, g.tolist(), safe), want)
+
+
+@pytest.mark.parametrize("trend,gff", [(True, True), (False, True), (True, False)])
+def test_passive_law_floats_equal_the_vector_formulas_bit_for_bit(trend, gff):
+    from mrr_hil.control.control_laws import clip_torque
+    from mrr_hil.control.mode_laws import PassiveLaw
+    from mrr_hil.robot.friction import passive_trend_torque
+    pc = ControlConfig().passive.model_copy(update={"torque_trend": trend, "gravity_ff": gff})
+    law = PassiveLaw(NOM, pc, MAXT, 0.001)
+    alpha = 0.001 / (pc.trend_filter_s + 0.001)
+    outside, was = np.zeros(5), np.zeros(5, bool)
+    rng = np.random.default_rng(4)
+    for k in range(300):
+        mask = rng.random(5) < 0.8
+        qd = rng.normal(0, 0.3, 5) * 10.0 ** rng.integers(-4, 1, 5)
+        qd[rng.random(5) < 0.2] = 0.0
+        g, tau_s = rng.normal(0, 30, 5), rng.normal(0, 30, 5)
+        if k % 50 == 49:
+            law.idle()
+            was = np.zeros(5, bool)
+        want = passive_law(qd, NOM, pc, MAXT)
+        if trend:
+            outside = np.where(was, outside + alpha * ((g - tau_s) - outside), g - tau_s)
+            was = mask.copy()
+            want = want + passive_trend_torque(qd, outside, NOM, pc.kappa_c, pc.kappa_s, pc.v_eps, pc.trend_gain)
+        if gff:
+            want = want + g
+        want = clip_torque(want, MAXT)
+        assert _same_bits(law.torques(tuple(mask.tolist()), qd, g.tolist(), tau_s), want), k

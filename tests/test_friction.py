@@ -165,3 +165,40 @@ def test_passive_trend_gain_lowers_the_breakaway_but_never_moves_the_joint_alone
     # Whatever the gain, the term alone (e.g. sensor noise amplified) stays under static friction.
     noise = np.random.default_rng(0).normal(0.0, 0.5, 1000)
     assert np.max(np.abs(passive_trend_torque(np.zeros(1000), noise, p, gain=50.0))) <= level < static
+
+
+# ------------------------------------------------- the float path equals the vector formulas
+def _velocities(rng):
+    qd = rng.normal(0, 0.3, 5) * 10.0 ** rng.integers(-4, 1, 5)
+    qd[rng.random(5) < 0.2] = 0.0
+    qd[rng.random(5) < 0.1] = -0.0
+    if rng.random() < 0.1:
+        qd[rng.integers(5)] = np.nan
+    return qd
+
+
+@pytest.mark.parametrize("kappas,deadband", [((0.9, 0.9, 0.9), 0.0), ((0.5, 0.8, 0.3), 0.004), ((0.0, 0.0, 0.9), 0.0)])
+def test_passive_floats_equal_passive_torque_and_trend_bit_for_bit(kappas, deadband):
+    from mrr_hil.robot.friction import PassiveFloats, passive_trend_torque
+    kc, ks, kb = kappas
+    model = PassiveFloats(P, kc, ks, kb, 0.02, deadband, 5)
+    rng = np.random.default_rng(5)
+    for _ in range(400):
+        qd = _velocities(rng)
+        ext = rng.normal(0, 3, 5)
+        ext[rng.random(5) < 0.1] = -0.0
+        want = passive_torque(qd, P, kc, ks, kb, 0.02, deadband)
+        assert np.array(model.torque(qd)).tobytes() == want.tobytes()
+        want = passive_trend_torque(qd, ext, P, kc, ks, 0.02, 10.0)
+        assert np.array(model.trend(qd, ext.tolist(), 10.0)).tobytes() == want.tobytes()
+
+
+def test_np_maximum_minimum_floats_match_numpy():
+    from mrr_hil.robot.friction import np_maximum, np_minimum
+    vals = [-0.0, 0.0, 1.0, -1.0, np.nan, np.inf, -np.inf]
+    for a in vals:
+        for b in vals:
+            for n in (1, 5):
+                A, B = np.full(n, a), np.full(n, b)
+                assert np.full(n, np_maximum(a, b)).tobytes() == np.maximum(A, B).tobytes(), (a, b)
+                assert np.full(n, np_minimum(a, b)).tobytes() == np.minimum(A, B).tobytes(), (a, b)

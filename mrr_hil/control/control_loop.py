@@ -138,6 +138,9 @@ class _Streamed:
     def sample(self, t: float):
         return self.p, self.v, self.a
 
+    def sample_floats(self, t: float):
+        return self.p.tolist(), self.v.tolist(), self.a.tolist()
+
 
 @dataclass(frozen=True, slots=True)
 class After:
@@ -859,12 +862,16 @@ class ControlLoop:
         post-active joint's its held angle.  Before `_commands`, whenever a joint may be active."""
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
-        q, qd = self.q, self.qd
         masks = self._mode_masks(modes, safe)
-        active = masks.active
-        self.q_ref[:] = np.where(active, self.q_ref, q)
-        self.qd_ref[:] = np.where(active, self.qd_ref, qd)
-        self.qdd_ref[:] = np.where(active, self.qdd_ref, 0.0)
+        # Plain floats, written back once: five joints are cheaper in Python than in numpy's dispatch.
+        if masks.active_joints:
+            q_ref, qd_ref, qdd_ref = self.q_ref.tolist(), self.qd_ref.tolist(), self.qdd_ref.tolist()
+        else:
+            q_ref, qd_ref, qdd_ref = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        q, qd = self.q.tolist(), self.qd.tolist()
+        for j, a in enumerate(masks.active_flags):
+            if not a:
+                q_ref[j], qd_ref[j], qdd_ref[j] = q[j], qd[j], 0.0
         if masks.active_joints:
             sampled: dict[int, tuple] = {}
             for j in masks.active_joints:
@@ -875,12 +882,16 @@ class ControlLoop:
                 traj, col = tr
                 key = id(traj)
                 if key not in sampled:
-                    sampled[key] = traj.sample(t)
+                    sampled[key] = traj.sample_floats(t)
                 p, v, a = sampled[key]
-                self.q_ref[j], self.qd_ref[j], self.qdd_ref[j] = p[col], v[col], a[col]
-        if not safe:
+                q_ref[j], qd_ref[j], qdd_ref[j] = p[col], v[col], a[col]
+        if not safe and masks.post_active_joints:
+            q_hold = self.q_hold.tolist()
             for j in masks.post_active_joints:
-                self.q_ref[j] = self.q_hold[j]
+                q_ref[j] = q_hold[j]
+        self.q_ref[:] = q_ref
+        self.qd_ref[:] = qd_ref
+        self.qdd_ref[:] = qdd_ref
 
     def _commands(self) -> HardwareCommands:
         """This cycle's commands from the state and the references (`_update_references`): each mode's law
@@ -890,17 +901,18 @@ class ControlLoop:
         q, qd = self.q, self.qd
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
-        g = self.dyn.gravity(q)
+        g = self.dyn.gravity(q).tolist()
         tau = [0.0] * n
         masks = self._mode_masks(modes, safe)
+        # Each law returns plain floats (mrr_hil.control.mode_laws): cheaper than numpy on five joints.
         if masks.active_joints:
             tau = self.active_law.torques(masks.active_flags, q, qd, self.q_ref, self.qd_ref, self.qdd_ref,
-                                          g.tolist(), self.tau_meas, self.constraint_torque)
+                                          g, self.tau_meas, self.constraint_torque)
         hold = passive = tau
         if safe or masks.post_active_joints:
-            hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe).tolist()
+            hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
         if masks.passive_joints:
-            passive = self.passive_law.torques(masks.passive, qd, g, self.tau_meas).tolist()
+            passive = self.passive_law.torques(masks.passive_flags, qd, g, self.tau_meas)
         else:
             self.passive_law.idle()
         ctx = _CommandInputs(tau, hold, passive, q.tolist(), qd.tolist(),
@@ -968,7 +980,8 @@ class _ModeMasks:
     safe: bool
     active: np.ndarray                  # bool, read only
     passive: np.ndarray                 # bool, read only
-    active_flags: tuple[bool, ...]      # `active` as plain bools (the active law's per-joint loop)
+    active_flags: tuple[bool, ...]      # `active` as plain bools (the laws' per-joint loops)
+    passive_flags: tuple[bool, ...]     # `passive` as plain bools
     active_joints: tuple[int, ...]
     passive_joints: tuple[int, ...]
     post_active_joints: tuple[int, ...]
@@ -978,7 +991,8 @@ class _ModeMasks:
         active = np.array([m is HostMode.ACTIVE and not safe for m in modes])
         passive = np.array([m is HostMode.PASSIVE for m in modes])
         active.flags.writeable = passive.flags.writeable = False
-        return cls(list(modes), safe, active, passive, tuple(active.tolist()), tuple(j for j, a in enumerate(active) if a),
+        return cls(list(modes), safe, active, passive, tuple(active.tolist()), tuple(passive.tolist()),
+                   tuple(j for j, a in enumerate(active) if a),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.PASSIVE),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.POST_ACTIVE))
 

@@ -13,9 +13,9 @@ from typing import Sequence
 import numpy as np
 
 from mrr_hil.control.config import PassiveConfig
-from mrr_hil.control.control_laws import ActiveAdaptiveLaw, clip_torque, passive_law, post_active_law
+from mrr_hil.control.control_laws import ActiveAdaptiveLaw
 from mrr_hil.robot.dynamics import ArmDynamics
-from mrr_hil.robot.friction import FrictionParams, passive_trend_torque
+from mrr_hil.robot.friction import FrictionParams, PassiveFloats
 
 
 class ActiveLaw:
@@ -45,18 +45,29 @@ class ActiveLaw:
 
 class HoldLaw:
     """Post-active mode (eq. 33-34), and the safe stop's hold: a PD to the held angle, gravity fed forward
-    when configured, and always in a safe stop (a braked or tripped joint must not sag while it is held)."""
+    when configured, and always in a safe stop (a braked or tripped joint must not sag while it is held).
+
+    Joint by joint on plain floats (five joints are cheaper in Python than in numpy's dispatch): the
+    operations of control_laws.post_active_law in its order, so the same bits (tests/test_control_laws.py)."""
 
     def __init__(self, kp, kd, max_torque: np.ndarray, gravity_ff: bool):
         self.kp = np.asarray(kp, float)
         self.kd = np.asarray(kd, float)
         self.max_torque = max_torque
         self.gravity_ff = gravity_ff
+        n = len(max_torque)
+        self._c = list(zip(_per_joint(-self.kp, n), _per_joint(self.kd, n), _per_joint(max_torque, n)))
 
-    def torques(self, q: np.ndarray, qd: np.ndarray, q_hold: np.ndarray, gravity: np.ndarray,
-                safe: bool) -> np.ndarray:
-        return post_active_law(q, qd, q_hold, self.kp, self.kd, self.max_torque,
-                               gravity if self.gravity_ff or safe else None)
+    def torques(self, q: np.ndarray, qd: np.ndarray, q_hold: np.ndarray, gravity: list[float],
+                safe: bool) -> list[float]:
+        ff = self.gravity_ff or safe
+        out = []
+        for (neg_kp, kd, tmax), qj, vj, hj, gj in zip(self._c, q.tolist(), qd.tolist(), q_hold.tolist(), gravity):
+            t = neg_kp * (qj - hj) - kd * (vj - 0.0)
+            if ff:
+                t = t + gj
+            out.append(_clip(t, tmax))
+        return out
 
 
 class PassiveLaw:
@@ -65,7 +76,10 @@ class PassiveLaw:
     The trend reads the torque sensor: what pushes the link is g minus the transmitted torque.  Filtered
     (first order, `trend_filter_s`): times trend_gain, the sensor's noise alone would swing the drive by
     most of the friction level from one cycle to the next, and the grasp feels it.  The filter starts
-    afresh (at the present reading) for a joint that was not passive in the cycle before."""
+    afresh (at the present reading) for a joint that was not passive in the cycle before.
+
+    Joint by joint on plain floats (mrr_hil.robot.friction.PassiveFloats): the same bits as the
+    vector formulas, without numpy's per-call dispatch on 5-vectors."""
 
     def __init__(self, friction: FrictionParams, cfg: PassiveConfig, max_torque: np.ndarray, period: float):
         self.friction = friction
@@ -73,23 +87,34 @@ class PassiveLaw:
         self.max_torque = max_torque
         self._alpha = period / (cfg.trend_filter_s + period)
         n = len(max_torque)
-        self._outside = np.zeros(n)       # low-passed outside torque (g - tau_s) of the passive joints
-        self._was_passive = np.zeros(n, bool)
+        self._model = PassiveFloats(friction, cfg.kappa_c, cfg.kappa_s, cfg.kappa_b, cfg.v_eps, cfg.deadband, n)
+        self._tmax = _per_joint(max_torque, n)
+        self._outside = [0.0] * n         # low-passed outside torque (g - tau_s) of the passive joints
+        self._was_passive = [False] * n
 
     def idle(self) -> None:
         """No joint is passive this cycle: every filter starts afresh when one becomes passive."""
-        self._was_passive[:] = False
+        self._was_passive = [False] * len(self._was_passive)
 
-    def torques(self, mask: np.ndarray, qd: np.ndarray, gravity: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
+    def torques(self, mask: Sequence[bool], qd: np.ndarray, gravity: list[float], tau_s: np.ndarray) -> list[float]:
         pc = self.cfg
-        tau = passive_law(qd, self.friction, pc, self.max_torque)
+        tau = [_clip(t, tmax) for t, tmax in zip(self._model.torque(qd), self._tmax)]     # passive_law
         if pc.torque_trend:
-            outside = gravity - tau_s
-            self._outside = np.where(self._was_passive, self._outside + self._alpha * (outside - self._outside),
-                                     outside)
-            self._was_passive = mask.copy()
-            tau = tau + passive_trend_torque(qd, self._outside, self.friction, pc.kappa_c, pc.kappa_s, pc.v_eps,
-                                             pc.trend_gain)
+            alpha = self._alpha
+            self._outside = [prev + alpha * ((g - ts) - prev) if was else g - ts
+                             for prev, was, g, ts in zip(self._outside, self._was_passive, gravity, tau_s.tolist())]
+            self._was_passive = list(mask)
+            trend = self._model.trend(qd, self._outside, pc.trend_gain)
+            tau = [t + tr for t, tr in zip(tau, trend)]
         if pc.gravity_ff:
-            tau = tau + gravity
-        return clip_torque(tau, self.max_torque)
+            tau = [t + g for t, g in zip(tau, gravity)]
+        return [_clip(t, tmax) for t, tmax in zip(tau, self._tmax)]
+
+
+def _per_joint(x, n: int) -> list[float]:
+    return np.broadcast_to(np.asarray(x, float), (n,)).tolist()
+
+
+def _clip(t: float, tmax: float) -> float:
+    """control_laws.clip_torque for one joint (tmax > 0; NaN passes, as through np.minimum/np.maximum)."""
+    return -tmax if t < -tmax else tmax if t > tmax else t

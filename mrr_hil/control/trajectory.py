@@ -46,14 +46,22 @@ class Quintic:
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q, qdot, qddot) at loop time t; holds q1 after the end, q(t0) before."""
+        p, v, a = self.sample_floats(t)
+        return np.array(p), np.array(v), np.array(a)
+
+    def sample_floats(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        """`sample` as lists of plain floats (the control loop's path: a few joints are cheaper in Python
+        than in numpy's per-call dispatch; the same operations in the same order, so the same bits)."""
         tau = min(max(t - self.t0, 0.0), self.duration)
+        n = len(self.q1)
         if t - self.t0 >= self.duration:
-            z = np.zeros_like(self.q1)
-            return self.q1.copy(), z, z.copy()
-        c = self.coeffs
-        p = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))))
-        v = c[1] + tau * (2 * c[2] + tau * (3 * c[3] + tau * (4 * c[4] + tau * 5 * c[5])))
-        a = 2 * c[2] + tau * (6 * c[3] + tau * (12 * c[4] + tau * 20 * c[5]))
+            return self.q1.tolist(), [0.0] * n, [0.0] * n
+        c0, c1, c2, c3, c4, c5 = self.coeffs.tolist()
+        t5 = tau * 5
+        t20 = tau * 20
+        p = [c0[j] + tau * (c1[j] + tau * (c2[j] + tau * (c3[j] + tau * (c4[j] + tau * c5[j])))) for j in range(n)]
+        v = [c1[j] + tau * (2 * c2[j] + tau * (3 * c3[j] + tau * (4 * c4[j] + t5 * c5[j]))) for j in range(n)]
+        a = [2 * c2[j] + tau * (6 * c3[j] + tau * (12 * c4[j] + t20 * c5[j])) for j in range(n)]
         return p, v, a
 
     def peaks(self, samples: int = 201) -> tuple[np.ndarray, np.ndarray]:

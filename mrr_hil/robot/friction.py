@@ -14,6 +14,7 @@ a joint at rest produces no chattering feed-forward: with 19-bit encoders at
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,6 +102,46 @@ def passive_trend_torque(qd, external, p: FrictionParams, kappa_c=0.8, kappa_s=0
     at_rest = 1.0 - np.abs(np.tanh(qd / v_eps))
     # np.minimum/np.maximum: the same values as np.clip, without its dispatch (~3 us on 5-vectors)
     return np.minimum(np.maximum(gain * np.asarray(external, float), -level), level) * at_rest
+
+
+# ------------------------------------------------------------ plain floats (the control loop's path)
+def np_maximum(a: float, b: float) -> float:
+    """np.maximum for two floats, bit for bit: NaN propagates, a tie (+0.0 vs -0.0) gives b."""
+    return a if a != a or a > b else b
+
+
+def np_minimum(a: float, b: float) -> float:
+    """np.minimum for two floats, bit for bit: NaN propagates, a tie gives b."""
+    return a if a != a or a < b else b
+
+
+class PassiveFloats:
+    """`passive_torque` and `passive_trend_torque` for fixed parameters, joint by joint on plain floats:
+    for five joints several times cheaper than numpy's per-call dispatch on 5-vectors, and the same
+    bits (the same operations in the same order; tests/test_friction.py checks it).  The tanh of the
+    smooth sign stays in numpy (numpy's SIMD tanh and math.tanh differ in the last digit)."""
+
+    def __init__(self, p: FrictionParams, kappa_c: float, kappa_s: float, kappa_b: float, v_eps: float,
+                 deadband: float, n: int):
+        def per_joint(x):
+            return np.broadcast_to(np.asarray(x, float), (n,)).tolist()
+
+        self.v_eps, self.deadband = v_eps, deadband
+        self._c = list(zip(per_joint(kappa_c * p.f_c), per_joint(kappa_s * p.f_s),
+                           per_joint(-np.asarray(p.f_tau, float)), per_joint(kappa_b * p.viscous)))
+        self._level = per_joint(kappa_c * p.f_c + kappa_s * p.f_s)
+
+    def torque(self, qd: np.ndarray) -> list[float]:
+        """passive_torque(qd, p, kappa_c, kappa_s, kappa_b, v_eps, deadband)."""
+        s = smooth_sign(qd, self.v_eps, self.deadband).tolist()
+        return [(kc_fc + f_m * math.exp(neg_ftau * (v * v))) * sj + kb_b * v      # f_tau >= 0: no overflow
+                for (kc_fc, f_m, neg_ftau, kb_b), v, sj in zip(self._c, qd.tolist(), s)]
+
+    def trend(self, qd: np.ndarray, external: list[float], gain: float) -> list[float]:
+        """passive_trend_torque(qd, external, p, kappa_c, kappa_s, v_eps, gain)."""
+        at_rest = np.tanh(qd / self.v_eps).tolist()
+        return [np_minimum(np_maximum(gain * x, -lvl), lvl) * (1.0 - abs(t))
+                for x, lvl, t in zip(external, self._level, at_rest)]
 
 
 # ------------------------------------------------------------ identification
