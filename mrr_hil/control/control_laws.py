@@ -176,7 +176,7 @@ class ActiveAdaptiveLaw:
                 edot[j] = edj = qdl[j] - qd_d[j]
                 u[j] = qd_d[j] - lam * ej                        # eq. 35 (corrected)
                 udot[j] = qdd_d[j] - lam * edj
-        Mu = (M @ np.array(udot)).tolist()
+        Mu = M.dot(np.array(udot)).tolist()      # = M @ udot bit for bit (the same gemv), ~2 us cheaper
         cu = coriolis_times(u)
         up = self.u_p.tolist()
         use_sensor = self.gains.use_torque_sensor and tau_s is not None

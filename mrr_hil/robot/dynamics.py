@@ -80,7 +80,7 @@ class ArmDynamics:
 
     def gravity(self, q) -> np.ndarray:
         self._set_q(q)
-        return self._rne(np.zeros(self.n))
+        return self._rne(self._zero)
 
     def coriolis(self, q, qd) -> np.ndarray:
         """C(q, qdot) qdot."""
