@@ -681,6 +681,9 @@ class ControlLoop:
     # ----------------------------------------------------------- state
     def _ingest(self, state: HardwareState) -> None:
         jumped = None
+        # Plain floats, written back once: numpy's per-element get/set costs more than the work here.
+        q, qd, tau_meas = self.q.tolist(), self.qd.tolist(), self.tau_meas.tolist()
+        fresh = False
         for i, r in enumerate(state.joints):
             st = r.status
             if st is not self._status[i]:     # a new heartbeat, or a MODE_ACK (it replaces the status)
@@ -691,17 +694,18 @@ class ControlLoop:
             fb = r.feedback
             if fb is not None and (not self._have_fb[i] or fb.seq != self._seq[i]):
                 if self._have_fb[i]:
-                    dq = fb.position - self.q[i]
+                    dq = fb.position - q[i]
                     if abs(dq) > self._jump_limit[i] * (self._age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
-                        jumped = (jumped or []) + [(i, dq, float(self.q[i]))]
+                        jumped = (jumped or []) + [(i, dq, q[i])]
                 self._seq[i] = fb.seq
                 self._have_fb[i] = True
                 self._age[i] = 0
-                self.q[i] = fb.position
-                self.qd[i] = fb.velocity
-                self.tau_meas[i] = fb.torque
+                q[i], qd[i], tau_meas[i] = fb.position, fb.velocity, fb.torque
+                fresh = True
             else:
                 self._age[i] += 1
+        if fresh:
+            self.q[:], self.qd[:], self.tau_meas[:] = q, qd, tau_meas
         self._base_status = state.base_status
         b = state.base
         if b is not None and (not self._have_base or b.seq != self._base_seq):
