@@ -138,6 +138,9 @@ class _Streamed:
     def sample(self, t: float):
         return self.p, self.v, self.a
 
+    def sample_floats(self, t: float):
+        return self.p.tolist(), self.v.tolist(), self.a.tolist()
+
 
 @dataclass(frozen=True, slots=True)
 class After:
@@ -678,6 +681,9 @@ class ControlLoop:
     # ----------------------------------------------------------- state
     def _ingest(self, state: HardwareState) -> None:
         jumped = None
+        # Plain floats, written back once: numpy's per-element get/set costs more than the work here.
+        q, qd, tau_meas = self.q.tolist(), self.qd.tolist(), self.tau_meas.tolist()
+        fresh = False
         for i, r in enumerate(state.joints):
             st = r.status
             if st is not self._status[i]:     # a new heartbeat, or a MODE_ACK (it replaces the status)
@@ -688,17 +694,18 @@ class ControlLoop:
             fb = r.feedback
             if fb is not None and (not self._have_fb[i] or fb.seq != self._seq[i]):
                 if self._have_fb[i]:
-                    dq = fb.position - self.q[i]
+                    dq = fb.position - q[i]
                     if abs(dq) > self._jump_limit[i] * (self._age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
-                        jumped = (jumped or []) + [(i, dq, float(self.q[i]))]
+                        jumped = (jumped or []) + [(i, dq, q[i])]
                 self._seq[i] = fb.seq
                 self._have_fb[i] = True
                 self._age[i] = 0
-                self.q[i] = fb.position
-                self.qd[i] = fb.velocity
-                self.tau_meas[i] = fb.torque
+                q[i], qd[i], tau_meas[i] = fb.position, fb.velocity, fb.torque
+                fresh = True
             else:
                 self._age[i] += 1
+        if fresh:
+            self.q[:], self.qd[:], self.tau_meas[:] = q, qd, tau_meas
         self._base_status = state.base_status
         b = state.base
         if b is not None and (not self._have_base or b.seq != self._base_seq):
@@ -859,12 +866,16 @@ class ControlLoop:
         post-active joint's its held angle.  Before `_commands`, whenever a joint may be active."""
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
-        q, qd = self.q, self.qd
         masks = self._mode_masks(modes, safe)
-        active = masks.active
-        self.q_ref[:] = np.where(active, self.q_ref, q)
-        self.qd_ref[:] = np.where(active, self.qd_ref, qd)
-        self.qdd_ref[:] = np.where(active, self.qdd_ref, 0.0)
+        # Plain floats, written back once: five joints are cheaper in Python than in numpy's dispatch.
+        if masks.active_joints:
+            q_ref, qd_ref, qdd_ref = self.q_ref.tolist(), self.qd_ref.tolist(), self.qdd_ref.tolist()
+        else:
+            q_ref, qd_ref, qdd_ref = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        q, qd = self.q.tolist(), self.qd.tolist()
+        for j, a in enumerate(masks.active_flags):
+            if not a:
+                q_ref[j], qd_ref[j], qdd_ref[j] = q[j], qd[j], 0.0
         if masks.active_joints:
             sampled: dict[int, tuple] = {}
             for j in masks.active_joints:
@@ -875,12 +886,16 @@ class ControlLoop:
                 traj, col = tr
                 key = id(traj)
                 if key not in sampled:
-                    sampled[key] = traj.sample(t)
+                    sampled[key] = traj.sample_floats(t)
                 p, v, a = sampled[key]
-                self.q_ref[j], self.qd_ref[j], self.qdd_ref[j] = p[col], v[col], a[col]
-        if not safe:
+                q_ref[j], qd_ref[j], qdd_ref[j] = p[col], v[col], a[col]
+        if not safe and masks.post_active_joints:
+            q_hold = self.q_hold.tolist()
             for j in masks.post_active_joints:
-                self.q_ref[j] = self.q_hold[j]
+                q_ref[j] = q_hold[j]
+        self.q_ref[:] = q_ref
+        self.qd_ref[:] = qd_ref
+        self.qdd_ref[:] = qdd_ref
 
     def _commands(self) -> HardwareCommands:
         """This cycle's commands from the state and the references (`_update_references`): each mode's law
@@ -890,20 +905,21 @@ class ControlLoop:
         q, qd = self.q, self.qd
         modes = self.modes.modes
         safe = self.safe_stop_reason is not None
-        g = self.dyn.gravity(q)
-        tau = np.zeros(n)
+        g = self.dyn.gravity(q).tolist()
+        tau = [0.0] * n
         masks = self._mode_masks(modes, safe)
+        # Each law returns plain floats (mrr_hil.control.mode_laws): cheaper than numpy on five joints.
         if masks.active_joints:
-            tau = self.active_law.torques(masks.active, q, qd, self.q_ref, self.qd_ref, self.qdd_ref, g,
-                                          self.tau_meas, self.constraint_torque)
+            tau = self.active_law.torques(masks.active_flags, q, qd, self.q_ref, self.qd_ref, self.qdd_ref,
+                                          g, self.tau_meas, self.constraint_torque)
         hold = passive = tau
         if safe or masks.post_active_joints:
             hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
         if masks.passive_joints:
-            passive = self.passive_law.torques(masks.passive, qd, g, self.tau_meas)
+            passive = self.passive_law.torques(masks.passive_flags, qd, g, self.tau_meas)
         else:
             self.passive_law.idle()
-        ctx = _CommandInputs(tau.tolist(), hold.tolist(), passive.tolist(), q.tolist(), qd.tolist(),
+        ctx = _CommandInputs(tau, hold, passive, q.tolist(), qd.tolist(),
                              self.q_ref.tolist(), self.qd_ref.tolist(), self._q_safe.tolist(), self.q_hold.tolist(),
                              self.cfg.post_active.brake, safe)
         cmds: list[JointCommand] = []
@@ -968,6 +984,8 @@ class _ModeMasks:
     safe: bool
     active: np.ndarray                  # bool, read only
     passive: np.ndarray                 # bool, read only
+    active_flags: tuple[bool, ...]      # `active` as plain bools (the laws' per-joint loops)
+    passive_flags: tuple[bool, ...]     # `passive` as plain bools
     active_joints: tuple[int, ...]
     passive_joints: tuple[int, ...]
     post_active_joints: tuple[int, ...]
@@ -977,7 +995,8 @@ class _ModeMasks:
         active = np.array([m is HostMode.ACTIVE and not safe for m in modes])
         passive = np.array([m is HostMode.PASSIVE for m in modes])
         active.flags.writeable = passive.flags.writeable = False
-        return cls(list(modes), safe, active, passive, tuple(j for j, a in enumerate(active) if a),
+        return cls(list(modes), safe, active, passive, tuple(active.tolist()), tuple(passive.tolist()),
+                   tuple(j for j, a in enumerate(active) if a),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.PASSIVE),
                    tuple(j for j, m in enumerate(modes) if m is HostMode.POST_ACTIVE))
 
