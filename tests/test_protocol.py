@@ -211,3 +211,16 @@ def test_generated_encoders_and_decoders_are_the_general_ones(name, layout, data
     if isinstance(got, dict):
         assert [math.copysign(1.0, got[k]) for k in got] == [math.copysign(1.0, expected[k]) for k in got]
     assert _outcome(layout.decode_fast, raw + b"\0") == "FrameError"      # the length checked too
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_codec_frame_is_make_message_with_its_defaults(fd):
+    """frames.codec_frame repeats make_message's slot settings for speed: the two must not drift."""
+    from firmware_interface.frames import codec_frame, make_message
+    data = bytes(range(8))
+    fast, general = codec_frame(0x123, data, fd), make_message(0x123, data, is_fd=fd, bitrate_switch=fd)
+    slots = [s for cls in type(general).__mro__ for s in getattr(cls, "__slots__", ())]
+    assert slots
+    for s in slots:
+        assert getattr(fast, s) == getattr(general, s), s
+    assert fast.equals(general, timestamp_delta=None)
