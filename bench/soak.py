@@ -17,7 +17,8 @@ the running service, as WAL allows).
 resident memory grows by less than --max-rss-growth-mb over the rest (its least-squares slope per
 opening is printed too), and the open files and threads do not grow: the least count over the later
 half is not above the least over the earlier half (a leak raises the floor; a file that happens to be
-open at a sample, such as a recording being written, does not).
+open at a sample does not).  Each sample waits until the ended task's files are closed (its MCAP file
+is built after the task ends); one still open 15 s later is a failure of its own.
 """
 from __future__ import annotations
 
@@ -43,6 +44,29 @@ def process_usage(pid: int) -> dict[str, float]:
     return {"rss_mb": round(int(status["VmRSS"].split()[0]) / 1024, 1),
             "open_files": len(list(Path(f"/proc/{pid}/fd").iterdir())),
             "threads": int(status["Threads"])}
+
+
+def open_under(pid: int, folder: Path) -> list[str]:
+    """The files under `folder` the process has open (from /proc/<pid>/fd)."""
+    prefix, found = str(folder.resolve()) + "/", []
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = fd.readlink()
+        except OSError:           # closed between listing and reading
+            continue
+        if str(target).startswith(prefix):
+            found.append(str(target))
+    return found
+
+
+def settled_usage(pid: int, tasks_dir: Path, timeout: float = 15.0) -> dict[str, float]:
+    """process_usage once the ended task's files are closed: its MCAP file is built on a thread of its
+    own after the task's state turns terminal (mrr_hil/recording/mcap_recording.py), so a sample taken
+    at once can count it.  A file still open after `timeout` is reported (`task_files_open`), a leak."""
+    deadline = time.monotonic() + timeout
+    while (still := open_under(pid, tasks_dir)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return {**process_usage(pid), "task_files_open": len(still)}
 
 
 def check_records(client, url: str, data_dir: Path, ids: list[str]) -> dict:
@@ -117,7 +141,7 @@ def soak(n: int, body: dict, warmup: int, verbose: bool = True) -> dict:
                         break
                     _wait_healthy(c, svc.url)
                 row = one_opening(c, svc.url, body=body)
-                use = process_usage(svc.proc.pid)
+                use = settled_usage(svc.proc.pid, data / "tasks")
                 out["openings"].append(row)
                 out["usage"].append(use)
                 if verbose:
@@ -155,6 +179,9 @@ def verdict(r: dict, max_rss_growth_mb: float) -> list[str]:
             bad.append(f"threads grew by {f['threads_growth']} after opening {f['after_opening']}: {f['threads']}")
         if f["rss_growth_mb"] > max_rss_growth_mb:
             bad.append(f"resident memory grew {f['rss_growth_mb']} MB after opening {f['after_opening']}")
+    stuck = [i + 1 for i, u in enumerate(r.get("usage", [])) if u.get("task_files_open")]
+    if stuck:
+        bad.append(f"a task's files were still open 15 s after it ended (after openings {stuck})")
     bad += (r.get("records") or {}).get("problems", [])
     return bad
 

@@ -16,8 +16,9 @@ pytestmark = pytest.mark.timeout(600)
 
 def test_three_short_openings_in_one_service_leave_nothing_behind():
     r = soak.soak(3, {"target_angle_deg": 15.0}, warmup=1, verbose=False)
-    # Two samples after the warm-up cannot tell a file open at one of them (a recording or log being
-    # written) from a leak: one file is allowed here; the 50-opening bench judges the floor.
+    # Each sample waits for the ended task's files (its MCAP file is built after it ends); two samples
+    # after the warm-up still cannot tell a socket closing at one of them from a leak: one file is
+    # allowed here, the 50-opening bench judges the floor.
     bad = [b for b in soak.verdict(r, max_rss_growth_mb=50.0) if not b.startswith("open files grew by 1 ")]
     assert bad == []
     assert r["succeeded"] == 3
@@ -25,6 +26,7 @@ def test_three_short_openings_in_one_service_leave_nothing_behind():
     assert rec["tasks_listed"] == 3 and rec["can_frames"] > 3 * 10_000 and rec["telemetry_lines"] > 0
     assert rec["sqlite"] == ["records.sqlite3: ok"]
     assert r["flat"]["open_files_growth"] <= 1 and r["flat"]["threads_growth"] <= 0
+    assert all(u["task_files_open"] == 0 for u in r["usage"])
 
 
 def test_the_verdict_sees_a_leak():
@@ -36,3 +38,20 @@ def test_the_verdict_sees_a_leak():
     usage = [{"rss_mb": 100.0, "open_files": 14 if i == 2 else 13, "threads": 6} for i in range(6)]
     r = {**r, "usage": usage, "flat": soak.flatness(usage, 1)}
     assert soak.verdict(r, max_rss_growth_mb=20.0) == []
+    # a task's file never closed is named, whatever the counts say
+    usage = [{**u, "task_files_open": 1 if i == 3 else 0} for i, u in enumerate(usage)]
+    r = {**r, "usage": usage}
+    assert soak.verdict(r, max_rss_growth_mb=20.0) == [
+        "a task's files were still open 15 s after it ended (after openings [4])"]
+
+
+def test_a_settled_sample_waits_for_the_files_under_the_folder_and_names_one_left_open(tmp_path):
+    import os
+    f = open(tmp_path / "recording.mcap.part", "wb")
+    try:
+        assert soak.open_under(os.getpid(), tmp_path) == [str((tmp_path / "recording.mcap.part").resolve())]
+        u = soak.settled_usage(os.getpid(), tmp_path, timeout=0.3)
+        assert u["task_files_open"] == 1 and u["open_files"] >= 1
+    finally:
+        f.close()
+    assert soak.settled_usage(os.getpid(), tmp_path, timeout=0.3)["task_files_open"] == 0
