@@ -15,7 +15,9 @@ pytestmark = pytest.mark.timeout(600)
 
 
 def test_three_short_openings_in_one_service_leave_nothing_behind():
-    r = soak.soak(3, {"target_angle_deg": 15.0}, warmup=1, verbose=False)
+    # the `shortest` planner: no turns in place before the pull (half the simulated time of the
+    # default `arc`); what is watched here is the service's files, threads and memory, not the path
+    r = soak.soak(3, {"target_angle_deg": 15.0, "planner": "shortest"}, warmup=1, verbose=False)
     # Each sample waits for the ended task's files (its MCAP file is built after it ends); two samples
     # after the warm-up still cannot tell a socket closing at one of them from a leak: one file is
     # allowed here, the 50-opening bench judges the floor.

@@ -1,14 +1,17 @@
 """A short lockstep opening over vcan: the host here, the emulated robot in its own process.
 
 The whole sequence (approach, grasp, estimate, set J2, plan, align, pull) runs
-at 250 Hz (below): about 5,600 SYNC cycles of some 14 frames each. In the
-TCG guest that is the slowest test of the suite (minutes), so it has its own
-time limit and prints each phase with the wall time it was reached. The base
-turns at its full yaw rate: the alignment's turns in place are most of the
-loop time, and what is tested here is the bus, not the forces.  For the same
-reason the loop runs at 250 Hz (half the cycles of the default 500 Hz, the same
-frames per cycle), J1's damping gain k_r lowered from 60 to 50 so that the
-discrete-time check (k_r dt / armature < 1) holds at the longer period.
+at 250 Hz (below), with the `shortest` planner: about 2,900 SYNC cycles of some
+14 frames each. In the TCG guest that is the slowest test of the suite
+(minutes), so it has its own time limit and prints each phase with the wall
+time it was reached. What is tested here is the bus, not the forces or the
+path: the default `arc` planner first turns the base in place to square the arm
+to the leaf (10 of its 22 simulated seconds, at the base's full yaw rate), the
+`shortest` one aligns in 0.4 s, so the opening simulates 11.6 s instead of 22.
+For the same reason the loop runs at 250 Hz (half the cycles of the default
+500 Hz, the same frames per cycle), J1's damping gain k_r lowered from 60 to 50
+so that the discrete-time check (k_r dt / armature < 1) holds at the longer
+period.
 """
 import asyncio
 import sys
@@ -54,7 +57,7 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
         system.start()
         result = asyncio.run(open_door(system, OpenDoorRequest(
             target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob),
-            max_yaw_rate=load_robot().base.max_yaw_rate), progress))
+            max_yaw_rate=load_robot().base.max_yaw_rate, planner="shortest"), progress))
         assert result.success, result.message
         assert result.final_door_angle_deg == pytest.approx(TARGET_DEG, abs=2.0)
         assert result.estimate["radius_m"] == pytest.approx(0.80, abs=0.02)
