@@ -30,9 +30,12 @@ def _without_wall_times(d: dict) -> dict:
 def test_two_lockstep_openings_give_the_same_json_to_the_last_digit(tmp_path):
     # Separate processes: nothing carried over between the runs but the scenario and the seed.
     # The second one also writes its MCAP recording: recording must not change the run.
-    a = _open_door_json("--target-angle", "20", "--seed", "7")
+    # The shortest planner: every phase of the default (approach to hold), without the default arc
+    # planner's turns in place (half the simulated time); the task's side runs the same way in both.
+    short = ("--target-angle", "20", "--planner", "shortest")
+    a = _open_door_json(*short, "--seed", "7")
     mcap = tmp_path / "run.mcap"
-    b = _open_door_json("--target-angle", "20", "--seed", "7", "--mcap", str(mcap))
+    b = _open_door_json(*short, "--seed", "7", "--mcap", str(mcap))
     assert b.pop("mcap") == str(mcap)
     assert a["success"], a["message"]
     assert [p["name"] for p in a["phases"]][-3:] == ["align", "pull", "hold"]
@@ -40,6 +43,11 @@ def test_two_lockstep_openings_give_the_same_json_to_the_last_digit(tmp_path):
     # figures moved from run to run (e.g. 1.27 vs 1.45 N radial peak at 20 mm hinge error).
     assert a["grasp_force_n"]["radial_peak"] > 0 and a["estimate"]["radius_m"] > 0
     assert _without_wall_times(a) == _without_wall_times(b)
+    # ... and the seed is what carries over: another one (other sensor noise) gives other figures.
+    c = _open_door_json(*short, "--seed", "8")
+    assert c["success"], c["message"]
+    assert c["estimate"]["radius_m"] != a["estimate"]["radius_m"]
+    assert c["grasp_force_n"]["radial_peak"] != a["grasp_force_n"]["radial_peak"]
 
     # `open-door --mcap`: the recording reads back with every channel (tests/mcap_checks.py).
     from mcap_checks import check_task_recording
