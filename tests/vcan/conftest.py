@@ -75,7 +75,8 @@ class _Timing:
               f"{len(self.tests)} tests {in_tests:.1f} s (set-up + call + teardown); between tests {gaps:.1f} s; "
               f"session {now - self.t_configure:.1f} s")
         if ZYGOTE is not None:
-            write(f"[vcan timing] sim zygote: imports done {ZYGOTE.ready_s:.1f} s after collection"
+            write(f"[vcan timing] sim zygote: imports done {ZYGOTE.ready_s:.1f} s after its start "
+                  f"({'at configure' if ZYGOTE.t0 < (TIMING.t_collected or 0.0) else 'after collection'})"
                   if ZYGOTE.ready_s is not None else "[vcan timing] sim zygote: never ready (plain processes)")
         if self.sim_starts:
             write("[vcan timing] mrr-hil sim start-ups (process start to every node's boot heartbeat): "
@@ -83,6 +84,14 @@ class _Timing:
 
 
 TIMING = _Timing()
+
+
+def pytest_configure(config):
+    # The whole suite in its guest (run_suite sets MRR_HIL_REQUIRE_VCAN): its opening needs a robot, so
+    # the zygote imports on the guest's other CPU while this process collects (both import the same
+    # stack; one after the other they cost the guest ~35 s more).
+    if os.environ.get("MRR_HIL_REQUIRE_VCAN") == "1" and not _vcan_problem(VCAN_CHANNEL):
+        _start_zygote()
 
 
 def pytest_collection_finish(session):
