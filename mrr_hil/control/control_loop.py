@@ -165,6 +165,15 @@ class ResetFaults:
 
 
 @dataclass(frozen=True, slots=True)
+class SetFriction:
+    """Replace the eq. 2 parameters the laws compensate (the active law's nominal model, the passive
+    feed-forward) and rebuild those two laws; `info` says where the parameters come from."""
+
+    params: FrictionParams
+    info: Mapping[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
 class SafeStop:
     reason: str
 
@@ -228,15 +237,15 @@ class ControlLoop:
         self.period = lc.period
         self.dyn = dynamics or ArmDynamics(self.robot)
         self.friction = FrictionParams.from_robot(self.robot)
+        # The parameters in force and where they come from, as one reference (read by other threads).
+        self._friction_state: tuple[FrictionParams, Mapping[str, Any]] = (self.friction, {"source": "model"})
         self.max_torque = self.robot.array("max_torque") * self.cfg.torque_limit_scale
         self.vmax = self.robot.array("max_velocity") * self.cfg.trajectory.velocity_scale
         self.amax = np.asarray(self.cfg.trajectory.max_acceleration, float)
         # One law per driven mode (mrr_hil.control.mode_laws), each with its own state
-        self.active_law = ActiveLaw(ActiveAdaptiveLaw(self.friction, self.cfg.active, self.max_torque,
-                                                      self.robot.array("gear_ratio")), self.dyn, self.period)
+        self.active_law, self.passive_law = self._friction_laws(self.friction)
         self.hold_law = HoldLaw(self.cfg.post_active.kp, self.cfg.post_active.kd, self.max_torque,
                                 self.cfg.post_active.gravity_ff)
-        self.passive_law = PassiveLaw(self.friction, self.cfg.passive, self.max_torque, self.period)
         self.modes = JointModeManager(n, max(1, math.ceil(lc.mode_ack_timeout_s / self.period)))
         self.pacer = make_pacer(lc.pacing, self.period, lc.spin_us)
         self.stats = CycleStats(lc.stats_window, lc.rate_hz)
@@ -374,6 +383,15 @@ class ControlLoop:
 
     def safe_stop(self, reason: str) -> concurrent.futures.Future:
         return self.submit(SafeStop(reason))
+
+    def set_friction(self, params: FrictionParams, info: Mapping[str, Any]) -> concurrent.futures.Future:
+        """Compensate `params` (eq. 2, every joint) from the next cycle on; refused (ValueError) while a
+        joint is passive or with parameters that are not finite and >= 0.  Resolved with `info`."""
+        return self.submit(SetFriction(params, dict(info)))
+
+    def friction_in_force(self) -> tuple[FrictionParams, Mapping[str, Any]]:
+        """The eq. 2 parameters the laws use now, and where they come from ({"source": "model"} at first)."""
+        return self._friction_state
 
     def clear_safe_stop(self) -> concurrent.futures.Future:
         return self.submit(ClearSafeStop())
@@ -645,6 +663,30 @@ class ControlLoop:
             self.q_hold[j] = self.q[j]
             self._traj[j] = None
         return None
+
+    async def _on_set_friction(self, req: "SetFriction", fut, cycle: int, t: float):
+        p = req.params
+        for name in ("viscous", "f_c", "f_s", "f_tau"):
+            v = np.asarray(getattr(p, name), float)
+            if v.shape != (self.n,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+                raise ValueError(f"friction {name} must be {self.n} finite values >= 0, got {v.tolist()}")
+        passive = [f"J{j + 1}" for j, m in enumerate(self.modes.modes) if m is HostMode.PASSIVE]
+        if passive:
+            # A passive joint is moved by the door: its feed-forward must not jump under it.
+            raise ValueError(f"friction parameters change only while no joint is passive ({', '.join(passive)} is)")
+        # Fresh laws: the active law's adaptation starts again from the new nominal model, the
+        # passive law's trend filter from the next reading.
+        self.active_law, self.passive_law = self._friction_laws(p)
+        self.friction = p
+        self._friction_state = (p, req.info)
+        self._fest = None
+        return req.info
+
+    def _friction_laws(self, friction: FrictionParams) -> tuple[ActiveLaw, PassiveLaw]:
+        """The two laws that compensate friction, built on `friction`."""
+        return (ActiveLaw(ActiveAdaptiveLaw(friction, self.cfg.active, self.max_torque,
+                                            self.robot.array("gear_ratio")), self.dyn, self.period),
+                PassiveLaw(friction, self.cfg.passive, self.max_torque, self.period))
 
     def _hardware_call(self, name: str, what: str):
         fn = getattr(self.hw, name, None)
@@ -972,7 +1014,7 @@ _HANDLERS: dict[type, Callable] = {
     RunController: ControlLoop._on_run_controller, After: ControlLoop._on_after,
     CancelController: ControlLoop._on_cancel_controller, Gripper: ControlLoop._on_gripper,
     ResetFaults: ControlLoop._on_reset_faults, SafeStop: ControlLoop._on_safe_stop,
-    ClearSafeStop: ControlLoop._on_clear_safe_stop,
+    ClearSafeStop: ControlLoop._on_clear_safe_stop, SetFriction: ControlLoop._on_set_friction,
 }
 
 
