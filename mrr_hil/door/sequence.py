@@ -2,6 +2,8 @@
 
 Phases (each with a timeout in loop time, i.e. simulated time in lockstep):
   prepare   every module alive and fault-free; joints enabled, holding
+  identify-friction  (only with `identify_friction`) J1, J4, J5 swept one at a time, the knob not
+            yet grasped, eq. 2 fitted and put in force (mrr_hil.control.friction_identification)
   approach  locate the knob (vision), drive the base so the opening
             configuration reaches it, move the arm in active mode (IK)
   grasp     close the gripper on the knob and turn it (unlatches the door)
@@ -35,6 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from firmware_interface.types import GripperAction
 from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
 from mrr_hil.door.estimation import DoorEstimate, fit_door
+from mrr_hil.control.friction_identification import (FrictionIdentification, FrictionIdentificationError,
+                                                     FrictionSweepConfig, identify_friction)
 from mrr_hil.control.joint_modes import HostMode
 from mrr_hil.robot.kinematics import ArmKinematics, IKError
 from mrr_hil.door.opening_controllers import (
@@ -81,6 +85,10 @@ class OpenDoorRequest(BaseModel):
         None, description="the knob's grasp point in the robot frame O (m), from a vision system; "
                           "default: the simulator's vision")
     timeout_scale: float = Field(1.0, ge=0.2, le=20.0, description="multiplies every phase timeout")
+    identify_friction: bool = Field(
+        False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
+                           "and compensate that in the passive joints (~30 s of robot time; the result is kept as "
+                           "POST /tasks/identify-friction's is)")
 
 
 @dataclass
@@ -112,6 +120,7 @@ class OpenDoorResult:
     plan: dict
     phases: list[PhaseRecord]
     message: str = ""
+    friction: dict | None = None       # the identification made first (identify_friction), its account
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -126,9 +135,10 @@ class SequenceError(Exception):
         self.reason = reason
 
 
-PHASES = ("prepare", "approach", "grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
-_WEIGHT = {"prepare": 0.02, "approach": 0.10, "grasp": 0.05, "estimate": 0.10, "set-j2": 0.03,
-           "plan": 0.02, "align": 0.10, "pull": 0.55, "hold": 0.03}
+PHASES = ("prepare", "identify-friction", "approach", "grasp", "estimate", "set-j2", "plan", "align", "pull", "hold")
+_WEIGHT = {"prepare": 0.02, "identify-friction": 0.0, "approach": 0.10, "grasp": 0.05, "estimate": 0.10,
+           "set-j2": 0.03, "plan": 0.02, "align": 0.10, "pull": 0.55, "hold": 0.03}
+IDENTIFY_WEIGHT = 0.3           # of the progress, when the task identifies the friction first (the rest scaled)
 #: How long past their reference's end (s) the alignment and the pull may take to reach its end pose.
 ALIGN_OVERTIME_S = 10.0
 PULL_OVERTIME_S = 15.0
@@ -157,6 +167,11 @@ class OpenDoor:
         self.door_angle: float | None = None
         self.plan_info: dict[str, Any] = {}
         self._pull: Pull | None = None
+        self.friction: FrictionIdentification | None = None
+        self._weight = dict(_WEIGHT)
+        if request.identify_friction:
+            self._weight = {k: (IDENTIFY_WEIGHT if k == "identify-friction" else w * (1 - IDENTIFY_WEIGHT))
+                            for k, w in _WEIGHT.items()}
         b = self.robot.base
         self.limits = BaseLimits(min(b.max_speed, request.max_speed or PULL_SPEED), b.max_accel / 2,
                                  min(b.max_yaw_rate, request.max_yaw_rate or PULL_YAW_RATE), b.max_yaw_accel / 2)
@@ -201,8 +216,9 @@ class OpenDoor:
         self.system.phase = name
 
     def _report(self, within: float, message: str = "") -> None:
-        done = sum(_WEIGHT[p] for p in PHASES[:PHASES.index(self.phase)]) if self.phase in PHASES else 0.0
-        frac = min(1.0, done + _WEIGHT.get(self.phase, 0.0) * max(0.0, min(1.0, within)))
+        weight = self._weight
+        done = sum(weight[p] for p in PHASES[:PHASES.index(self.phase)]) if self.phase in PHASES else 0.0
+        frac = min(1.0, done + weight.get(self.phase, 0.0) * max(0.0, min(1.0, within)))
         est = None if self.estimate is None else estimate_dict(self.estimate)
         angle = None if self.door_angle is None else math.degrees(self.door_angle)
         self.on_progress(Progress(self.phase, frac, angle, est, message))
@@ -226,6 +242,8 @@ class OpenDoor:
     async def run(self) -> OpenDoorResult:
         try:
             await self._prepare()
+            if self.req.identify_friction:
+                await self._identify_friction()
             await self._approach()
             await self._grasp()
             await self._estimate()
@@ -247,7 +265,8 @@ class OpenDoor:
         success = abs(math.degrees(final) - self.req.target_angle_deg) <= 2.0
         return OpenDoorResult(success, math.degrees(final), self.req.target_angle_deg, self.req.strategy,
                               estimate_dict(self.estimate), self.plan_info, self.phases,
-                              f"door at {math.degrees(final):.1f} deg ({self._pull.finished_by})")
+                              f"door at {math.degrees(final):.1f} deg ({self._pull.finished_by})",
+                              None if self.friction is None else self.friction.info())
 
     async def _make_safe(self, reason: str) -> None:
         """Base stopped, every joint holding where it is; braked if holding cannot be had."""
@@ -296,6 +315,19 @@ class OpenDoor:
         to_hold = {j: HostMode.POST_ACTIVE for j in ALL if modes[j] is not HostMode.POST_ACTIVE}
         if to_hold:
             await self._switch(to_hold, what="enable every joint (hold)")
+
+    async def _identify_friction(self) -> None:
+        """Before the approach (the knob not grasped, the base at rest): sweep J1, J4, J5, fit eq. 2 and
+        put it in force, so the passive joints' feed-forward (eq. 32) cancels the robot's own friction."""
+        self._enter("identify-friction")
+        try:
+            ident = await identify_friction(self.loop, FrictionSweepConfig(),
+                                            lambda name, frac, msg: self._report(frac, msg))
+        except FrictionIdentificationError as exc:
+            raise SequenceError("identify-friction", str(exc)) from exc
+        await self._await(self.loop.set_friction(ident.params, ident.info()), "put the identified friction in force")
+        self.friction = ident
+        self._report(1.0, "identified: " + ", ".join(f"{k} RMS {v:.3f} N m" for k, v in ident.info()["rms_nm"].items()))
 
     def _knob_in_O(self) -> np.ndarray:
         if self.req.knob_position is not None:

@@ -127,6 +127,8 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
                    phases=[{"name": p.name, "start_s": p.started_loop_s, "end_s": p.ended_loop_s}
                            for p in result.phases])
         est = result.estimate
+        if result.friction is not None:
+            out["friction"] = result.friction
     except SequenceError as exc:
         out.update(success=False, final_door_angle_deg=None, message=str(exc), failed_phase=exc.phase)
         est = None
@@ -176,6 +178,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed (sensor noise)")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG figures (paper Fig. 5, Fig. 6, grasp forces)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--identify-friction", action="store_true",
+                   help="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, and compensate that "
+                        "(as `mrr-hil identify-friction`; ~30 s of robot time more)")
     p.add_argument("--mcap", type=Path, metavar="FILE", help="write the run's MCAP recording (joint states every "
                    "cycle, base, phases, estimate, grasp wrench, CAN frames: open it in Foxglove)")
 
@@ -190,7 +195,8 @@ def main(args: argparse.Namespace) -> int:
     if args.seed is not None:
         scenario = scenario.model_copy(update={"seed": args.seed})
     request = OpenDoorRequest(side=args.side or scenario.door.side, target_angle_deg=args.target_angle,
-                              strategy=args.strategy, planner=args.planner, hinge_error_mm=args.hinge_error_mm)
+                              strategy=args.strategy, planner=args.planner, hinge_error_mm=args.hinge_error_mm,
+                              identify_friction=args.identify_friction)
     last = [None]
 
     def progress(p: Progress) -> None:
@@ -221,6 +227,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"  grasp force over the whole grasp: radial peak {f['radial_peak']:.2f} N (rms "
               f"{f['radial_rms']:.2f}), vertical peak {f['vertical_peak']:.2f} N, tangential peak "
               f"{f['tangential_peak']:.2f} N")
+        if out.get("friction"):
+            for name, j in out["friction"]["joints"].items():
+                print(f"  friction {name} (identified first): B {j['viscous']:.4f} N m s/rad, f_c {j['f_c']:.4f} N m, "
+                      f"f_s {j['f_s']:.4f} N m, f_tau {j['f_tau']:.2f} s^2/rad^2, RMS {j['rms_nm']:.4f} N m")
         for phase, fp in out["grasp_force_by_phase_n"].items():
             print(f"    {phase:<9} radial peak {fp['radial_peak']:6.2f} N (rms {fp['radial_rms']:.2f})")
         for fig in [*out.get("figures", []), *([out["mcap"]] if args.mcap else [])]:
