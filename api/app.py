@@ -16,7 +16,7 @@ from api.hot import HotReads
 from api.offline_docs import install_offline_docs
 from api.openapi import install_openapi
 from api.operator_page import install_operator_page
-from api.routes import joints, robot_model, safety, sim, status, tasks
+from api.routes import friction, joints, robot_model, safety, sim, status, tasks
 from api import telemetry
 from mrr_hil import __version__
 
@@ -27,6 +27,8 @@ Hardware-in-the-loop service of the MRR door-opening robot (tracked base + 5-joi
 * **Stop**: `POST /tasks/{id}/cancel` (safe stop of the task) or **`POST /estop`** (no token needed; latched in
   every module until `POST /estop/reset`, which needs the token).
 * **Operator page**: open http://127.0.0.1:8000/ in a browser (live state, start/cancel, e-stop).
+* **Friction**: `POST /tasks/identify-friction` identifies J1, J4, J5's friction (eq. 2) on the robot and puts it
+  in force; `GET /robot/friction` shows what is in force.
 * **Recordings**: `GET /tasks/{id}/recording.mcap` (MCAP, for Foxglove).
 * **Watch**: `GET /joints`, `GET /bus`, `GET /health`, `GET /metrics` (Prometheus), `GET /telemetry` (SSE).
 
@@ -65,6 +67,7 @@ def create_app(service, manage_service: bool = True) -> FastAPI:
     # The e-stop first: matched before anything else.
     app.include_router(safety.router)
     app.include_router(tasks.router)
+    app.include_router(friction.router)
     app.include_router(joints.router)
     app.include_router(status.router)
     app.include_router(telemetry.router)

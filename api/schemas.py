@@ -10,10 +10,12 @@ from pydantic.json_schema import SkipJsonSchema
 
 from mrr_hil.service.door_task import OpenDoorRecord
 from mrr_hil.door.sequence import OpenDoorRequest
+from mrr_hil.control.friction_identification import FrictionSweepConfig
 
 __all__ = ["OpenDoorRequest", "ErrorBody", "FieldError", "ValidationErrorBody", "TaskView", "TaskList", "JointView",
            "JointModeBody", "EstopBody", "EstopState", "EstopResult", "OPEN_DOOR_EXAMPLES", "ERROR", "NOT_READY",
-           "INVALID", "invalid_or"]
+           "INVALID", "invalid_or", "IdentifyFrictionRequest", "JointFriction", "FrictionView",
+           "IDENTIFY_FRICTION_EXAMPLES"]
 
 
 class ErrorBody(BaseModel):
@@ -151,6 +153,60 @@ class EstopResult(EstopState):
                     "read, or the ASGI call")
 
 
+class IdentifyFrictionRequest(FrictionSweepConfig):
+    """How POST /tasks/identify-friction sweeps the joints; every field has a default (`{}`: J1, J4, J5)."""
+
+
+class JointFriction(BaseModel):
+    """One joint's eq. 2 parameters as the control loop's laws use them now."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    source: Literal["model", "identified"] = Field(description="identified on the robot, or the robot "
+                                                   "description's (robot.toml)")
+    viscous: float = Field(description="B = b_m gamma, joint side (N m s/rad)")
+    b_m: float = Field(description="B / gamma, motor side (N m s/rad)")
+    f_c: float = Field(description="Coulomb friction (N m)")
+    f_s: float = Field(description="static excess, the Stribeck term's height (N m)")
+    f_tau: float = Field(description="Stribeck rate (s^2/rad^2)")
+    std: dict[str, float | None] | None = Field(None, description="identified: 1-sigma std of each parameter")
+    rms_nm: float | None = Field(None, description="identified: RMS residual of the fit (N m)")
+    n_points: int | None = Field(None, description="identified: (velocity, torque) points fitted")
+    model: dict[str, float] = Field(description="the robot description's values, for comparison")
+
+
+class FrictionView(BaseModel):
+    """The joint friction (paper eq. 2) the host compensates now: the active law's nominal model and the
+    passive joints' feed-forward (eq. 32)."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "source": "identified", "identified_at": 1765590000.1, "task_id": "3f2a9c01d4e7", "stored": True,
+        "note": None, "joints": [{"name": "J1", "source": "identified", "viscous": 0.336, "b_m": 0.0028,
+                                  "f_c": 0.840, "f_s": 0.556, "f_tau": 39.3, "rms_nm": 0.0013, "n_points": 12,
+                                  "std": {"viscous": 0.0098, "f_c": 0.0043, "f_s": 0.0039, "f_tau": 0.37},
+                                  "model": {"viscous": 0.48, "f_c": 1.2, "f_s": 0.8, "f_tau": 40.0}}]}]})
+
+    source: Literal["model", "identified"] = Field(description="identified: at least one joint's parameters come "
+                                                   "from an identification")
+    identified_at: float | None = Field(None, description="Unix time of the identification in force")
+    task_id: str | None = Field(None, description="the task that identified it")
+    restored_at: float | None = Field(None, description="Unix time it was read back from the data directory at a "
+                                      "start (absent: identified by this process)")
+    context: dict[str, Any] | None = Field(None, description="what it was identified on: robot description, "
+                                           "simulator scenario")
+    joints: list[JointFriction]
+    stored: bool = Field(description="an identification is stored in the data directory (friction.json)")
+    note: str | None = Field(None, description="why a stored identification is not in force, where it is not")
+
+
+IDENTIFY_FRICTION_EXAMPLES = {
+    "default": {"summary": "J1, J4 and J5, the default sweep (~30 s of robot time)", "value": {}},
+    "one joint, fewer speeds": {"summary": "J1 only, five speeds",
+                                "value": {"joints": ["J1"], "speeds_rad_s": [0.03, 0.08, 0.15, 0.3, 0.5]}},
+}
+
+
 OPEN_DOOR_EXAMPLES = {
     "default": {"summary": "open the door as configured", "value": {}},
     "70 degrees, slower": {"summary": "open to 70 degrees with a slower base",
@@ -161,6 +217,8 @@ OPEN_DOOR_EXAMPLES = {
                             "value": {"strategy": "all-active", "planner": "ellipse"}},
     "hinge error": {"summary": "test robustness: the host believes the hinge 50 mm off",
                     "value": {"hinge_error_mm": 50}},
+    "identify the friction first": {"summary": "sweep J1, J4, J5 and compensate their identified friction",
+                                    "value": {"identify_friction": True}},
 }
 
 

@@ -85,7 +85,7 @@ def test_answers_match_the_document(srv):
         return r
 
     # Reads, open by default.
-    for route in ("/health", "/joints", "/bus", "/metrics", "/tasks", "/robot.urdf", "/sim/faults"):
+    for route in ("/health", "/joints", "/bus", "/metrics", "/tasks", "/robot.urdf", "/sim/faults", "/robot/friction"):
         call("GET", route, status=200)
     call("GET", "/joints/{joint_id}", "/joints/1", 200)
     call("GET", "/tasks", params={"status": "running", "limit": 5}, status=200)
@@ -93,6 +93,7 @@ def test_answers_match_the_document(srv):
     # Unknown ids, a method the path refuses, bad parameters.
     call("GET", "/tasks/{task_id}", "/tasks/doesnotexist", 404)
     call("GET", "/tasks/{task_id}", "/tasks/open-door", 405)
+    call("GET", "/tasks/{task_id}", "/tasks/identify-friction", 405)
     call("GET", "/tasks/{task_id}/recording.mcap", "/tasks/doesnotexist/recording.mcap", 404)
     call("POST", "/tasks/{task_id}/cancel", "/tasks/doesnotexist/cancel", 404, headers=AUTH)
     call("GET", "/joints/{joint_id}", "/joints/9", 404)
@@ -109,6 +110,12 @@ def test_answers_match_the_document(srv):
     for raw in (b'{"side": "up"}', b'{"unknown": 1}', b'{"target_angle_deg": "90"}', b"not json", b"[1, 2]"):
         call("POST", "/tasks/open-door", content=raw, headers={**AUTH, "Content-Type": "application/json"},
              status=422)
+    for raw in (b'{"joints": ["J6"]}', b'{"speeds_rad_s": [0.1, 0.2, 0.3]}', b'{"unknown": 1}'):
+        call("POST", "/tasks/identify-friction", content=raw, headers={**AUTH, "Content-Type": "application/json"},
+             status=422)
+    call("POST", "/tasks/identify-friction", json={}, status=401)
+    call("DELETE", "/robot/friction", status=401)
+    call("DELETE", "/robot/friction", headers=AUTH, status=200)
     call("PUT", "/joints/{joint_id}/mode", "/joints/1/mode", 422, json={"mode": "FLYING"}, headers=AUTH)
     call("PUT", "/joints/{joint_id}/mode", "/joints/1/mode", 409, json={"mode": "ACTIVE"}, headers=AUTH)
     call("PUT", "/joints/{joint_id}/mode", "/joints/1/mode", 200, json={"mode": "POST_ACTIVE"}, headers=AUTH)
@@ -127,6 +134,8 @@ def test_answers_match_the_document(srv):
     call("POST", "/tasks/open-door", json={}, headers={**AUTH, **key}, status=202)            # replayed
     call("POST", "/tasks/open-door", json={"side": "right"}, headers={**AUTH, **key}, status=422)
     assert call("POST", "/tasks/open-door", json={}, headers=AUTH, status=409).json()["task_id"] == tid
+    assert call("POST", "/tasks/identify-friction", json={}, headers=AUTH, status=409).json()["task_id"] == tid
+    call("DELETE", "/robot/friction", headers=AUTH, status=409)
     call("GET", "/tasks/{task_id}", f"/tasks/{tid}", 200)
     call("GET", "/tasks/{task_id}/recording.mcap", f"/tasks/{tid}/recording.mcap", 409)
     call("POST", "/sim/reset", headers=AUTH, status=409)
@@ -161,7 +170,9 @@ def test_answers_while_the_service_starts_match_the_document(tmp_path):
             for method, route, url in [("GET", "/joints", None), ("GET", "/joints/{joint_id}", "/joints/1"),
                                        ("GET", "/bus", None), ("GET", "/metrics", None), ("GET", "/telemetry", None),
                                        ("POST", "/estop", None), ("POST", "/tasks/open-door", None),
-                                       ("POST", "/estop/reset", None), ("GET", "/sim/faults", None)]:
+                                       ("POST", "/estop/reset", None), ("GET", "/sim/faults", None),
+                                       ("GET", "/robot/friction", None), ("POST", "/tasks/identify-friction", None),
+                                       ("DELETE", "/robot/friction", None)]:
                 r = await c.request(method, url or route, headers=AUTH, json={} if method == "POST" else None)
                 assert r.status_code == 503, (method, route, r.text)
                 check(doc, r, route)
@@ -197,7 +208,7 @@ def test_declared_security_is_what_each_route_needs(which, request):
         assert open_routes == {"GET /health", "GET /joints", "GET /joints/{joint_id}", "GET /bus", "GET /metrics",
                                "GET /telemetry", "GET /tasks", "GET /tasks/{task_id}",
                                "GET /tasks/{task_id}/recording.mcap", "GET /robot.urdf", "GET /sim/faults",
-                               "POST /estop"}
+                               "GET /robot/friction", "POST /estop"}
         assert c.post("/estop/reset", headers=AUTH).status_code == 200       # the probe e-stopped it
     else:                  # liveness and the emulator's fault list stay open (they have no access rule)
         assert open_routes == {"GET /health", "GET /sim/faults"}

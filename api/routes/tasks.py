@@ -58,8 +58,8 @@ async def list_tasks(request: Request,
             summary="A task: status, phase, progress, door angle, estimate, errors, timestamps",
             responses={404: ERROR, 405: ERROR})
 async def get_task(request: Request, task_id: str):
-    if task_id == "open-door":
-        raise ApiError(405, "method not allowed", "POST /tasks/open-door starts an opening; GET /tasks lists the "
+    if task_id in ("open-door", "identify-friction"):
+        raise ApiError(405, "method not allowed", f"POST /tasks/{task_id} starts that task; GET /tasks lists the "
                                                   "tasks, GET /tasks/{id} shows one")
     return fast_json(request.app.state.service.tasks.get(task_id))
 

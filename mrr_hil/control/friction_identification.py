@@ -178,9 +178,10 @@ class FrictionSweepConfig(BaseModel):
     # Low speeds carry the Stribeck term (exp(-f_tau v^2), f_tau ~ 40 s^2/rad^2: gone by ~0.3 rad/s),
     # high ones the viscous slope; each is run in both directions.
     speeds_rad_s: tuple[float, ...] = Field(
-        (0.03, 0.07, 0.12, 0.2, 0.32, 0.5), min_length=3, max_length=20,
-        description="sweep speeds (rad/s), each run in both directions; at least 3 distinct, each at most half "
-                    "the joint's max velocity")
+        (0.03, 0.07, 0.12, 0.2, 0.32, 0.5), min_length=4, max_length=20,
+        description="sweep speeds (rad/s), each run in both directions; at least 4 distinct (eq. 2 is odd in the "
+                    "velocity, so each speed gives one value, and it has 4 parameters), each at most half the "
+                    "joint's max velocity")
     accel_rad_s2: float = Field(3.0, gt=0.1, le=20.0, description="reference acceleration between strokes (rad/s^2)")
     settle_s: float = Field(0.15, ge=0.05, le=5.0, description="time at speed before averaging starts (s)")
     window_s: float = Field(0.35, ge=0.1, le=10.0, description="time at speed that is averaged (s)")
@@ -192,6 +193,10 @@ class FrictionSweepConfig(BaseModel):
     # parameters stay): its residual, and its friction curve against the model's over the swept speeds.
     max_rms_fraction: float = Field(0.1, gt=0.0, le=1.0,
                                     description="largest fit RMS residual, as a fraction of the mean measured "
+                                                "friction torque")
+    max_std_fraction: float = Field(0.1, gt=0.0, le=1.0,
+                                    description="largest uncertainty (1 sigma) a parameter may leave in the friction "
+                                                "torque over the swept speeds, as a fraction of the mean measured "
                                                 "friction torque")
     model_ratio: tuple[float, float] = Field((0.25, 4.0), description="the identified friction must lie within "
                                              "these multiples of the model's at every swept speed")
@@ -208,8 +213,8 @@ class FrictionSweepConfig(BaseModel):
     def _speeds(cls, v):
         if any(not (0.005 <= x <= 2.0) for x in v):
             raise ValueError(f"every speed must be within 0.005..2 rad/s: {list(v)}")
-        if len(set(v)) < 3:
-            raise ValueError(f"at least 3 distinct speeds are needed to fit eq. 2's 4 parameters: {list(v)}")
+        if len(set(v)) < 4:
+            raise ValueError(f"at least 4 distinct speeds are needed to fit eq. 2's 4 parameters: {list(v)}")
         return v
 
     @field_validator("model_ratio")
@@ -390,6 +395,17 @@ def check_fit(fit: FrictionFit, sweep: SweepResult, model: FrictionParams, joint
             f"{name}: eq. 2 does not fit the sweep (RMS residual {fit.rms:.3f} N m, more than "
             f"{100 * cfg.max_rms_fraction:.0f} % of the mean friction {mean:.3f} N m)")
     v = np.asarray(cfg.speeds_rad_s, float)
+    # What each parameter's std leaves uncertain in the torque at the swept speeds (d f_d / d parameter x std).
+    rho = np.exp(-fit.f_tau * v * v)
+    spread = {"viscous": fit.std["viscous"] * float(np.max(v)), "f_c": fit.std["f_c"],
+              "f_s": fit.std["f_s"] * float(np.max(rho)),
+              "f_tau": fit.std["f_tau"] * fit.f_s * float(np.max(v * v * rho))}
+    loose = {k: x for k, x in spread.items() if not x <= cfg.max_std_fraction * mean}
+    if loose:
+        k, x = next(iter(loose.items()))
+        raise FrictionIdentificationError(
+            f"{name}: the sweep does not determine {', '.join(loose)} (its std leaves {x:.3f} N m uncertain, more "
+            f"than {100 * cfg.max_std_fraction:.0f} % of the mean friction {mean:.3f} N m); sweep more speeds")
     one = FrictionParams(*(np.array([float(np.asarray(getattr(model, k))[joint])]) for k in PARAMS))
     ident = FrictionParams(*(np.array([getattr(fit, k)]) for k in PARAMS))
     ratio = np.array([friction_torque(np.array([x]), ident)[0] / friction_torque(np.array([x]), one)[0] for x in v])

@@ -5,7 +5,7 @@ import argparse
 import sys
 
 
-COMMANDS = ("sim", "open-door", "sweep", "bus-load", "serve", "run")
+COMMANDS = ("sim", "open-door", "identify-friction", "sweep", "bus-load", "serve", "run")
 
 
 def _command_of(argv: list[str]) -> str | None:
@@ -37,6 +37,15 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
         from mrr_hil.service import open_door_command
         open_door_command.add_arguments(o)
         o.set_defaults(func=open_door_command.main)
+    f = sub.add_parser("identify-friction", help="identify J1, J4, J5's friction (eq. 2) in lockstep simulation",
+                       description="Sweep J1, J4 and J5 one at a time at constant velocities through the control loop "
+                                   "on the emulated robot (lockstep, through the CAN protocol on python-can's virtual "
+                                   "bus), fit eq. 2 per joint, and print each parameter with its std, the fit's RMS "
+                                   "residual and the plant's true value beside it.")
+    if wanted("identify-friction"):
+        from mrr_hil.service import identify_friction_command
+        identify_friction_command.add_arguments(f)
+        f.set_defaults(func=identify_friction_command.main)
     w = sub.add_parser("sweep", help="open many seeded random doors (local process pool or Ray), results in Parquet",
                        description="Open seeded random doors, each one lockstep opening through the bus as "
                                    "open-door does it, on a process pool (default) or a Ray cluster; one Parquet "

@@ -31,6 +31,8 @@ from mrr_hil import __version__
 from mrr_hil.service.settings import ServiceSettings
 from mrr_hil.service.system import EstopStamp, NoSimulator, System
 from mrr_hil.service.door_task import OpenDoorRecord, run_open_door
+from mrr_hil.service import friction_task
+from mrr_hil.service.friction_task import FrictionFile, IdentifyFrictionRecord, run_identify_friction
 from mrr_hil.service.task_model import TaskRecord
 from mrr_hil.service.tasks import Outcome, ProgressReport, TaskBusy, TaskError, TaskManager, TaskStatus
 from mrr_hil.service.telemetry_frame import telemetry_frame
@@ -111,7 +113,11 @@ class Service:
     def __init__(self, settings: ServiceSettings | None = None, system: System | None = None):
         self.settings = s = settings or ServiceSettings()
         self.data_dir = Path(s.data_dir)
-        self.store = RecordStore(self.data_dir, kinds=(OpenDoorRecord,))
+        self.store = RecordStore(self.data_dir, kinds=(OpenDoorRecord, IdentifyFrictionRecord))
+        # The identified friction in force, kept across restarts (mrr_hil/service/friction_task.py)
+        self.friction_file = FrictionFile(self.data_dir)
+        self.friction_note: str | None = None      # why a stored identification is not in force, if it is not
+        self._friction_saved: Any = None           # the loop's friction account last written to the file
         self.token = resolve_token(s)
         self.tasks = TaskManager(self.store, self._make_recorder, timeout_s=s.task_timeout_s)
         self.system: System | None = system
@@ -151,6 +157,7 @@ class Service:
         import mrr_hil.door.sequence  # noqa: F401
         self.build()
         self.system.start()
+        await self._restore_friction()
         self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
         self.http_realtime = self._http_sched is not None
         self.started_at = time.time()
@@ -204,6 +211,7 @@ class Service:
             await asyncio.to_thread(sys_.stop)
             self.system = System(self.settings.system_settings())
             await asyncio.to_thread(self.system.start)
+            await self._restore_friction()
         finally:
             self.started_at = time.time()
             self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
@@ -249,10 +257,18 @@ class Service:
     # Tasks ------------------------------------------------------------------------
     def submit_open_door(self, request: dict[str, Any], idempotency_key: str | None) -> tuple[dict[str, Any], bool]:
         """Start an opening; returns (the task's view, created)."""
+        return self._submit_motion(OpenDoorRecord, request, self._open_door, idempotency_key)
+
+    def submit_identify_friction(self, request: dict[str, Any],
+                                 idempotency_key: str | None) -> tuple[dict[str, Any], bool]:
+        """Start a friction identification; returns (the task's view, created)."""
+        return self._submit_motion(IdentifyFrictionRecord, request, self._identify_friction, idempotency_key)
+
+    def _submit_motion(self, record, request: dict[str, Any], runner, idempotency_key: str | None):
         sys_ = self._sys()
         # An idempotent retry is answered even while the robot is stopped or busy.
         if idempotency_key is not None and self.store.by_idempotency_key(idempotency_key) is not None:
-            task, created = self.tasks.submit(OpenDoorRecord, request, self._open_door, idempotency_key)
+            task, created = self.tasks.submit(record, request, runner, idempotency_key)
             return self.tasks.view(task), created
         if sys_.estop_latched:
             raise Conflict(f"the e-stop is latched ({sys_.estop_reason}); make the robot safe, then "
@@ -263,7 +279,7 @@ class Service:
                            "clears it once the cause is gone", error="safe-stopped")
         if self._manual_ops:
             raise TaskBusy("a joint mode change is in progress; retry when it is done")
-        task, created = self.tasks.submit(OpenDoorRecord, request, self._open_door, idempotency_key)
+        task, created = self.tasks.submit(record, request, runner, idempotency_key)
         return self.tasks.view(task), created
 
     async def _open_door(self, task: OpenDoorRecord, report: Callable[[ProgressReport], None]) -> Outcome:
@@ -276,6 +292,86 @@ class Service:
             # The loop's timing over this task's cycles alone, and the simulator's truth (GET /health).
             self.last_task = {"id": task.id, "loop": _loop_window(st, c0, o0, m0, time.monotonic() - w0),
                               "robot": await asyncio.to_thread(sys_.robot_status)}
+            self._keep_friction(task.id)        # an opening may have identified the friction first
+
+    async def _identify_friction(self, task: IdentifyFrictionRecord,
+                                 report: Callable[[ProgressReport], None]) -> Outcome:
+        sys_ = self._sys()
+        try:
+            return await run_identify_friction(sys_, task, report)
+        finally:
+            self._keep_friction(task.id)
+
+    # Friction (mrr_hil/service/friction_task.py) ------------------------------------------------
+    def _keep_friction(self, task_id: str) -> None:
+        """Write the loop's identified friction to the data directory if it is new (after every task)."""
+        sys_ = self.system
+        if sys_ is None:
+            return
+        params, info = sys_.loop.friction_in_force()
+        if info is self._friction_saved or info.get("source") != "identified":
+            return
+        stored = {**info, "task_id": info.get("task_id") or task_id,
+                  "context": info.get("context") or friction_task.context(sys_)}
+        try:
+            self.friction_file.save(stored)
+        except OSError as exc:      # in force all the same; said where the operator looks
+            log.error("cannot store the identified friction: %s", exc)
+            self.friction_note = f"identified and in force, but not stored (a restart loses it): {exc}"
+            return
+        self._friction_saved = info
+        self.friction_note = None
+
+    async def _restore_friction(self) -> None:
+        """At start (and after a simulator reset): the stored identification back in force, if it is this robot's."""
+        try:
+            stored = self.friction_file.load()
+        except ValueError as exc:
+            self.friction_note = f"the stored friction could not be read: {exc}; the model's is in force"
+            log.warning("%s", self.friction_note)
+            return
+        if stored is None:
+            return
+        params, why = friction_task.restore_check(stored, self.system)
+        if params is None:
+            self.friction_note = why
+            log.warning("friction: %s", why)
+            return
+        info = friction_task.identified_info(params, stored)
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(self.system.loop.set_friction(params, info)), 5.0)
+        except (asyncio.TimeoutError, ValueError) as exc:
+            self.friction_note = f"the stored friction could not be put in force: {exc!r}"
+            log.warning("%s", self.friction_note)
+            return
+        self._friction_saved = self.system.loop.friction_in_force()[1]
+        self.friction_note = None
+        log.info("friction identified at %s (task %s) restored", stored.get("identified_at"), stored.get("task_id"))
+
+    def friction(self) -> dict[str, Any]:
+        """GET /robot/friction."""
+        sys_ = self._sys()
+        return _clean(friction_task.view(sys_, self.friction_note, self.friction_file.path))
+
+    async def reset_friction(self) -> dict[str, Any]:
+        """DELETE /robot/friction: the model's friction back in force, the stored identification deleted."""
+        sys_ = self._sys()
+        a = self.tasks.active
+        if a is not None:
+            raise TaskBusy(f"task {a.id} is {a.status.value}: the friction in force is its until it ends",
+                           task_id=a.id)
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(
+                sys_.loop.set_friction(friction_task.model_params(sys_), {"source": "model"})), 5.0)
+        except ValueError as exc:
+            raise Conflict(str(exc), error="friction change refused")
+        except asyncio.TimeoutError:
+            raise Conflict("the control loop did not take the model's friction within 5 s", error="friction change "
+                           "timed out")
+        self.friction_file.delete()
+        self._friction_saved = None
+        self.friction_note = None
+        return self.friction()
 
     def _make_recorder(self, task: TaskRecord) -> TaskRecorder:
         sys_ = self._sys()
