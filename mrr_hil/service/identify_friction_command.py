@@ -42,7 +42,7 @@ def identify_once(scenario: Any, config: FrictionSweepConfig | None = None,
     out: dict[str, Any] = {"scenario": scenario.name}
     try:
         info = asyncio.run(system.run_with(run()))
-        out.update(success=True, message="identified: " + ", ".join(f"{k} RMS {v:.4f} N m"
+        out.update(success=True, message=", ".join(f"{k} RMS {v:.4f} N m"
                                                                     for k, v in info["rms_nm"].items()), **info)
         out["truth"] = beside_truth(info, sim_truth(system))
         out["in_force"] = system.loop.friction_in_force()[1] is not None and \
