@@ -50,10 +50,13 @@ def context(system: Any) -> dict[str, Any]:
 
 
 def sim_truth(system: Any) -> dict[str, dict[str, float]] | None:
-    """The emulated plant's true eq. 2 parameters per joint (in the process only: lockstep), or None."""
-    true_robot = getattr(getattr(system, "plant", None), "true_robot", None)
-    if true_robot is None:
+    """The emulated plant's true eq. 2 parameters per joint (the scenario's perturbation of the robot
+    description, as the plant builds it), or None with a real robot."""
+    sc = getattr(system, "scenario", None)
+    if sc is None:
         return None
+    from sim.plant import perturbed_robot       # the simulator's own account (service layer: may know it)
+    true_robot, _ = perturbed_robot(system.robot, sc)
     return {JOINT_NAMES[i]: {"viscous": j.b_m * j.gear_ratio, "b_m": j.b_m, "f_c": j.f_c, "f_s": j.f_s,
                              "f_tau": j.f_tau} for i, j in enumerate(true_robot.joints)}
 
@@ -153,20 +156,27 @@ async def run_identify_friction(system: Any, task: IdentifyFrictionRecord,
     leaves every joint holding, the base stopped, and the parameters in force before."""
     cfg = FrictionSweepConfig.model_validate(task.request)
     loop = system.loop
-    phase = ["prepare"]
+    phase = [""]
+
+    def set_phase(name: str) -> None:
+        if name != phase[0]:
+            phase[0] = name
+            system.phase = name        # the probes' and the emulated robot's label, as an opening's phases are
+
+    set_phase("prepare")
     report(ProgressReport("prepare", 0.0, "every joint holding"))
     if getattr(system, "estop_latched", False):
         raise TaskFailure(f"e-stop is latched ({system.estop_reason}): reset it first", phase="prepare")
 
     def progress(name: str, frac: float, msg: str) -> None:
-        phase[0] = f"sweep-{name}"
+        set_phase(f"sweep-{name}")
         report(ProgressReport(phase[0], 0.02 + 0.96 * frac, msg))
 
     try:
         await hold_every_joint(loop)
         ident = await identify_friction(loop, cfg, progress)
         info = {**ident.info(), "task_id": task.id, "context": context(system)}
-        phase[0] = "apply"
+        set_phase("apply")
         report(ProgressReport("apply", 0.99, "the loop's laws take the identified parameters"))
         await _await(loop.set_friction(ident.params, info), "put the identified friction in force")
     except FrictionIdentificationError as exc:
