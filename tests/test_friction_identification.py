@@ -160,6 +160,8 @@ TOLERANCE = {"viscous": 0.17, "f_c": 0.07, "f_s": 0.08, "f_tau": 0.2}
 
 @pytest.mark.slow
 def test_identify_friction_command_recovers_the_plants_friction(tmp_path, capsys):
+    # J4 alone (the joint that carries gravity, subtracted before the fit): the command's path and its
+    # truth columns; every passive joint's parameters are checked by the opening's identification below.
     from mrr_hil.service.cli import main
     path = tmp_path / "scaled.toml"
     d = load_scenario().model_dump(exclude_none=True)
@@ -168,11 +170,12 @@ def test_identify_friction_command_recovers_the_plants_friction(tmp_path, capsys
         lines += [f"[joints.{name}]", "b_m_scale = 0.7", "f_c_scale = 0.7", "f_s_scale = 0.7"]
     path.write_text("\n".join(lines) + "\n")
     assert d["name"] == "default"
-    code = main(["identify-friction", "--scenario", str(path), "--json"])
+    code = main(["identify-friction", "--scenario", str(path), "--joints", "J4", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["success"], out["message"]
     assert out["modes_after"] == ["POST_ACTIVE"] * 5 and out["in_force"]
-    for name in ("J1", "J4", "J5"):
+    assert set(out["joints"]) == {"J4"}
+    for name in ("J4",):
         fit = out["joints"][name]
         assert fit["rms_nm"] < 0.01 and fit["n_points"] == 12
         for k, tol in TOLERANCE.items():
@@ -218,9 +221,12 @@ def test_identifying_first_brings_the_pull_forces_of_a_low_friction_robot_back_t
     # The opening identified the plant's friction first, and put it in force.
     fr = out["friction"]
     assert [p["name"] for p in out["phases"]][:3] == ["prepare", "identify-friction", "approach"]
+    truth = MODEL.scaled(viscous=0.7, f_c=0.7, f_s=0.7)       # f_tau is not scaled by the scenario
     for j in PASSIVE:
         name = f"J{j + 1}"
-        assert fr["joints"][name]["f_c"] == pytest.approx(0.7 * ROBOT.joints[j].f_c, rel=TOLERANCE["f_c"])
+        for k, tol in TOLERANCE.items():
+            true = float(getattr(truth, k)[j])
+            assert fr["joints"][name][k] == pytest.approx(true, rel=tol), (name, k, fr["joints"][name][k], true)
         assert fr["params"]["f_c"][j] == fr["joints"][name]["f_c"]
     assert fr["params"]["f_c"][1] == ROBOT.joints[1].f_c        # J2, J3: the model's, not swept
 
