@@ -51,6 +51,7 @@ from can import BusState, CanOperationError, Message
 from can.util import len2dlc
 
 INTERFACE_NAME = "unixdgram"
+_new_message = Message.__new__
 
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
@@ -61,7 +62,9 @@ CANFD_ESI = 0x02
 CAN_MTU = 16
 CANFD_MTU = 72
 _HEADER = struct.Struct("=IBBBB")     # can_id, len, __pad/flags, __res0, len8_dlc/__res1
+_CLASSIC = struct.Struct("=IBBBB8s")  # the header and the data, which "8s" pads with zero bytes as ljust does
 _RCVBUF = 1 << 20
+_VERDICTS_KEPT = 4096
 
 
 def runtime_root() -> Path:
@@ -97,7 +100,7 @@ def pack_frame(msg: Message) -> bytes:
     if len(data) > 8:
         raise ValueError(f"classic CAN frame of {len(data)} bytes (max 8)")
     dlc = msg.dlc if msg.is_remote_frame else len(data)
-    return _HEADER.pack(can_id, dlc, 0, 0, 0) + data.ljust(8, b"\0")
+    return _CLASSIC.pack(can_id, dlc, 0, 0, 0, data)
 
 
 def unpack_frame(buf: bytes, channel: str | None = None, timestamp: float | None = None) -> Message:
@@ -117,10 +120,22 @@ def unpack_frame(buf: bytes, channel: str | None = None, timestamp: float | None
     rtr = bool(can_id & CAN_RTR_FLAG)
     err = bool(can_id & CAN_ERR_FLAG)
     arb = can_id & (CAN_EFF_MASK if ext else 0x7FF)
-    return Message(timestamp=time.time() if timestamp is None else timestamp, arbitration_id=arb,
-                   is_extended_id=ext, is_remote_frame=rtr, is_error_frame=err, is_fd=fd,
-                   bitrate_switch=fd and bool(flags & CANFD_BRS), error_state_indicator=fd and bool(flags & CANFD_ESI),
-                   dlc=n, data=b"" if rtr else buf[8:8 + n], channel=channel, is_rx=True, check=False)
+    # What Message(timestamp=..., ..., dlc=n, data=b"" if rtr else buf[8:8 + n], check=False) sets, slot by
+    # slot (its keyword call costs more than the rest of the frame's unpacking; every frame received).
+    m = _new_message(Message)
+    m.timestamp = time.time() if timestamp is None else timestamp
+    m.arbitration_id = arb
+    m.is_extended_id = ext
+    m.is_remote_frame = rtr
+    m.is_error_frame = err
+    m.channel = channel
+    m.is_fd = fd
+    m.is_rx = True
+    m.bitrate_switch = fd and bool(flags & CANFD_BRS)
+    m.error_state_indicator = fd and bool(flags & CANFD_ESI)
+    m.data = bytearray() if rtr else bytearray(buf[8:8 + n])
+    m.dlc = n
+    return m
 
 
 class _NoGilIO:
@@ -132,16 +147,21 @@ class _NoGilIO:
     waits up to the switch interval (or much longer on a loaded machine) to get
     it back each time: cycles of 2 ms took up to 75 ms.  A non-blocking call
     takes microseconds, so these keep the GIL; only waiting (select) releases it.
+
+    The functions are called without `argtypes`: ctypes' per-argument conversion through them cost
+    as much as the system call itself (~1.5 us a call here).  Without them an int goes as a C int
+    (the descriptor and the flags are ints), bytes and a ctypes buffer as their address; the one
+    size_t argument is passed as a c_size_t object (`sizes`: one per length, made once).
     """
 
     def __init__(self):
         libc = ctypes.PyDLL(None, use_errno=True)
-        self.send = libc.send
-        self.send.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int)
+        self.send = libc.send       # send(fd: int, data: bytes, sizes[len(data)], flags: int)
         self.send.restype = ctypes.c_ssize_t
-        self.recv = libc.recv
-        self.recv.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+        self.recv = libc.recv       # recv(fd: int, buffer: ctypes array, sizes[its length], flags: int)
         self.recv.restype = ctypes.c_ssize_t
+        # The size arguments of the lengths the bus passes: a frame, an FD frame, the receive buffer.
+        self.sizes = {n: ctypes.c_size_t(n) for n in (CAN_MTU, CANFD_MTU, CANFD_MTU + 1)}
 
 
 try:
@@ -149,6 +169,7 @@ try:
 except (OSError, AttributeError):      # no libc to call: the socket module's calls instead
     _IO = None
 _MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
+_WOULD_BLOCK = (errno.EAGAIN, errno.EWOULDBLOCK)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -224,6 +245,7 @@ class UnixDatagramBus(can.BusABC):
         self._sock.setblocking(False)
         self._fileno = self._sock.fileno()
         self._rxbuf = ctypes.create_string_buffer(CANFD_MTU + 1)
+        self._rxsize = _IO.sizes[CANFD_MTU + 1] if _IO is not None else None
         self._peers: dict[str, socket.socket] = {}     # name -> connected socket
         self._dir_mtime = -1
         self._next_scan = 0.0
@@ -324,12 +346,13 @@ class UnixDatagramBus(can.BusABC):
         wait = self.send_timeout if timeout is None else timeout
         congested = self._congested
         io = _IO
+        size = io.sizes[len(frame)] if io is not None else None   # pack_frame: CAN_MTU or CANFD_MTU bytes
         for name, s in list(self._peers.items()):
             try:
                 if io is not None:
-                    if io.send(s.fileno(), frame, len(frame), _MSG_DONTWAIT) < 0:
+                    if io.send(s.fileno(), frame, size, _MSG_DONTWAIT) < 0:
                         e = ctypes.get_errno()
-                        raise (BlockingIOError if e in (errno.EAGAIN, errno.EWOULDBLOCK) else OSError)(e, os.strerror(e))
+                        raise (BlockingIOError if e in _WOULD_BLOCK else OSError)(e, os.strerror(e))
                 else:
                     s.send(frame)
                 if congested and name in congested:
@@ -359,6 +382,19 @@ class UnixDatagramBus(can.BusABC):
     # Receiving -------------------------------------------------------------------------
     def _apply_filters(self, filters) -> None:
         self._is_filtered = bool(filters)
+        self._verdicts: dict[tuple[int, bool], bool] = {}
+
+    def _accepts(self, msg: Message) -> bool:
+        """_matches_filters(msg), remembered per (identifier, extended): that is all the filters look at,
+        and a bus hears the same few identifiers every cycle (set_filters() forgets the verdicts; at most
+        _VERDICTS_KEPT are kept, whatever identifiers a sender makes up)."""
+        key = (msg.arbitration_id, msg.is_extended_id)
+        v = self._verdicts.get(key)
+        if v is None:
+            v = self._matches_filters(msg)
+            if len(self._verdicts) < _VERDICTS_KEPT:
+                self._verdicts[key] = v
+        return v
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         if self._closed:
@@ -368,33 +404,29 @@ class UnixDatagramBus(can.BusABC):
         while True:
             if self._own:
                 msg = self._own.pop(0)
-                if not filtered or self._matches_filters(msg):
+                if not filtered or self._accepts(msg):
                     return msg, True
                 continue
+            buf = None      # stays None when nothing is queued
             try:
                 if _IO is not None:
-                    n = _IO.recv(self._fileno, self._rxbuf, CANFD_MTU + 1, _MSG_DONTWAIT)
-                    if n < 0:
+                    n = _IO.recv(self._fileno, self._rxbuf, self._rxsize, _MSG_DONTWAIT)
+                    if n >= 0:
+                        buf = self._rxbuf.raw[:n]
+                    else:
                         e = ctypes.get_errno()
-                        if e in (errno.EAGAIN, errno.EWOULDBLOCK):
-                            raise BlockingIOError(e, os.strerror(e))
-                        raise OSError(e, os.strerror(e))
-                    buf = self._rxbuf.raw[:n]
+                        if e not in _WOULD_BLOCK:   # an empty queue is no exception: every drain ends in one
+                            raise OSError(e, os.strerror(e))
                 else:
                     buf = self._sock.recv(CANFD_MTU + 1)
             except BlockingIOError:
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None, True
-                try:
-                    ready = select.select([self._fileno], [], [], remaining)[0]
-                except (OSError, ValueError) as exc:
-                    raise CanOperationError(f"select failed: {exc}") from exc
-                if not ready:
-                    return None, True
-                continue
+                pass
             except OSError as exc:
                 raise CanOperationError(f"receive failed: {exc}", exc.errno) from exc
+            if buf is None:
+                if not self._wait_readable(deadline):
+                    return None, True
+                continue
             try:
                 msg = unpack_frame(buf, self.channel)
             except ValueError:
@@ -404,9 +436,19 @@ class UnixDatagramBus(can.BusABC):
                 self.bad_frames += 1        # a classic socket does not see FD frames
                 continue
             self.rx_frames += 1
-            if filtered and not self._matches_filters(msg):
+            if filtered and not self._accepts(msg):
                 continue
             return msg, True
+
+    def _wait_readable(self, deadline: float | None) -> bool:
+        """Nothing queued: wait for a frame until `deadline` (monotonic; None: for ever). False: time is up."""
+        remaining = None if deadline is None else deadline - time.monotonic()
+        if remaining is not None and remaining <= 0:
+            return False
+        try:
+            return bool(select.select([self._fileno], [], [], remaining)[0])
+        except (OSError, ValueError) as exc:
+            raise CanOperationError(f"select failed: {exc}") from exc
 
     def fileno(self) -> int:
         return self._fileno

@@ -220,3 +220,50 @@ def test_known_by_name_without_the_entry_point():
     assert BusConfig(interface=INTERFACE_NAME).interface == INTERFACE_NAME
     with pytest.raises(ValueError):
         BusConfig(interface="no-such-interface")
+
+
+_SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc",
+          "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
+@pytest.mark.parametrize("kw", [
+    dict(arbitration_id=0x21, data=bytes(range(8))), dict(arbitration_id=0x7FF, data=b""),
+    dict(arbitration_id=0x101, data=b"\x01\x02\x03"), dict(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\xff"),
+    dict(arbitration_id=0x22, is_remote_frame=True, dlc=5), dict(arbitration_id=0x5, is_error_frame=True, data=bytes(8)),
+    dict(arbitration_id=0x33, is_fd=True, bitrate_switch=True, data=bytes(range(12))),
+    dict(arbitration_id=0x34, is_fd=True, error_state_indicator=True, data=bytes(range(64))),
+])
+def test_pack_and_unpack_as_the_kernel_layout_and_the_message_constructor(kw):
+    """pack_frame's struct and unpack_frame's slot-by-slot Message: the same bytes as header + ljust, the
+    same slots as can.Message(..., check=False) from them."""
+    import struct
+    m = can.Message(is_extended_id=kw.pop("is_extended_id", False), **kw)
+    buf = pack_frame(m)
+    if not m.is_fd:
+        can_id = (m.arbitration_id | (0x80000000 if m.is_extended_id else 0) | (0x40000000 if m.is_remote_frame else 0)
+                  | (0x20000000 if m.is_error_frame else 0))
+        dlc = m.dlc if m.is_remote_frame else len(m.data)
+        assert buf == struct.pack("=IBBBB", can_id, dlc, 0, 0, 0) + bytes(m.data).ljust(8, b"\0")
+    got = unpack_frame(buf, "ch", timestamp=12.5)
+    can_id, n, flags, _, _ = struct.unpack_from("=IBBBB", buf)
+    ext = bool(can_id & 0x80000000)
+    rtr = bool(can_id & 0x40000000)
+    fd = len(buf) == CANFD_MTU
+    want = can.Message(timestamp=12.5, arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
+                       is_remote_frame=rtr, is_error_frame=bool(can_id & 0x20000000), is_fd=fd,
+                       bitrate_switch=fd and bool(flags & 1), error_state_indicator=fd and bool(flags & 2), dlc=n,
+                       data=b"" if rtr else buf[8:8 + n], channel="ch", is_rx=True, check=False)
+    for s in _SLOTS:
+        assert getattr(got, s) == getattr(want, s) and type(getattr(got, s)) is type(getattr(want, s)), s
+
+
+def test_remembered_filter_verdicts_follow_set_filters(channel):
+    with _bus(channel) as a, _bus(channel) as b:
+        a.set_filters([{"can_id": 0x20, "can_mask": 0x7E0, "extended": False}])
+        for i in (0x21, 0x41, 0x22):
+            b.send(_msg(i))
+        assert [m.arbitration_id for m in iter(lambda: a.recv(timeout=0.2), None)] == [0x21, 0x22]
+        a.set_filters([{"can_id": 0x40, "can_mask": 0x7E0, "extended": False}])
+        for i in (0x21, 0x41):
+            b.send(_msg(i))
+        assert [m.arbitration_id for m in iter(lambda: a.recv(timeout=0.2), None)] == [0x41]
