@@ -310,6 +310,9 @@ class BusOwner:
         self.base = BaseDrive(self, codec.base_node)
         self._clients: dict[int, _Client] = {j.node: j for j in self.joints}
         self._clients[self.base.node] = self.base
+        # identifier -> (client or None for a broadcast, kind, the codec's payload decoder): dispatch()'s
+        # route for the identifiers it has decoded once (Codec.payload_decoder).
+        self._routes: dict[int, tuple[_Client | None, str, Callable[[bytes | bytearray, float], Any]]] = {}
         self.counters = BusCounters()
         self.last_error: str | None = None
         self.kernel_filters = False
@@ -340,24 +343,53 @@ class BusOwner:
             c.frames_in -= 1        # what a kernel filter would have kept out
             c.filtered += 1
             return
+        route = self._routes.get(msg.arbitration_id)
+        if route is None or msg.is_extended_id or msg.is_remote_frame:
+            self._dispatch_decoded(msg, stamp)
+            return
+        client, kind, payload_of = route     # a standard data frame of an identifier decoded before
+        try:
+            payload = payload_of(msg.data, stamp)
+        except UnknownFrame:
+            c.unknown_ids += 1
+            return
+        except (FrameError, ValueError) as exc:
+            self._malformed(msg, exc)
+            return
+        if client is None:
+            c.own_broadcasts += 1
+            return
+        client.counters.frames_in += 1
+        client._on(kind, payload)
+
+    def _dispatch_decoded(self, msg: can.Message, stamp: float) -> None:
+        """dispatch() through Codec.decode, for an identifier's first frame (whose route it then keeps:
+        the same decoding without the per-frame checks and the Decoded object) and any frame not a
+        standard data frame."""
+        c = self.counters
         try:
             d = self.codec.decode(msg, stamp)
         except UnknownFrame:
             c.unknown_ids += 1
             return
         except (FrameError, ValueError) as exc:
-            c.malformed += 1
-            client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
-            if client is not None:
-                client.counters.malformed += 1
-            self.last_error = str(exc)
+            self._malformed(msg, exc)
             return
-        if d.role == "broadcast":
+        client = None if d.role == "broadcast" else self._clients[d.node]
+        if not (msg.is_extended_id or msg.is_remote_frame):
+            self._routes[msg.arbitration_id] = (client, d.kind, self.codec.payload_decoder(msg.arbitration_id)[3])
+        if client is None:
             c.own_broadcasts += 1
             return
-        client = self._clients[d.node]
         client.counters.frames_in += 1
         client._on(d.kind, d.payload)
+
+    def _malformed(self, msg: can.Message, exc: Exception) -> None:
+        self.counters.malformed += 1
+        client = self._clients.get(msg.arbitration_id >> NODE_SHIFT)
+        if client is not None:
+            client.counters.malformed += 1
+        self.last_error = str(exc)
 
     def poll(self, max_frames: int = 10_000) -> int:
         """Dispatch every frame that has arrived, without blocking."""

@@ -41,6 +41,11 @@ def _flag(v: float) -> bool:
     return v != 0
 
 
+def _feedback(v: dict[str, float], stamp: float) -> JointFeedback:
+    return JointFeedback(v["position"], v["velocity"], v["torque"], v["limit_lower"] != 0,
+                         v["limit_upper"] != 0, v["home_switch"] != 0, int(v["seq"]), stamp)
+
+
 class Codec:
     """Encode and decode every message of the protocol for one robot's node ids."""
 
@@ -63,6 +68,10 @@ class Codec:
         self._param_name = p.param_names
         self._by_id: dict[int, tuple[int, str, str, Callable[[bytes | bytearray], dict[str, float]]]] = {}
         self._ids: dict[tuple[int, int], int] = {}
+        self._payload: dict[int, tuple[int, str, str, Callable[[bytes | bytearray, float], Any]]] = {}
+        self._encode_command = self._joint["COMMAND"].encode_fields
+        self._command_ids: dict[int, int] = {}
+        self._sync_data: dict[tuple[int, float], bytes] = {}
 
     # -- frame construction -------------------------------------------------
     def _msg(self, node: int, layout: MessageLayout, values: dict[str, float]) -> can.Message:
@@ -81,9 +90,12 @@ class Codec:
 
     # -- host -> joint -------------------------------------------------------
     def command(self, node: int, c: JointCommand) -> can.Message:
-        layout = self._joint["COMMAND"]
-        return self._frame(node, layout, layout.encode_fields(
-            mode=int(c.mode), brake=int(c.brake), torque=c.torque, position=c.position, velocity=c.velocity))
+        data = self._encode_command(mode=int(c.mode), brake=int(c.brake), torque=c.torque, position=c.position,
+                                    velocity=c.velocity)
+        aid = self._command_ids.get(node)      # every joint, every cycle: _frame's lookup by node alone
+        if aid is None:
+            aid = self._command_ids[node] = arbitration_id(node, self._joint["COMMAND"].cmd)
+        return codec_frame(aid, data, self.fd)
 
     def set_mode(self, node: int, mode: Mode, token: int) -> can.Message:
         return self._msg(node, self._joint["SET_MODE"], {"mode": int(mode), "token": token & 0xFF})
@@ -122,8 +134,16 @@ class Codec:
         return self._msg(self.base_node, self._base["GRIPPER"], {"action": int(action), "angle": angle})
 
     def sync(self, counter: int, period: float) -> can.Message:
-        layout = self._bc["SYNC"]
-        return self._frame(BROADCAST_NODE, layout, layout.encode_fields(counter=counter & 0xFF, period=period))
+        # One SYNC a cycle, and its bytes depend on the counter's low byte and the period alone: each
+        # (counter, period) is encoded once (a new Message each time: a frame's object is the sender's).
+        key = (counter & 0xFF, period)
+        data = self._sync_data.get(key)
+        if data is None:
+            if len(self._sync_data) >= 1024:
+                self._sync_data.clear()
+            layout = self._bc["SYNC"]
+            data = self._sync_data[key] = layout.encode_fields(counter=key[0], period=period)
+        return self._frame(BROADCAST_NODE, self._bc["SYNC"], data)
 
     def estop(self, reason: int = 0) -> can.Message:
         return self._msg(BROADCAST_NODE, self._bc["ESTOP"], {"reason": reason})
@@ -190,6 +210,24 @@ class Codec:
         node, role, kind, decode = entry
         return Decoded(node, kind, role, self._typed(role, kind, decode(msg.data), stamp))
 
+    def payload_decoder(self, arbitration_id: int) -> tuple[int, str, str, Callable[[bytes | bytearray, float], Any]]:
+        """(node, role, kind, fn) of an identifier, fn(data, stamp) giving what decode() gives as the
+        payload of a standard data frame with that identifier (raising as it does). For a receiver that
+        routes by identifier (BusOwner): no Decoded to build and take apart, no checks repeated, each
+        frame. Raises UnknownFrame for an identifier decode() does not know."""
+        entry = self._payload.get(arbitration_id)
+        if entry is None:
+            node, role, layout = self._lookup(arbitration_id)
+            kind, decode, typed = layout.kind, layout.decode_fast, self._typed
+            if role == "joint" and kind == "FEEDBACK":     # every joint, every cycle: _typed's first case
+                def fn(data, stamp):
+                    return _feedback(decode(data), stamp)
+            else:
+                def fn(data, stamp):
+                    return typed(role, kind, decode(data), stamp)
+            entry = self._payload[arbitration_id] = (node, role, kind, fn)
+        return entry
+
     def _lookup(self, arbitration_id: int) -> tuple[int, str, MessageLayout]:
         """(node, role, layout) of an identifier; cached by decode(), a dict lookup a frame."""
         node, cmd = split_id(arbitration_id)
@@ -208,8 +246,7 @@ class Codec:
     def _typed(self, role: str, kind: str, v: dict[str, float], stamp: float) -> Any:
         # The cycle's frames first: a joint's FEEDBACK and COMMAND, the SYNC.
         if kind == "FEEDBACK":
-            return JointFeedback(v["position"], v["velocity"], v["torque"], v["limit_lower"] != 0,
-                                 v["limit_upper"] != 0, v["home_switch"] != 0, int(v["seq"]), stamp)
+            return _feedback(v, stamp)
         if kind == "COMMAND" and role == "joint":
             mode = _MODES.get(int(v["mode"]))
             return JointCommand(Mode(int(v["mode"])) if mode is None else mode, v["torque"], v["position"],

@@ -268,3 +268,38 @@ def test_kernel_style_filters_keep_other_nodes_out(virtual_channel):
     finally:
         host_bus.shutdown()
         other.shutdown()
+
+
+def test_dispatch_by_route_counts_and_delivers_as_the_first_decode():
+    """BusOwner routes an identifier's later frames by what its first decode found: the same payloads
+    and the same counters, good frames and bad ones alike."""
+    import can as _can
+    from firmware_interface.codec import Codec as _Codec
+    from firmware_interface.types import JointFeedback as _Fb, JointStatus as _St, ModuleState as _MS, Fault as _F
+
+    class _Bus(_can.BusABC):
+        def __init__(self):
+            super().__init__(channel="x")
+
+        def send(self, msg, timeout=None):
+            pass
+
+        def _recv_internal(self, timeout):
+            return None, True
+
+    codec = _Codec()
+    host = BusOwner(_Bus(), codec, clock=lambda: 1.0, use_kernel_filters=False)
+    host.kernel_filters = True          # as if the kernel filtered: the broadcasts reach dispatch's decoding
+    fb = [codec.feedback(2, _Fb(0.1 * k, -0.2, 0.3, k % 2 == 0, False, True, k)) for k in range(3)]
+    short = _can.Message(arbitration_id=fb[0].arbitration_id, data=fb[0].data[:4], is_extended_id=False)
+    hb = codec.heartbeat(2, _St(_MS.READY, Mode.ACTIVE, _F.NONE, False, True, 3, codec.protocol.version))
+    for k, m in enumerate([fb[0], short, fb[1], codec.sync(1, 0.001), codec.sync(2, 0.001), hb, hb, fb[2]]):
+        host.dispatch(m, stamp=float(k))
+        if m is fb[1]:
+            assert host.joints[1].feedback == codec.decode(fb[1], 2.0).payload
+    j = host.joints[1]
+    assert j.feedback == codec.decode(fb[2], 7.0).payload and j.status == codec.decode(hb, 6.0).payload
+    assert (host.counters.frames_in, host.counters.malformed, host.counters.own_broadcasts) == (8, 1, 2)
+    assert (j.counters.frames_in, j.counters.malformed) == (5, 1)
+    assert set(host._routes) == {fb[0].arbitration_id, hb.arbitration_id, codec.sync(0, 0.001).arbitration_id}
+    host.bus.shutdown()

@@ -224,3 +224,53 @@ def test_codec_frame_is_make_message_with_its_defaults(fd):
     for s in slots:
         assert getattr(fast, s) == getattr(general, s), s
     assert fast.equals(general, timestamp_delta=None)
+
+
+def _every_frame():
+    return [
+        CODEC.command(1, JointCommand(Mode.ACTIVE, -12.34, 1.2345, -0.5, True)),
+        CODEC.feedback(2, JointFeedback(-2.5, 3.0, 45.6, True, False, True, 17)),
+        CODEC.heartbeat(3, JointStatus(ModuleState.FAULT, Mode.BRAKED, Fault.WATCHDOG, True, True, 200, 1)),
+        CODEC.mode_ack(4, ModeAck(Mode.PASSIVE, Mode.BRAKED, 9, ModeResult.FAULTED)),
+        CODEC.param_value(5, ParamValue("friction_f_c", 1.25, ParamStatus.OK)),
+        CODEC.odometry(BaseOdometry(1.234, -0.5, 3.1, 200)), CODEC.base_speeds(BaseSpeeds(0.1, 0.2, 0.15, 0.3)),
+        CODEC.base_heartbeat(BaseStatus(ModuleState.READY, Fault.NONE, True, True, 5, 1)),
+        CODEC.base_command(BaseCommand(-0.3, 0.5, True)), CODEC.set_mode(1, Mode.ACTIVE, 3), CODEC.brake(1, True),
+        CODEC.homing(1, True, -1, 0.2), CODEC.clear_faults(1), CODEC.param_read(1, "kp"),
+        CODEC.param_write(1, "kp", 10.0), CODEC.gripper(GripperAction.TURN_KNOB, 0.9), CODEC.sync(7, 0.002),
+        CODEC.estop(0), CODEC.estop_clear(), CODEC.clear_faults(8), CODEC.param_write(8, "max_speed", 0.2)]
+
+
+def test_payload_decoder_gives_decodes_payload():
+    for f in _every_frame():
+        d = CODEC.decode(f, 3.5)
+        node, role, kind, fn = CODEC.payload_decoder(f.arbitration_id)
+        assert (node, role, kind) == (d.node, d.role, d.kind)
+        assert fn(f.data, 3.5) == d.payload and type(fn(f.data, 3.5)) is type(d.payload)
+    good = CODEC.command(1, JointCommand(Mode.ACTIVE, 1.0))
+    with pytest.raises(FrameError, match="data bytes"):
+        CODEC.payload_decoder(good.arbitration_id)[3](good.data[:5], 0.0)
+    with pytest.raises(UnknownFrame):
+        CODEC.payload_decoder(20 << 5 | 1)
+
+
+def test_sync_and_command_frames_are_the_general_encoders():
+    """sync() encodes each (counter, period) once, command() looks its identifier up by node: the same
+    frames as _frame over encode_fields, and a new Message each call."""
+    codec = Codec()
+    sync, command = codec._bc["SYNC"], codec._joint["COMMAND"]
+    for counter in (0, 7, 255, 256, 1000, 7):
+        for period in (0.001, 0.002):
+            a, b = codec.sync(counter, period), codec.sync(counter, period)
+            want = codec._frame(0, sync, sync.encode({"counter": counter & 0xFF, "period": period}))
+            assert a is not b and a.data is not b.data
+            for m in (a, b):
+                assert (m.arbitration_id, m.data, m.dlc, m.is_fd) == (want.arbitration_id, want.data, want.dlc, want.is_fd)
+    for node in (1, 5, 1):
+        c = JointCommand(Mode.POST_ACTIVE, -3.25, 0.5, -0.125, True)
+        want = codec._frame(node, command, command.encode(
+            {"mode": 3, "brake": 1, "torque": -3.25, "position": 0.5, "velocity": -0.125}))
+        got = codec.command(node, c)
+        assert (got.arbitration_id, got.data, got.dlc) == (want.arbitration_id, want.data, want.dlc)
+    with pytest.raises(FrameError, match="outside"):
+        codec.sync(3, 1e9)

@@ -28,6 +28,7 @@ class CanHardware:
         self.cycle = 0
         self.feedback_timeouts = 0
         self._awaiting: list | None = None
+        self._nodes = tuple(j.node for j in owner.joints)
 
     @property
     def n_joints(self) -> int:
@@ -51,7 +52,8 @@ class CanHardware:
 
     async def write(self, commands: HardwareCommands) -> None:
         owner = self.owner
-        frames = [j.command_frame(c) for j, c in zip(owner.joints, commands.joints)]
+        command = owner.codec.command       # what JointModule.command_frame calls, without the hop
+        frames = [command(node, c) for node, c in zip(self._nodes, commands.joints)]
         base_due = self.cycle % self.base_divider == 0
         if base_due:
             frames.append(owner.base.command_frame(commands.base))
