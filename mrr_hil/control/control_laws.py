@@ -224,5 +224,13 @@ class ActiveAdaptiveLaw:
             if saturated[j] or not abs(r[j]) > dz or (active is not None and not active[j]):
                 continue
             c = -dt * r[j]
-            row, lo, hi = up[j], self._lo_rows[j], self._hi_rows[j]
-            self.u_p[j] = [_clip_like_numpy(row[i] + c * k4[i] * d[i], lo[i], hi[i]) for i in range(4)]
+            new = []
+            for x, k, di, lo, hi in zip(up[j], k4, d, self._lo_rows[j], self._hi_rows[j]):
+                x = x + c * k * di
+                # _clip_like_numpy(x, lo, hi), inlined: four of them for each adapting joint, every cycle
+                if not (x != x or x > lo):
+                    x = lo
+                if not (x != x or x < hi):
+                    x = hi
+                new.append(x)
+            self.u_p[j] = new

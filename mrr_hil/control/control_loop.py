@@ -684,26 +684,28 @@ class ControlLoop:
         # Plain floats, written back once: numpy's per-element get/set costs more than the work here.
         q, qd, tau_meas = self.q.tolist(), self.qd.tolist(), self.tau_meas.tolist()
         fresh = False
+        # The per-joint lists as locals: five joints a cycle, several reads of each.
+        status, hb_age, have_fb, seq, age = self._status, self._hb_age, self._have_fb, self._seq, self._age
         for i, r in enumerate(state.joints):
             st = r.status
-            if st is not self._status[i]:     # a new heartbeat, or a MODE_ACK (it replaces the status)
-                self._status[i] = st
-                self._hb_age[i] = 0
+            if st is not status[i]:     # a new heartbeat, or a MODE_ACK (it replaces the status)
+                status[i] = st
+                hb_age[i] = 0
             else:
-                self._hb_age[i] += 1
+                hb_age[i] += 1
             fb = r.feedback
-            if fb is not None and (not self._have_fb[i] or fb.seq != self._seq[i]):
-                if self._have_fb[i]:
+            if fb is not None and (not have_fb[i] or fb.seq != seq[i]):
+                if have_fb[i]:
                     dq = fb.position - q[i]
-                    if abs(dq) > self._jump_limit[i] * (self._age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
+                    if abs(dq) > self._jump_limit[i] * (age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
                         jumped = (jumped or []) + [(i, dq, q[i])]
-                self._seq[i] = fb.seq
-                self._have_fb[i] = True
-                self._age[i] = 0
+                seq[i] = fb.seq
+                have_fb[i] = True
+                age[i] = 0
                 q[i], qd[i], tau_meas[i] = fb.position, fb.velocity, fb.torque
                 fresh = True
             else:
-                self._age[i] += 1
+                age[i] += 1
         if fresh:
             self.q[:], self.qd[:], self.tau_meas[:] = q, qd, tau_meas
         self._base_status = state.base_status
@@ -753,15 +755,20 @@ class ControlLoop:
 
     def _stale_reason(self) -> str | None:
         lc = self.cfg.loop
-        for i in range(self.n):
-            limit = lc.stale_feedback_cycles if self._have_fb[i] else lc.startup_grace_cycles
-            if self._age[i] > limit:
-                what = "no new feedback frame" if self._have_fb[i] else "no feedback ever received"
-                return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})"
+        # Every cycle, and nearly always nothing is stale: the joints are looked at one by one only
+        # when some age is beyond the lower of the two limits (the same answer, far fewer steps).
+        if max(self._age) > min(lc.stale_feedback_cycles, lc.startup_grace_cycles):
+            for i in range(self.n):
+                limit = lc.stale_feedback_cycles if self._have_fb[i] else lc.startup_grace_cycles
+                if self._age[i] > limit:
+                    what = "no new feedback frame" if self._have_fb[i] else "no feedback ever received"
+                    return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})"
         if lc.require_base:
             limit = lc.stale_base_cycles if self._have_base else lc.startup_grace_cycles
             if self._base_age > limit:
                 return f"base odometry stale: no new frame for {self._base_age} cycles (limit {limit})"
+        if max(self._hb_age) <= self._hb_limit:
+            return None
         for i in range(self.n):
             if self._status[i] is not None and self._hb_age[i] > self._hb_limit:
                 return (f"J{i + 1} heartbeat lost: none for {self._hb_age[i]} cycles (limit {self._hb_limit}); "

@@ -160,6 +160,9 @@ class JointModeManager:
         self.modes: list[HostMode] = [HostMode.DISABLED] * n
         self.pending: dict[int, Pending] = {}
         self.seen: list[bool] = [False] * n
+        # (status, observed_mode(status)) per joint: a status object is the module's word as heard, never
+        # changed once read (a new heartbeat or ack is a new object), and most cycles bring none.
+        self._observed: list[tuple[JointStatus | None, HostMode]] = [(None, HostMode.DISABLED)] * n
 
     # ----------------------------------------------------------- prepare
     @staticmethod
@@ -208,7 +211,12 @@ class JointModeManager:
                 continue
             if st is not None:
                 self.seen[j] = True
-            now = observed_mode(st) if st is not None else self.modes[j]
+                last, now = self._observed[j]
+                if st is not last:
+                    now = observed_mode(st)
+                    self._observed[j] = (st, now)
+            else:
+                now = self.modes[j]
             before = self.modes[j]
             p = self.pending.get(j)
             if now != before:
