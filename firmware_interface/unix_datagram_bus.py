@@ -342,7 +342,8 @@ class UnixDatagramBus(can.BusABC):
             frame = pack_frame(msg)
         except ValueError as exc:
             raise CanOperationError(str(exc)) from exc
-        self._rescan()
+        if time.monotonic() >= self._next_stat:     # _rescan()'s own first test, without the call each frame
+            self._rescan()
         wait = self.send_timeout if timeout is None else timeout
         congested = self._congested
         io = _IO
@@ -436,8 +437,8 @@ class UnixDatagramBus(can.BusABC):
                 self.bad_frames += 1        # a classic socket does not see FD frames
                 continue
             self.rx_frames += 1
-            if filtered and not self._accepts(msg):
-                continue
+            if filtered and not self._verdicts.get((msg.arbitration_id, msg.is_extended_id)) and not self._accepts(msg):
+                continue    # (the remembered verdict, else _accepts decides: every frame a host receives)
             return msg, True
 
     def _wait_readable(self, deadline: float | None) -> bool:

@@ -416,3 +416,27 @@ def test_passive_law_floats_equal_the_vector_formulas_bit_for_bit(trend, gff):
             want = want + g
         want = clip_torque(want, MAXT)
         assert _same_bits(law.torques(tuple(mask.tolist()), qd, g.tolist(), tau_s), want), k
+
+
+def test_quintic_sample_floats_is_the_per_index_formula_bit_for_bit():
+    """sample_floats walks the joints' coefficients together: the same operations, in the same order, as
+    the per-index formula it replaced, so the same bits."""
+    from mrr_hil.control.trajectory import Quintic
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        n = int(rng.integers(1, 7))
+        tr = Quintic.between(rng.normal(size=n), rng.normal(size=n), float(rng.uniform(0.05, 3.0)),
+                             rng.normal(size=n), rng.normal(size=n), t0=float(rng.uniform(-1, 1)))
+        for t in [tr.t0 - 0.1, tr.t0, *rng.uniform(tr.t0, tr.t_end, 5), tr.t_end - 1e-9, tr.t_end, tr.t_end + 1.0]:
+            tau = min(max(t - tr.t0, 0.0), tr.duration)
+            if t - tr.t0 >= tr.duration:
+                want = tr.q1.tolist(), [0.0] * n, [0.0] * n
+            else:
+                c0, c1, c2, c3, c4, c5 = tr.coeffs.tolist()
+                t5, t20 = tau * 5, tau * 20
+                want = ([c0[j] + tau * (c1[j] + tau * (c2[j] + tau * (c3[j] + tau * (c4[j] + tau * c5[j]))))
+                         for j in range(n)],
+                        [c1[j] + tau * (2 * c2[j] + tau * (3 * c3[j] + tau * (4 * c4[j] + t5 * c5[j]))) for j in range(n)],
+                        [2 * c2[j] + tau * (6 * c3[j] + tau * (12 * c4[j] + t20 * c5[j])) for j in range(n)])
+            got = tr.sample_floats(float(t))
+            assert [np.array(g).tobytes() for g in got] == [np.array(w).tobytes() for w in want]

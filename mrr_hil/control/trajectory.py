@@ -56,12 +56,13 @@ class Quintic:
         n = len(self.q1)
         if t - self.t0 >= self.duration:
             return self.q1.tolist(), [0.0] * n, [0.0] * n
-        c0, c1, c2, c3, c4, c5 = self.coeffs.tolist()
         t5 = tau * 5
         t20 = tau * 20
-        p = [c0[j] + tau * (c1[j] + tau * (c2[j] + tau * (c3[j] + tau * (c4[j] + tau * c5[j])))) for j in range(n)]
-        v = [c1[j] + tau * (2 * c2[j] + tau * (3 * c3[j] + tau * (4 * c4[j] + t5 * c5[j]))) for j in range(n)]
-        a = [2 * c2[j] + tau * (6 * c3[j] + tau * (12 * c4[j] + t20 * c5[j])) for j in range(n)]
+        p, v, a = [], [], []
+        for k0, k1, k2, k3, k4, k5 in zip(*self.coeffs.tolist()):     # joint by joint: its six coefficients
+            p.append(k0 + tau * (k1 + tau * (k2 + tau * (k3 + tau * (k4 + tau * k5)))))
+            v.append(k1 + tau * (2 * k2 + tau * (3 * k3 + tau * (4 * k4 + t5 * k5))))
+            a.append(2 * k2 + tau * (6 * k3 + tau * (12 * k4 + t20 * k5)))
         return p, v, a
 
     def peaks(self, samples: int = 201) -> tuple[np.ndarray, np.ndarray]:
