@@ -116,6 +116,10 @@ class ActiveAdaptiveLaw:
             _per_joint(nominal.f_s, n), _per_joint(-np.asarray(nominal.f_tau, float), n),
             _per_joint(-np.asarray(nominal.f_s, float), n)))
         self._k4 = np.broadcast_to(self.k, (4,)).tolist()
+        # smooth_sign(qd, v_eps) with a scalar v_eps > 0 (and no deadband) is np.tanh(qd / v_eps): that
+        # branch taken directly each cycle, without the function's scalar tests.
+        v_eps = gains.v_eps
+        self._tanh_scale = v_eps if np.isscalar(v_eps) and v_eps != 0 else None
         self._lo_rows = self._lo.tolist()
         self._hi_rows = self._hi.tolist()
 
@@ -163,7 +167,10 @@ class ActiveAdaptiveLaw:
         and returns a list.  Inactive rows of tau are 0.0."""
         n = len(q)
         qdl = qd.tolist()
-        s = smooth_sign(qd, self.gains.v_eps).tolist()
+        if self._tanh_scale is not None:
+            s = np.tanh(np.asarray(qd, float) / self._tanh_scale).tolist()
+        else:
+            s = smooth_sign(qd, self.gains.v_eps).tolist()
         e = [0.0] * n
         edot = [0.0] * n
         u = list(qdl)
