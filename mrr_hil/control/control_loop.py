@@ -263,6 +263,9 @@ class ControlLoop:
         self._hb_age = [0] * n        # cycles since the module last spoke for its status (heartbeat or ack)
         self._hb_limit = max(1, math.ceil(lc.stale_heartbeat_s / self.period))
         self._jump_limit = (2.0 * self.robot.array("max_velocity") * self.period).tolist()
+        # (lower, upper) per joint as floats: robot.lower / .upper build their arrays on each access, and
+        # a controller streams every joint's reference every cycle.
+        self._limits = list(zip(self.robot.lower.tolist(), self.robot.upper.tolist()))
         self._brake_ref: list[float | None] = [None] * n
         self._brake_failed: set[int] = set()
         self.feedback_jumps = 0       # implausible encoder jumps seen
@@ -351,7 +354,8 @@ class ControlLoop:
         """Set an ACTIVE joint's reference for this cycle (replaces its trajectory)."""
         if self.modes.modes[joint] != HostMode.ACTIVE:
             raise ModeTransitionError(joint, f"J{joint + 1}: a streamed reference needs an ACTIVE joint")
-        if not self.robot.lower[joint] <= q <= self.robot.upper[joint]:
+        lo, hi = self._limits[joint]
+        if not lo <= q <= hi:
             raise ValueError(f"J{joint + 1}: reference {q:.4f} rad outside the joint limits")
         if self._stream is None:
             self._stream = _Streamed(self.n, self.pacer.time)
@@ -496,7 +500,9 @@ class ControlLoop:
         state = await self.hw.read()
         self._ingest(state)
         before = list(self.modes.modes)
-        self._handle_events(self.modes.update([r.status for r in state.joints], cycle), t, before)
+        events = self.modes.update([r.status for r in state.joints], cycle)
+        if events:      # most cycles have none
+            self._handle_events(events, t, before)
         self._check_staleness()
         self._check_brakes(state)
         if self.safe_stop_reason is not None:
@@ -734,7 +740,7 @@ class ControlLoop:
             # BRAKED always means the brake is asked (an ack says so before the next heartbeat does);
             # DISABLED does too unless the brake was released by hand (then the heartbeat says so).
             m = modes[j]
-            if (m is HostMode.BRAKED or m is HostMode.DISABLED and st is not None and st.brake_engaged) \
+            if (m is _H_BRAKED or m is _H_DISABLED and st is not None and st.brake_engaged) \
                     and self._have_fb[j] and j not in self._brake_failed:
                 ref = self._brake_ref[j]
                 if ref is None:
@@ -1027,14 +1033,18 @@ class _CommandInputs:
 
 # The command each host mode sends its module: (joint, mode, inputs) -> JointCommand.
 # FAULT / ESTOPPED: nothing to drive; the module's watchdog is kept fed and the brake asked.
+# The module modes as constants: an Enum class attribute costs ~0.3 us to look up here, and these run
+# for every joint, every cycle (the same member objects).
+_ACTIVE, _POST_ACTIVE, _PASSIVE, _BRAKED_MODE, _DISABLED = (Mode.ACTIVE, Mode.POST_ACTIVE, Mode.PASSIVE, Mode.BRAKED,
+                                                            Mode.DISABLED)
 _COMMAND: dict[HostMode, Callable[[int, HostMode, _CommandInputs], JointCommand]] = {
-    HostMode.ACTIVE: lambda j, m, c: JointCommand(Mode.ACTIVE, c.tau[j], c.q_ref[j], c.qd_ref[j]),
-    HostMode.POST_ACTIVE: lambda j, m, c: JointCommand(Mode.POST_ACTIVE, c.hold[j], c.q_hold[j], 0.0, c.brake_hold),
-    HostMode.PASSIVE: lambda j, m, c: JointCommand(Mode.PASSIVE, c.passive[j], c.q[j], c.qd[j]),
-    HostMode.BRAKED: lambda j, m, c: JointCommand(Mode.BRAKED, 0.0, c.q[j], 0.0, True),
-    HostMode.DISABLED: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, c.safe),
-    HostMode.FAULT: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, True),
-    HostMode.ESTOPPED: lambda j, m, c: JointCommand(Mode.DISABLED, 0.0, c.q[j], 0.0, True),
+    HostMode.ACTIVE: lambda j, m, c: JointCommand(_ACTIVE, c.tau[j], c.q_ref[j], c.qd_ref[j]),
+    HostMode.POST_ACTIVE: lambda j, m, c: JointCommand(_POST_ACTIVE, c.hold[j], c.q_hold[j], 0.0, c.brake_hold),
+    HostMode.PASSIVE: lambda j, m, c: JointCommand(_PASSIVE, c.passive[j], c.q[j], c.qd[j]),
+    HostMode.BRAKED: lambda j, m, c: JointCommand(_BRAKED_MODE, 0.0, c.q[j], 0.0, True),
+    HostMode.DISABLED: lambda j, m, c: JointCommand(_DISABLED, 0.0, c.q[j], 0.0, c.safe),
+    HostMode.FAULT: lambda j, m, c: JointCommand(_DISABLED, 0.0, c.q[j], 0.0, True),
+    HostMode.ESTOPPED: lambda j, m, c: JointCommand(_DISABLED, 0.0, c.q[j], 0.0, True),
 }
 
 
@@ -1045,3 +1055,4 @@ def _safe_command(j: int, m: HostMode, c: _CommandInputs) -> JointCommand:
 
 _SAFE_COMMAND = _safe_command
 _BRAKED = (HostMode.BRAKED, HostMode.DISABLED)
+_H_BRAKED, _H_DISABLED = HostMode.BRAKED, HostMode.DISABLED     # _check_brakes' tests, every joint every cycle

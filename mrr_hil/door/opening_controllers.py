@@ -184,6 +184,8 @@ class AllActiveIK:
         self.l2 = float(np.linalg.norm(kin.offsets[2]))
         self.l3 = float(np.linalg.norm(kin.offsets[3]))
         self._prev: np.ndarray | None = None
+        self._limits_of = None      # the robot whose joint limits _lower, _upper are
+        self._lower = self._upper = None
 
     def _believed_phi(self, j1: np.ndarray) -> float:
         # Solve |J1 - J5(phi)| = d15 for phi near the previous solution (Newton, numeric slope).
@@ -219,7 +221,9 @@ class AllActiveIK:
         return np.array([q1, q2, q3, q4, q5])
 
     def stream(self, loop, pose_g: np.ndarray) -> None:
-        q = np.clip(self.references(pose_g), loop.robot.lower, loop.robot.upper)
+        if self._limits_of is not loop.robot:   # robot.lower / .upper build new arrays on each access
+            self._limits_of, self._lower, self._upper = loop.robot, loop.robot.lower, loop.robot.upper
+        q = np.clip(self.references(pose_g), self._lower, self._upper)
         qd = np.zeros_like(q) if self._prev is None else (q - self._prev) / loop.period
         self._prev = q
         for j in range(len(q)):
