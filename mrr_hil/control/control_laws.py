@@ -116,6 +116,10 @@ class ActiveAdaptiveLaw:
             _per_joint(nominal.f_s, n), _per_joint(-np.asarray(nominal.f_tau, float), n),
             _per_joint(-np.asarray(nominal.f_s, float), n)))
         self._k4 = np.broadcast_to(self.k, (4,)).tolist()
+        # smooth_sign(qd, v_eps) with a scalar v_eps > 0 (and no deadband) is np.tanh(qd / v_eps): that
+        # branch taken directly each cycle, without the function's scalar tests.
+        v_eps = gains.v_eps
+        self._tanh_scale = v_eps if np.isscalar(v_eps) and v_eps != 0 else None
         self._lo_rows = self._lo.tolist()
         self._hi_rows = self._hi.tolist()
 
@@ -163,7 +167,10 @@ class ActiveAdaptiveLaw:
         and returns a list.  Inactive rows of tau are 0.0."""
         n = len(q)
         qdl = qd.tolist()
-        s = smooth_sign(qd, self.gains.v_eps).tolist()
+        if self._tanh_scale is not None:
+            s = np.tanh(np.asarray(qd, float) / self._tanh_scale).tolist()
+        else:
+            s = smooth_sign(qd, self.gains.v_eps).tolist()
         e = [0.0] * n
         edot = [0.0] * n
         u = list(qdl)
@@ -224,5 +231,13 @@ class ActiveAdaptiveLaw:
             if saturated[j] or not abs(r[j]) > dz or (active is not None and not active[j]):
                 continue
             c = -dt * r[j]
-            row, lo, hi = up[j], self._lo_rows[j], self._hi_rows[j]
-            self.u_p[j] = [_clip_like_numpy(row[i] + c * k4[i] * d[i], lo[i], hi[i]) for i in range(4)]
+            new = []
+            for x, k, di, lo, hi in zip(up[j], k4, d, self._lo_rows[j], self._hi_rows[j]):
+                x = x + c * k * di
+                # _clip_like_numpy(x, lo, hi), inlined: four of them for each adapting joint, every cycle
+                if not (x != x or x > lo):
+                    x = lo
+                if not (x != x or x < hi):
+                    x = hi
+                new.append(x)
+            self.u_p[j] = new
