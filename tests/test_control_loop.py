@@ -447,3 +447,24 @@ def test_after_resolves_in_loop_time_and_fails_when_the_loop_stops():
             long.result(timeout=0)
 
     asyncio.run(scenario())
+
+
+def test_an_encoder_jump_is_judged_over_the_periods_since_the_last_reading():
+    """A real-time loop that overran skips the deadlines it missed (pacer.k jumps) while the robot moves
+    on: the reading after the stall may be that much further.  Counting the cycles run instead tripped
+    real-time openings on "encoder implausible" after every stall of the host's thread."""
+    loop = make_loop(FakeArm())
+    q0 = START.tolist()
+    limit = 2.0 * ROBOT.joints[0].max_velocity * loop.period        # one period's allowance for J1
+
+    def reading(k: int, dq1: float) -> HardwareState:
+        return HardwareState([JointReading(JointFeedback(q0[j] + (dq1 if j == 0 else 0.0), 0.0, 0.0, seq=k))
+                              for j in range(5)])
+
+    loop._ingest(reading(0, 0.0), 0)
+    # ten periods since the last reading (nine missed): five periods' allowance is plausible then
+    loop._ingest(reading(1, 5.0 * limit), 10)
+    assert loop.feedback_jumps == 0 and loop.safe_stop_reason is None
+    loop._ingest(reading(2, 5.0 * limit + 3.0 * limit), 11)   # three periods' worth in one: a glitch
+    assert loop.feedback_jumps == 1
+    assert loop.safe_stop_reason.startswith("J1 encoder implausible") and "over 1 period)" in loop.safe_stop_reason

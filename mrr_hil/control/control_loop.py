@@ -261,6 +261,9 @@ class ControlLoop:
         self._traj: list[tuple[Any, int] | None] = [None] * n
         self._seq: list[int | None] = [None] * n
         self._age = [0] * n
+        # The cycle index (pacer.k) of each joint's last fresh reading: a real-time loop that overran skips
+        # the deadlines it missed, and the joint moved on through them.
+        self._fresh_k = [0] * n
         self._have_fb = [False] * n
         self._base_status: BaseStatus | None = None
         self._base_seq: int | None = None
@@ -516,7 +519,7 @@ class ControlLoop:
         cycle, t = self.pacer.k, self.pacer.time
         await self._drain_requests(cycle, t)
         state = await self.hw.read()
-        self._ingest(state)
+        self._ingest(state, cycle)
         before = list(self.modes.modes)
         events = self.modes.update([r.status for r in state.joints], cycle)
         if events:      # most cycles have none
@@ -727,13 +730,14 @@ class ControlLoop:
         self.q_ref[idx], self.qd_ref[idx], self.qdd_ref[idx] = traj.sample(t)
 
     # ----------------------------------------------------------- state
-    def _ingest(self, state: HardwareState) -> None:
+    def _ingest(self, state: HardwareState, cycle: int) -> None:
         jumped = None
         # Plain floats, written back once: numpy's per-element get/set costs more than the work here.
         q, qd, tau_meas = self.q.tolist(), self.qd.tolist(), self.tau_meas.tolist()
         fresh = False
         # The per-joint lists as locals: five joints a cycle, several reads of each.
         status, hb_age, have_fb, seq, age = self._status, self._hb_age, self._have_fb, self._seq, self._age
+        fresh_k = self._fresh_k
         for i, r in enumerate(state.joints):
             st = r.status
             if st is not status[i]:     # a new heartbeat, or a MODE_ACK (it replaces the status)
@@ -744,12 +748,17 @@ class ControlLoop:
             fb = r.feedback
             if fb is not None and (not have_fb[i] or fb.seq != seq[i]):
                 if have_fb[i]:
+                    # How far the joint may have gone since the last reading: two max velocities over the
+                    # periods in between, the deadlines an overrun skipped included (counting the cycles
+                    # run instead tripped real-time runs after every stall of the host's thread).
                     dq = fb.position - q[i]
-                    if abs(dq) > self._jump_limit[i] * (age[i] + 1) + self.cfg.loop.feedback_jump_margin_rad:
-                        jumped = (jumped or []) + [(i, dq, q[i])]
+                    periods = max(1, cycle - fresh_k[i])
+                    if abs(dq) > self._jump_limit[i] * periods + self.cfg.loop.feedback_jump_margin_rad:
+                        jumped = (jumped or []) + [(i, dq, q[i], periods)]
                 seq[i] = fb.seq
                 have_fb[i] = True
                 age[i] = 0
+                fresh_k[i] = cycle
                 q[i], qd[i], tau_meas[i] = fb.position, fb.velocity, fb.torque
                 fresh = True
             else:
@@ -766,11 +775,11 @@ class ControlLoop:
         else:
             self._base_age += 1
         if jumped:
-            for i, dq, q_before in jumped:
+            for i, dq, q_before, periods in jumped:
                 self.feedback_jumps += 1
                 if self.safe_stop_reason is None:
                     self._trip(f"J{i + 1} encoder implausible: position jumped {dq:+.4f} rad in one reading "
-                               f"(beyond 2 x max velocity)")
+                               f"(beyond 2 x max velocity over {periods} period{'s' if periods > 1 else ''})")
                     self._q_safe[i] = q_before      # hold where the joint was, not where the glitch says
 
     def _check_brakes(self, state: HardwareState) -> None:
