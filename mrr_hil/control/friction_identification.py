@@ -418,7 +418,8 @@ def check_fit(fit: FrictionFit, sweep: SweepResult, model: FrictionParams, joint
             f"{lo:g}..{hi:g} x): a blocked joint, a wrong torque, or a model far off; not put in force")
 
 
-async def _wrap(fut: concurrent.futures.Future, what: str):
+async def await_loop(fut: concurrent.futures.Future, what: str):
+    """A loop request's result; its failure as a FrictionIdentificationError naming `what`."""
     try:
         return await asyncio.wrap_future(fut)
     except asyncio.CancelledError:
@@ -479,8 +480,8 @@ async def identify_friction(loop, cfg: FrictionSweepConfig | None = None,
                 fut = loop.switch_modes({j: HostMode.ACTIVE}, goals={j: start})
             except Exception as exc:      # refused before it was queued
                 raise FrictionIdentificationError(f"{name} active: {exc}") from exc
-            await _wrap(fut, f"{name} active")
-            await _wrap(loop.wait_until(_reached(j, start), 10.0, f"{name} at the sweep's start"),
+            await await_loop(fut, f"{name} active")
+            await await_loop(loop.wait_until(_reached(j, start), 10.0, f"{name} at the sweep's start"),
                         f"{name} to the sweep's start")
             sweep = ConstantVelocitySweep(j, start, cfg)
             fut = loop.run_controller(sweep)
@@ -492,10 +493,10 @@ async def identify_friction(loop, cfg: FrictionSweepConfig | None = None,
                     tick.cancel()
                 report(name, (n * per_joint + 2.0 + sweep.elapsed) / total,
                        f"{name}: sweeping ({sweep.elapsed:.1f} of {sweep.duration:.1f} s)")
-            result: SweepResult = await _wrap(fut, f"{name} sweep")
-            await _wrap(loop.move_joints({j: q0}), f"{name} back to {q0:+.3f} rad")
-            await _wrap(loop.wait_until(_reached(j, q0), 10.0, f"{name} back at its angle"), f"{name} back")
-            await _wrap(loop.switch_modes({j: HostMode.POST_ACTIVE}), f"{name} hold")
+            result: SweepResult = await await_loop(fut, f"{name} sweep")
+            await await_loop(loop.move_joints({j: q0}), f"{name} back to {q0:+.3f} rad")
+            await await_loop(loop.wait_until(_reached(j, q0), 10.0, f"{name} back at its angle"), f"{name} back")
+            await await_loop(loop.switch_modes({j: HostMode.POST_ACTIVE}), f"{name} hold")
         except BaseException:
             await _hold_after_failure(loop, j)
             raise
@@ -534,7 +535,7 @@ async def hold_every_joint(loop, timeout_s: float = 5.0) -> None:
         snap = lp.snapshot()
         return max(snap.feedback_age) < 3 and all(st is not None for st in snap.joint_status)
 
-    await _wrap(loop.wait_until(heard, timeout_s, "feedback and heartbeats from every joint"), "prepare")
+    await await_loop(loop.wait_until(heard, timeout_s, "feedback and heartbeats from every joint"), "prepare")
     snap = loop.snapshot()
     if snap.safe_stopped:
         raise FrictionIdentificationError(f"the control loop is safe-stopped: {snap.safe_stop_reason}")
@@ -547,4 +548,4 @@ async def hold_every_joint(loop, timeout_s: float = 5.0) -> None:
             fut = loop.switch_modes(to_hold)
         except Exception as exc:
             raise FrictionIdentificationError(f"enable every joint (hold): {exc}") from exc
-        await _wrap(fut, "enable every joint (hold)")
+        await await_loop(fut, "enable every joint (hold)")

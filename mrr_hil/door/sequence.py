@@ -39,6 +39,7 @@ from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_a
 from mrr_hil.door.estimation import DoorEstimate, fit_door
 from mrr_hil.control.friction_identification import (FrictionIdentification, FrictionIdentificationError,
                                                      FrictionSweepConfig, identify_friction)
+from mrr_hil.control.holding import hold_where_they_are
 from mrr_hil.control.joint_modes import HostMode
 from mrr_hil.robot.kinematics import ArmKinematics, IKError
 from mrr_hil.door.opening_controllers import (
@@ -272,17 +273,7 @@ class OpenDoor:
         """Base stopped, every joint holding where it is; braked if holding cannot be had."""
         loop = self.loop
         try:
-            loop.cancel_controller(reason)
-            loop.set_base_velocity(0.0, 0.0)
-            snap = loop.snapshot()
-            if snap.safe_stopped:
-                return
-            holdable = {j: HostMode.POST_ACTIVE for j, m in enumerate(snap.modes)
-                        if m in (HostMode.ACTIVE, HostMode.PASSIVE, HostMode.POST_ACTIVE)}
-            if holdable:
-                await asyncio.wait_for(asyncio.wrap_future(loop.switch_modes(holdable)), 2.0)
-        except Exception:   # holding failed or timed out: the loop's own safe stop brakes everything
-            loop.safe_stop(f"task ended ({reason}) and holding failed")
+            await hold_where_they_are(loop, reason, f"task ended ({reason}) and holding failed")
         finally:
             if self.phases and self.phases[-1].ended_loop_s is None:
                 self.phases[-1].ended_loop_s = loop.snapshot().time

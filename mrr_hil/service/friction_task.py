@@ -23,8 +23,8 @@ import numpy as np
 
 from mrr_hil.control.friction_identification import (JOINT_NAMES, PARAMS, FrictionIdentificationError,
                                                      FrictionSweepConfig, hold_every_joint, identify_friction,
-                                                     params_dict, params_from_dict)
-from mrr_hil.control.joint_modes import HostMode
+                                                     await_loop, params_dict, params_from_dict)
+from mrr_hil.control.holding import hold_where_they_are
 from mrr_hil.robot.friction import FrictionParams
 from mrr_hil.service.records import dumps
 from mrr_hil.service.task_model import TaskRecord
@@ -141,15 +141,6 @@ def model_params(system: Any) -> FrictionParams:
     return FrictionParams.from_robot(system.robot)
 
 
-async def _await(fut, what: str):
-    try:
-        return await asyncio.wrap_future(fut)
-    except asyncio.CancelledError:
-        raise
-    except Exception as exc:
-        raise FrictionIdentificationError(f"{what}: {exc}") from exc
-
-
 async def run_identify_friction(system: Any, task: IdentifyFrictionRecord,
                                 report: Callable[[ProgressReport], None]) -> Outcome:
     """The task: every joint held, the joints swept one at a time, eq. 2 fitted and put in force.  A failure
@@ -178,30 +169,14 @@ async def run_identify_friction(system: Any, task: IdentifyFrictionRecord,
         info = {**ident.info(), "task_id": task.id, "context": context(system)}
         set_phase("apply")
         report(ProgressReport("apply", 0.99, "the loop's laws take the identified parameters"))
-        await _await(loop.set_friction(ident.params, info), "put the identified friction in force")
+        await await_loop(loop.set_friction(ident.params, info), "put the identified friction in force")
     except FrictionIdentificationError as exc:
-        await _make_safe(loop, str(exc))
+        await hold_where_they_are(loop, str(exc), f"friction identification ended ({exc}) and holding failed")
         raise TaskFailure(str(exc), phase=phase[0], error="identification failed") from exc
     except asyncio.CancelledError:
-        await _make_safe(loop, "cancelled")
+        await hold_where_they_are(loop, "cancelled", "friction identification ended (cancelled) and holding failed")
         raise
     return Outcome(True, {**info, "truth": beside_truth(info, sim_truth(system))})
-
-
-async def _make_safe(loop, reason: str) -> None:
-    """Base stopped, every driven joint holding; the loop's safe stop if holding cannot be had."""
-    try:
-        loop.cancel_controller(reason)
-        loop.set_base_velocity(0.0, 0.0)
-        snap = loop.snapshot()
-        if snap.safe_stopped:
-            return
-        holdable = {j: HostMode.POST_ACTIVE for j, m in enumerate(snap.modes)
-                    if m in (HostMode.ACTIVE, HostMode.PASSIVE)}
-        if holdable:
-            await asyncio.wait_for(asyncio.wrap_future(loop.switch_modes(holdable)), 2.0)
-    except BaseException:
-        loop.safe_stop(f"friction identification ended ({reason}) and holding failed")
 
 
 def identified_info(params: FrictionParams, stored: dict[str, Any]) -> dict[str, Any]:
