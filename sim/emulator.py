@@ -196,7 +196,7 @@ class Emulator:
             elif action.action is GripperAction.RELEASE_KNOB:
                 self.plant.release_knob()
         # What the gripper's own sensors report (the knob turns over a few hundred ms).
-        self.base.gripper_closed = bool(self.plant.grasped)
+        self.base.gripper_closed = bool(self.plant.gripper_closed)
         self.base.knob_turned = bool(self.plant.knob_turned)
         if (self.base.gripper_closed, self.base.knob_turned) != before:
             self._send(self.base.status_frame())

@@ -128,6 +128,7 @@ class Plant:
         self._roll = 0.0              # finger roll (rad) relative to the grasp
         self._roll_target = 0.0
         self._weld_ref: tuple[np.ndarray, np.ndarray] | None = None
+        self._centred = False         # the fingers have centred the knob on the roll axis
         self._closer = (scenario.door.closer_preload, scenario.door.closer_stiffness)
 
         imp, pc = S.GRASP_IMPEDANCE, scenario.plant
@@ -351,6 +352,8 @@ class Plant:
         hinge = qpos.item(self._hinge_qadr)       # item(): a Python float, cheaper than a numpy scalar
         if preload or k:
             self._qfrc_applied[self._hinge_dof] = -(preload + k * hinge)
+        if self._grasped and not self._centred:
+            self._centre_fingers()
         if self._grasped and self._roll != self._roll_target:
             step = self.scenario.plant.knob_turn_rate * self.timestep
             self._roll += clamp(self._roll_target - self._roll, -step, step)
@@ -362,6 +365,22 @@ class Plant:
                 eq_active[self._latch_eq] = 0
         elif knob < thr and hinge < 0.005:
             eq_active[self._latch_eq] = 1          # the latch bolt springs back into a closed door
+
+    def _centre_fingers(self) -> None:
+        """One substep of the fingers closing: the knob's offset across the gripper's roll axis shrinks.
+
+        Padded fingers closing on a knob centre it between them, whatever the approach's error
+        across the approach axis; the depth along it stays as it was at contact.
+        """
+        pos0, quat0 = self._weld_ref
+        across = float(math.hypot(pos0[1], pos0[2]))
+        step = self.scenario.plant.finger_centring_speed * self.timestep
+        if across <= step:
+            pos0[1] = pos0[2] = 0.0
+            self._centred = True
+        else:
+            pos0[1:3] *= 1.0 - step / across
+        self._set_weld_roll(self._roll)
 
     def _set_weld_roll(self, roll: float) -> None:
         pos0, quat0 = self._weld_ref
@@ -386,6 +405,11 @@ class Plant:
     def grasped(self) -> bool:
         return self._grasped
 
+    @property
+    def gripper_closed(self) -> bool:
+        """What the gripper's sensor says: holding the knob, the fingers closed (the knob centred)."""
+        return self._grasped and self._centred
+
     def grasp(self) -> bool:
         """Close the gripper on the knob: only within the scenario's tolerance.  Returns whether it grasped."""
         if self._grasped:
@@ -406,6 +430,7 @@ class Plant:
         m.eq_data[e, 3:6] = relpos
         m.eq_data[e, 6:10] = relquat
         self._weld_ref = (relpos.copy(), relquat.copy())
+        self._centred = False
         self._roll = self._roll_target = 0.0
         d.eq_active[e] = 1
         self._grasped = True
@@ -472,7 +497,7 @@ class Plant:
 
     @property
     def knob_turned(self) -> bool:
-        return self._grasped and abs(self._roll_target) > 0 and abs(self._roll - self._roll_target) < 1e-9
+        return self.gripper_closed and abs(self._roll_target) > 0 and abs(self._roll - self._roll_target) < 1e-9
 
     # -- vision ---------------------------------------------------------------------------
     def observe_knob(self) -> np.ndarray:

@@ -141,6 +141,9 @@ class PlantConfig(_Strict):
     grasp_tolerance_m: float = Field(0.02, ge=0.001, le=0.1)
     grasp_tolerance_rad: float = Field(math.radians(15), ge=0.01, le=1.0)
     knob_turn_rate: float = Field(3.0, ge=0.1, le=20.0, description="gripper roll rate when turning the knob (rad/s)")
+    finger_centring_speed: float = Field(0.02, ge=0.001, le=1.0,
+                                         description="closing fingers pull the knob onto the gripper's roll axis "
+                                                     "at this speed (m/s); the gripper reports closed once centred")
 
 
 class Scenario(_Strict):

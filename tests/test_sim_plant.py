@@ -215,6 +215,31 @@ def test_grasp_with_start_error_needs_the_true_pose(robot):
     assert p.grasp()
 
 
+def _knob_in_gripper(p: Plant) -> np.ndarray:
+    d = p.data
+    R = d.xmat[p._gripper].reshape(3, 3)
+    return R.T @ (d.xpos[p._knob_body] - d.xpos[p._gripper])
+
+
+def test_closing_fingers_centre_the_knob_on_the_roll_axis(robot):
+    """An approach a few mm off: the fingers pull the knob onto the roll axis, the depth stays."""
+    p = quiet_plant(robot)
+    q = p.nominal_opening_configuration()
+    p.set_arm_configuration(q + np.array([0.008, 0.006, 0.0, 0.0, -0.01]))
+    off0 = _knob_in_gripper(p)
+    assert 0.004 < float(np.hypot(off0[1], off0[2])) < 0.02          # off the axis, within the tolerance
+    assert p.grasp() and not p.gripper_closed                          # holding, not yet closed
+    for i in (0, 3, 4):                                                # J1, J4, J5 free to follow
+        p.set_brake(i, False)
+    run(p, 0.1)
+    assert not p.gripper_closed
+    run(p, 1.0)
+    assert p.gripper_closed
+    off = _knob_in_gripper(p)
+    assert float(np.hypot(off[1], off[2])) < 5e-4
+    assert off[0] == pytest.approx(off0[0], abs=1e-3)
+
+
 def _grasped_paper_modes(robot, **overrides) -> Plant:
     """Grasped in the opening configuration, J2/J3 held (brakes), J1/J4/J5 limp (zero torque)."""
     p = quiet_plant(robot, **overrides)

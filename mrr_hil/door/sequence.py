@@ -50,6 +50,8 @@ from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, plan_o
 ALL = range(5)
 PASSIVE_JOINTS = (0, 3, 4)      # J1 and the double universal joint J4, J5 (paper III.C step 5)
 HELD_JOINTS = (1, 2)            # J2, J3 (post-active, step 4)
+#: From the gripper closing on the knob to the pull: J2, J3 hold the height, J1, J4, J5 follow the knob.
+GRASP_MODES = {**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.PASSIVE for j in PASSIVE_JOINTS}}
 
 PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
 HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
@@ -367,6 +369,9 @@ class OpenDoor:
 
     async def _grasp(self) -> None:
         self._enter("grasp")
+        # The closing fingers centre the knob between them: J1, J4, J5 passive let the gripper follow
+        # (an arm held in place would be pulled against its own position loop); J2, J3 keep the height.
+        await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         await self._await(self.loop.gripper(GripperAction.CLOSE), "close the gripper")
         await self._wait(lambda lp: _base_status(lp, "gripper_closed"), 1.0, "the gripper closing on the knob")
         self._report(0.5, "turning the knob")
@@ -376,8 +381,7 @@ class OpenDoor:
 
     async def _estimate(self) -> None:
         self._enter("estimate")
-        await self._switch({**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.PASSIVE for j in PASSIVE_JOINTS}},
-                           what="hold J2, J3; J1, J4, J5 passive")
+        await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, self.robot.base.max_accel, self.kin, samples)
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
