@@ -85,6 +85,34 @@ def test_radius_std_is_honest(arc_deg):
         assert 1 / 1.5 < ratio < 1.5, (m, ratio)
 
 
+def _ar1(rng: np.random.Generator, n: int, rho: float, sigma: float, k: int) -> np.ndarray:
+    """(n, k) AR(1) noise of stationary std sigma: what a vibrating arm sampled every few ms gives."""
+    e = rng.normal(0.0, sigma * np.sqrt(1 - rho * rho), (n, k))
+    out = np.empty((n, k))
+    out[0] = rng.normal(0.0, sigma, k)
+    for i in range(1, n):
+        out[i] = rho * out[i - 1] + e[i]
+    return out
+
+
+@pytest.mark.parametrize("method", ["geometric", "pose"])
+def test_radius_std_is_honest_when_the_samples_are_correlated(method):
+    """400 samples whose errors persist over ~40 samples: the std must cover the scatter anyway
+    (white-noise least squares would report it about 6x too small)."""
+    rng = np.random.default_rng(5)
+    err, std = [], []
+    for _ in range(150):
+        pts, yaw = arc(25.0, n=400)
+        pts[:, :2] += _ar1(rng, 400, 0.95, 3e-4, 2)
+        e = fit_door(pts, yaw, method)
+        err.append(e.radius - R)
+        std.append(e.radius_std)
+    err, std = np.array(err), np.array(std)
+    ratio = err.std() / np.median(std)
+    assert 1 / 1.6 < ratio < 1.6, ratio
+    assert np.mean(np.abs(err) <= 2 * std) >= 0.8
+
+
 def test_radius_std_grows_on_short_arcs_and_matches_the_bound():
     rng = np.random.default_rng(3)
     stds = [fit_door(arc(a, rng=rng)[0]).radius_std for a in (15.0, 30.0, 60.0)]

@@ -172,9 +172,15 @@ def _geometric_jacobian(xy: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return np.column_stack([-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(xy))])
 
 
-def _noise_variance(residuals: np.ndarray, n_params: int) -> float:
-    dof = residuals.size - n_params
-    # With exactly as many equations as unknowns the residual says nothing about
+def _noise_variance(residuals: np.ndarray, n_params: int, tau: float = 1.0) -> float:
+    """The variance to scale (A^T A)^-1 by: the noise's, times the residuals' correlation time tau.
+
+    N samples of correlation time tau are worth N / tau independent ones, of which the fit
+    absorbs n_params: E[RSS] = sigma^2 (N - n_params tau), and the estimate's covariance is
+    tau sigma^2 (A^T A)^-1, hence RSS / (N / tau - n_params).
+    """
+    dof = residuals.size / tau - n_params
+    # With no more (independent) equations than unknowns the residual says nothing about
     # the noise: report an infinite uncertainty rather than a false zero.
     return float(np.sum(residuals**2) / dof) if dof > 0 else np.inf
 
@@ -190,7 +196,7 @@ def _covariance(J: np.ndarray, sigma2: float) -> np.ndarray:
 def _geometric_covariance(xy: np.ndarray, centre: np.ndarray, radius: float,
                           residuals: np.ndarray) -> np.ndarray:
     J = _geometric_jacobian(xy, centre)
-    return _covariance(J, _noise_variance(residuals, 3))
+    return _covariance(J, _noise_variance(residuals, 3, _correlation_time(residuals)))
 
 
 def _geometric(xy: np.ndarray, start: tuple[np.ndarray, float] | None = None
@@ -226,8 +232,8 @@ def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     centre, v = theta[:2], theta[2:]
     radius = float(np.hypot(*v))
     res2 = (rhs - A @ theta).reshape(n, 2)
-    # Noise per coordinate from 2N equations and 4 unknowns.
-    sigma2 = _noise_variance(res2.reshape(-1), 4)
+    # Noise per coordinate from 2N equations and 4 unknowns, times the samples' correlation time.
+    sigma2 = _noise_variance(res2.reshape(-1), 4, _correlation_time(res2))
     cov4 = _covariance(A, sigma2)
     # Delta method for r = |v|: dr/dv = v/|v|.
     G = np.zeros((3, 4))
@@ -236,6 +242,36 @@ def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     cov = G @ cov4 @ G.T
     radial = np.hypot(*(xy - centre).T) - radius
     return centre, radius, cov, radial
+
+
+def _correlation_time(residuals: np.ndarray) -> float:
+    """Integrated autocorrelation time of time-ordered residuals (N, k), >= 1.
+
+    Samples taken every few milliseconds from a moving arm are not independent: vibration,
+    encoder steps and the grasp's compliance make runs of residuals of one sign.  Least
+    squares' covariance assumes white residuals; the variance of an estimate made of N
+    correlated samples is tau times larger, tau = 1 + 2 sum_k rho_k, summed while rho_k > 0
+    (a fit's residuals swing negative at long lags: the fit absorbed their slow part).
+    """
+    r = np.asarray(residuals, float)
+    if r.ndim == 1:
+        r = r[:, None]
+    n = r.shape[0]
+    if n < 8:
+        return 1.0
+    r = r - r.mean(axis=0)
+    var = np.sum(r * r, axis=0)
+    taus = []
+    for j in range(r.shape[1]):
+        if var[j] <= 0:
+            continue
+        # all lags at once (FFT): O(N log N) for the thousand samples of an estimation
+        f = np.fft.rfft(r[:, j], 2 * n)
+        acf = np.fft.irfft(f * np.conj(f))[:n // 2] / var[j]
+        neg = np.nonzero(acf[1:] <= 0)[0]
+        k = int(neg[0]) if neg.size else len(acf) - 1
+        taus.append(1.0 + 2.0 * float(np.sum(acf[1:k + 1])))
+    return max(1.0, max(taus)) if taus else 1.0
 
 
 # ----------------------------------------------------------------------------
