@@ -38,6 +38,20 @@ def test_opening_configuration_numbers():
     assert g.dw == pytest.approx(np.hypot(0.80, 0.12))
 
 
+def test_a_held_arm_sets_the_reach_and_the_planned_joints():
+    """J2, J3 kept where the grasp put them: the rod is as long as they make it, and the plan holds them."""
+    g = geometry()
+    q2, q3 = g.q2d + 0.01, -g.q2d - 0.025
+    held = OpeningGeometry.from_robot(ROBOT, 0.80, 0.95, "left", held_arm=(q2, q3))
+    assert g.arm == pytest.approx((g.q2d, -g.q2d))
+    assert held.d15 == pytest.approx(g.upper_arm * np.cos(q2) + g.forearm * np.cos(q2 + q3))
+    assert abs(held.d15 - g.d15) > 1e-3
+    plan = plan_opening(held, start_for(held), 0.0, np.radians(60.0), planner="arc")
+    assert np.allclose(plan.q[:, 1], q2) and np.allclose(plan.q[:, 2], q3)
+    assert np.allclose(plan.q[:, 1] + plan.q[:, 2] + plan.q[:, 3], 0.0)     # the gripper stays level
+    check_plan(plan, ROBOT)
+
+
 def test_knob_and_j5_follow_the_convention():
     g = geometry()
     assert np.allclose(knob_position(g, 0.0), [0.0, -0.8])

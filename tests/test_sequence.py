@@ -29,11 +29,12 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert est["knob_height_m"] == pytest.approx(truth["knob_height_m"], abs=0.01)
     # The passive arm is a rod free at both ends: the knob feels a few newtons, not hundreds,
     # over the whole grasp (every SYNC from the gripper closing to the end), in every phase of it.
-    assert out["grasp_force_n"]["radial_peak"] < 15.0
+    assert out["grasp_force_n"]["radial_peak"] < 4.0
     by_phase = out["grasp_force_by_phase_n"]
     order = ["grasp", "estimate", "set-j2", "plan", "align", "pull", "hold"]   # plan takes no loop time
     assert [p for p in order if p in by_phase] == list(by_phase)
-    assert {"grasp", "estimate", "set-j2", "align", "pull", "hold"} <= set(by_phase)
+    # set-j2 takes no loop time either when the grasp already holds the gripper level (J2, J3 keep it)
+    assert {"grasp", "estimate", "align", "pull", "hold"} <= set(by_phase)
     assert out["grasp_force_n"]["radial_peak"] == pytest.approx(max(f["radial_peak"] for f in by_phase.values()))
     rec = out["_recording"]
     assert out["grasp_samples"] == sum(len(v) for v in rec.grasp.values())
@@ -46,7 +47,7 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert out["plan"]["square_up_deg"] != 0.0 and out["plan"]["align_duration_s"] > 0.0
     align, _ = out["_recording"].phase("align")
     assert len(align) > 10 and np.degrees(np.ptp(align[:, 1])) < 1.5
-    assert 0.0 < by_phase["align"]["radial_peak"] < 15.0
+    assert 0.0 < by_phase["align"]["radial_peak"] < 5.0
 
 
 def test_a_plan_that_breaks_a_limit_is_refused_before_the_base_moves(virtual_channel):

@@ -111,6 +111,8 @@ class OpeningGeometry:
     shoulder_height: float
     door_yaw: float = 0.0
     base_radius: float = 0.45
+    #: (q2, q3) that J2, J3 hold when they are not eq. 24's (q2d, -q2d): the grasp put them there.
+    held_arm: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.side not in ("left", "right"):
@@ -127,27 +129,30 @@ class OpeningGeometry:
 
     @classmethod
     def from_robot(cls, robot: RobotDescription, radius: float, knob_height: float,
-                   side: str, door_yaw: float = 0.0) -> "OpeningGeometry":
+                   side: str, door_yaw: float = 0.0,
+                   held_arm: tuple[float, float] | None = None) -> "OpeningGeometry":
         """Geometry of a door of radius r (m) and knob height h (m) for ``robot``."""
         return cls(radius=float(radius), knob_height=float(knob_height), side=side,
                    gripper_length=robot.gripper.length,
                    upper_arm=robot.joints[2].offset[0], forearm=robot.joints[3].offset[0],
                    shoulder_height=robot.shoulder_height, door_yaw=float(door_yaw),
-                   base_radius=0.5 * float(np.hypot(robot.base.length, robot.base.width)))
+                   base_radius=0.5 * float(np.hypot(robot.base.length, robot.base.width)),
+                   held_arm=None if held_arm is None else (float(held_arm[0]), float(held_arm[1])))
 
     @classmethod
     def from_estimate(cls, robot: RobotDescription, estimate, side: str | None = None,
-                      align: bool = True) -> "OpeningGeometry":
+                      align: bool = True, held_arm: tuple[float, float] | None = None) -> "OpeningGeometry":
         """Geometry from a mrr_hil.door.estimation.DoorEstimate.
 
         side: the known opening side (paper assumption i); the estimate's
         inferred side when None. align: take door_yaw from the bearing of the
         first (closed-door) sample instead of assuming the robot faces the door squarely.
+        held_arm: (q2, q3) J2 and J3 hold, when not eq. 24's.
         """
         side = side or estimate.side
         nominal = -np.pi / 2 if side == "left" else np.pi / 2
         door_yaw = float(wrap_angle(estimate.closed_bearing - nominal)) if align else 0.0
-        return cls.from_robot(robot, estimate.radius, estimate.knob_height, side, door_yaw)
+        return cls.from_robot(robot, estimate.radius, estimate.knob_height, side, door_yaw, held_arm)
 
     @property
     def sign(self) -> float:
@@ -165,9 +170,15 @@ class OpeningGeometry:
         return float(np.arcsin((self.knob_height - self.shoulder_height) / self.upper_arm))
 
     @property
+    def arm(self) -> tuple[float, float]:
+        """(q2, q3) J2 and J3 hold through the pull: the grasp's, else eq. 24's (q2d, -q2d)."""
+        return self.held_arm if self.held_arm is not None else (self.q2d, -self.q2d)
+
+    @property
     def d15(self) -> float:
-        """Horizontal distance J1 to J5 in the opening configuration, eq. 25 (m)."""
-        return float(self.upper_arm * np.cos(self.q2d) + self.forearm)
+        """Horizontal distance J1 to J5 in the opening configuration, eq. 25 (m), for the held arm."""
+        q2, q3 = self.arm
+        return float(self.upper_arm * np.cos(q2) + self.forearm * np.cos(q2 + q3))
 
 
 def door_directions(geometry: OpeningGeometry, phi: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
@@ -543,9 +554,9 @@ def joint_angles(geometry: OpeningGeometry, phi: np.ndarray, base_xy: np.ndarray
                  base_yaw: np.ndarray) -> np.ndarray:
     """Offline IK of paper section IV along a path: (N, 5) joint angles (rad).
 
-    q2 = q2d and q3 = -q2d are held, q4 = 0; q1 is the rod's (J1 to J5)
-    heading relative to the base, q5 the gripper's relative to the rod. q1 and
-    q5 are unwrapped along the path: a passive joint cannot jump by 2 pi.
+    q2, q3 are held (geometry.arm: eq. 24's q2d, -q2d unless the grasp held others), q4 keeps the
+    gripper level; q1 is the rod's (J1 to J5) heading relative to the base, q5 the gripper's relative
+    to the rod. q1 and q5 are unwrapped along the path: a passive joint cannot jump by 2 pi.
     """
     J5 = j5_position(geometry, phi)
     rod = _angle(J5 - base_xy)
@@ -553,8 +564,10 @@ def joint_angles(geometry: OpeningGeometry, phi: np.ndarray, base_xy: np.ndarray
     q5 = np.unwrap(wrap_angle(_gripper_angle(geometry, phi) - rod))
     q = np.zeros((len(phi), 5))
     q[:, 0] = q1
-    q[:, 1] = geometry.q2d
-    q[:, 2] = -geometry.q2d
+    q2, q3 = geometry.arm
+    q[:, 1] = q2
+    q[:, 2] = q3
+    q[:, 3] = -(q2 + q3)
     q[:, 4] = q5
     return q
 
@@ -781,10 +794,10 @@ def check_workable_area(geometry: OpeningGeometry, start_base_xy: np.ndarray,
                         tolerance: float = START_TOLERANCE) -> None:
     """Paper assumption (ii), checked: the arm in the opening configuration reaches the knob.
 
-    Raises PlanError if q2d/q3 = -q2d are outside J2/J3 limits, or the start
-    base position is not at d15 (within ``tolerance``, m) from J5.
+    Raises PlanError if the held q2, q3 (eq. 24's q2d, -q2d unless the grasp's) are outside J2/J3
+    limits, or the start base position is not at d15 (within ``tolerance``, m) from J5.
     """
-    for i, value in ((1, geometry.q2d), (2, -geometry.q2d)):
+    for i, value in zip((1, 2), geometry.arm):
         lo, hi = _joint_limit(robot, i)
         excess = _limit_excess(value, lo, hi, 0.0)
         if excess > 0:

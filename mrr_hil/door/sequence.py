@@ -56,10 +56,14 @@ GRASP_MODES = {**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.
 PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
 HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
 HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
+LEVEL_TOLERANCE = 0.035         # rad: |q2 + q3 + q4| within this (2 deg), the gripper is level and J5 upright
 HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by then fails the task
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
 ESTIMATION_SPEED = 0.05         # m/s
+#: m/s^2 while the door follows: below what the hinge's own friction decelerates the knob at, so
+#: stopping never has the arm brake the swinging leaf (that pushes the knob along the arm's rod).
+ESTIMATION_ACCEL = 0.08
 # The passive joints' rotors (armature = I_m gamma^2, 0.23 kg m^2 at J1) must be swung by
 # the grasp: pulling gently keeps those inertial internal forces small.
 PULL_SPEED = 0.12               # m/s
@@ -167,6 +171,7 @@ class OpenDoor:
         self.phases: list[PhaseRecord] = []
         self.phase = "queued"
         self.estimate: DoorEstimate | None = None
+        self.held_arm: tuple[float, float] | None = None    # (q2, q3) kept from the grasp (set-j2)
         self.door_angle: float | None = None
         self.plan_info: dict[str, Any] = {}
         self._pull: Pull | None = None
@@ -369,11 +374,14 @@ class OpenDoor:
 
     async def _grasp(self) -> None:
         self._enter("grasp")
-        # The closing fingers centre the knob between them: J1, J4, J5 passive let the gripper follow
-        # (an arm held in place would be pulled against its own position loop); J2, J3 keep the height.
-        await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
+        # The closing fingers centre the knob between them, across and up or down: the whole arm passive
+        # (weightless, friction compensated) follows them; an arm held in place would be pulled against
+        # its own position loops, and would keep that load through the grasp. Then J2, J3 take hold
+        # where the fingers put them.
+        await self._switch({j: HostMode.PASSIVE for j in ALL}, what="arm passive")
         await self._await(self.loop.gripper(GripperAction.CLOSE), "close the gripper")
         await self._wait(lambda lp: _base_status(lp, "gripper_closed"), 1.0, "the gripper closing on the knob")
+        await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         self._report(0.5, "turning the knob")
         await self._await(self.loop.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle),
                           "turn the knob")
@@ -383,7 +391,8 @@ class OpenDoor:
         self._enter("estimate")
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
-        drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, self.robot.base.max_accel, self.kin, samples)
+        drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, min(ESTIMATION_ACCEL, self.robot.base.max_accel),
+                              self.kin, samples)
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
         # the door is off its latch by now
         await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
@@ -408,6 +417,14 @@ class OpenDoor:
         g = OpeningGeometry.from_estimate(self.robot, self.estimate, side=self.req.side)
         q = np.array(self.loop.snapshot().q)
         if abs(g.q2d - q[1]) < 1e-3 and abs(-g.q2d - q[2]) < 2e-3:
+            return
+        if self.req.strategy == "passive" and abs(q[1] + q[2] + q[3]) < LEVEL_TOLERANCE:
+            # The grasp already holds the knob with J5 upright (the gripper level): the pull needs
+            # only the reach J2, J3 give, not eq. 24's angles. Re-posing the arm while it holds the
+            # door would press the knob (J2, J3 move the wrist, the welded grasp does not let it).
+            self.held_arm = (float(q[1]), float(q[2]))
+            self.phases[-1].detail = (f"J2, J3 keep the grasp's angles ({q[1] - g.q2d:+.4f}, {q[2] + g.q2d:+.4f} rad "
+                                      f"from eq. 24's); reach {g.upper_arm * math.cos(q[1]) + g.forearm * math.cos(q[1] + q[2]):.4f} m")
             return
         await self._switch({1: HostMode.ACTIVE, 2: HostMode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
         try:
@@ -439,7 +456,7 @@ class OpenDoor:
         self._enter("plan")
         est = self._believed_estimate()
         hinge = np.array(est.hinge_xy, float)
-        g = OpeningGeometry.from_estimate(self.robot, est, side=self.req.side)
+        g = OpeningGeometry.from_estimate(self.robot, est, side=self.req.side, held_arm=self.held_arm)
         pose = base_pose(self.loop)
         start_g = pose[:2] - hinge
         phi0 = abs(float(DoorTracker(hinge, est.closed_bearing, self.door.sign).angle(
@@ -506,9 +523,11 @@ class OpenDoor:
     async def _hold(self) -> None:
         self._enter("hold")
         await self._wait(lambda lp: lp.base is not None and abs(lp.base_cmd.speed) < 1e-6, 2.0, "base stopped")
+        # With the base stopped and J2, J3 held, the passive J1, J4, J5 already hold the door (base, arm,
+        # knob and hinge close a loop without freedom); the joints take hold once the door has come to
+        # rest, since holding an arm still swinging with the door is a jolt through the grasp.
+        await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the door at rest")
         await self._switch({j: HostMode.POST_ACTIVE for j in ALL}, what="hold every joint")
-        # Done once the arm is still: the door was moving when the joints took hold, and braking
-        # (at the service's stop) an arm still swinging against the door is a jolt through the grasp.
         await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the arm at rest, holding")
         self.phases[-1].ended_loop_s = self.loop.snapshot().time
         self.phases[-1].ended_wall = time.time()
