@@ -27,10 +27,10 @@ class StandInLoop:
         self.commands.append((v, w))
 
 
-def _pull(overtime_s: float = 5.0) -> Pull:
+def _pull(overtime_s: float = 5.0, sign: float = 1.0) -> Pull:
     xy = np.column_stack([np.linspace(0.0, -0.3, 11), np.zeros(11)])
     traj = time_parametrise(xy, np.zeros(11), -np.ones(11), LIMITS)
-    door = DoorTracker(np.array([1.0, 1.0]), 0.0, 1.0)
+    door = DoorTracker(np.array([1.0, 1.0]), 0.0, sign)     # sign -1: the angle grows as the base backs
     return Pull(traj, TrackingController(traj, LIMITS), door, ArmKinematics(ROBOT), math.inf,
                 np.zeros(2), overtime_s=overtime_s)
 
@@ -63,3 +63,33 @@ def test_pull_behind_its_reference_keeps_going_until_the_overtime():
     assert done > pull.trajectory.duration + 2.0
     v_late = [v for v, _ in loop.commands[int(pull.trajectory.duration / 0.002) + 10:-1]]
     assert min(v_late) < 0.0 and loop.commands[-1] == (0.0, 0.0)   # still driving back, then stopped
+
+
+
+def _drive(pull: Pull, loop: StandInLoop, until: float, dt: float = 0.002) -> float | None:
+    """A kinematic base: it moves as commanded (speed along its heading, yaw rate)."""
+    t = 0.0
+    while t < until:
+        if pull.update(loop, t) is not None:
+            return t
+        v, w = loop.commands[-1]
+        b = loop.base
+        b.x, b.y, b.yaw = b.x + v * math.cos(b.yaw) * dt, b.y + v * math.sin(b.yaw) * dt, b.yaw + w * dt
+        t += dt
+    return None
+
+
+def test_pull_slows_the_base_to_arrive_at_the_target_angle_at_rest():
+    """Ended by the door angle, a pull does not stop the base from full speed (the arm would brake
+    the swinging leaf): it caps the speed so that stop_accel stops the base in the knob's remaining travel."""
+    free, loop = _pull(sign=-1.0), StandInLoop()
+    _drive(free, loop, until=free.trajectory.duration * 0.6)
+    target, uncapped = free.door_angle, max(abs(v) for v, _ in loop.commands)
+    pull, loop = _pull(sign=-1.0), StandInLoop()
+    pull.target = target
+    done = _drive(pull, loop, until=pull.trajectory.duration + 5.0)
+    assert done is not None and pull.finished_by == "target angle"
+    speeds = np.abs([v for v, _ in loop.commands[:-1]])
+    assert speeds.max() <= uncapped + 1e-9
+    assert speeds[-1] <= math.sqrt(2 * pull.stop_accel * pull.tolerance * 1.5) + 1e-3   # arrives nearly at rest
+    assert speeds[-1] < 0.3 * uncapped

@@ -124,8 +124,12 @@ class Pull:
     def __init__(self, trajectory: BaseTrajectory, tracker: TrackingController, door: DoorTracker,
                  kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
                  every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
-                 tolerance: float = math.radians(0.5), settle_s: float = 0.3):
+                 tolerance: float = math.radians(0.5), settle_s: float = 0.3, stop_accel: float = 0.08):
         self.trajectory, self.tracker, self.door, self.kin = trajectory, tracker, door, kin
+        # The base slows as the door nears the target so that it arrives at rest: no more than
+        # stop_accel (m/s^2) to stop in the knob's remaining travel. Stopped short, a swinging
+        # leaf would be braked by the arm (base, arm and door locked together), pushing the knob.
+        self.stop_accel = stop_accel
         self.target, self.hinge_g = target, hinge_g
         self.samples, self.every, self.overtime_s = samples, max(1, every), overtime_s
         self.all_active, self.tolerance, self.settle_s = all_active, tolerance, settle_s
@@ -165,6 +169,12 @@ class Pull:
         if self.finished_by:
             loop.command_base(0.0, 0.0)
             return self.door_angle
+        if math.isfinite(self.target):
+            remaining = max(0.0, self.target - self.door_angle) * float(np.hypot(p[0] - self.door.hinge[0],
+                                                                                 p[1] - self.door.hinge[1]))
+            cap = math.sqrt(2.0 * self.stop_accel * remaining)
+            if abs(v) > cap:
+                v, w = math.copysign(cap, v), w * cap / abs(v)
         loop.command_base(v, w)
         if self.all_active is not None:
             self.all_active.stream(loop, pose_g)
