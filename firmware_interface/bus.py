@@ -18,7 +18,7 @@ import math
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import can
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -32,6 +32,12 @@ from firmware_interface.types import (
     BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, Fault, GripperAction, JointCommand, JointFeedback,
     JointStatus, Mode, ModeAck, NodeCounters, ParamStatus, ParamValue,
 )
+
+if TYPE_CHECKING:
+    from firmware_interface.joint_driver import JointDriver
+
+# Builds a non-mrr joint's driver on the owner: (owner, joint name, joint index) -> driver.
+DriverFactory = Callable[["BusOwner", str, int], "JointDriver"]
 
 
 class BusConfigError(ValueError):
@@ -145,7 +151,11 @@ def _finite(x: float) -> float | None:
 
 
 class JointModule(_Client):
-    """Host-side client of one joint module: its newest feedback, status, acks, parameters."""
+    """Host-side client of one joint module: its newest feedback, status, acks, parameters.
+
+    The driver of the project's own protocol (the other protocols': firmware_interface.joint_driver)."""
+
+    protocol = "mrr"
 
     def __init__(self, owner: "BusOwner", node: int, name: str, index: int):
         super().__init__(owner, node, name)
@@ -192,6 +202,9 @@ class JointModule(_Client):
     def command_frame(self, c: JointCommand) -> can.Message:
         return self.owner.codec.command(self.node, c)
 
+    def cycle_frames(self, c: JointCommand) -> list[can.Message]:
+        return [self.owner.codec.command(self.node, c)]
+
     def send_mode(self, mode: Mode) -> int:
         token = self.next_token()
         self.owner.send(self.owner.codec.set_mode(self.node, mode, token))
@@ -234,6 +247,7 @@ class JointModule(_Client):
 
     def snapshot(self, now: float) -> dict[str, Any]:
         out = super().snapshot(now)
+        out["protocol"] = "mrr"
         out["feedback"] = None if self.feedback is None else asdict(self.feedback)
         out["status"] = None if self.status is None else {
             "state": self.status.state.name, "mode": self.status.mode.name,
@@ -300,21 +314,34 @@ class BusOwner:
 
     def __init__(self, bus: can.BusABC, codec: Codec, joint_names: Iterable[str] | None = None,
                  clock: Callable[[], float] = time.monotonic, liveness_timeout: float = 0.5,
-                 use_kernel_filters: bool = True):
+                 use_kernel_filters: bool = True, drivers: Sequence[DriverFactory | None] | None = None):
+        """`drivers`: per joint, None for a module of the project's own protocol (the codec's joint nodes
+        are theirs, in order) or the factory of another protocol's driver; None: every joint is mrr."""
         self.bus = bus
         self.codec = codec
         self.clock = clock
         self.liveness_timeout = liveness_timeout
-        names = list(joint_names or (f"J{i + 1}" for i in range(len(codec.joint_nodes))))
-        self.joints = [JointModule(self, n, names[i], i) for i, n in enumerate(codec.joint_nodes)]
+        self.counters = BusCounters()
+        self.last_error: str | None = None
+        drivers = list(drivers) if drivers is not None else [None] * len(codec.joint_nodes)
+        names = list(joint_names or (f"J{i + 1}" for i in range(len(drivers))))
+        mrr_nodes = iter(codec.joint_nodes)
+        if sum(d is None for d in drivers) != len(codec.joint_nodes):
+            raise ValueError(f"{len(codec.joint_nodes)} mrr joint nodes for {sum(d is None for d in drivers)} mrr joints")
+        self.joints: list[Any] = [JointModule(self, next(mrr_nodes), names[i], i) if d is None else d(self, names[i], i)
+                                  for i, d in enumerate(drivers)]
         self.base = BaseDrive(self, codec.base_node)
-        self._clients: dict[int, _Client] = {j.node: j for j in self.joints}
+        self._clients: dict[int, _Client] = {j.node: j for j in self.joints if isinstance(j, JointModule)}
         self._clients[self.base.node] = self.base
+        # identifier -> the non-mrr drivers that take it (an MIT master id may be shared: each checks).
+        self.drivers = [j for j in self.joints if not isinstance(j, JointModule)]
+        self._foreign: dict[int, list[Any]] = {}
+        for d in self.drivers:
+            for i in d.receive_ids():
+                self._foreign.setdefault(i, []).append(d)
         # identifier -> (client or None for a broadcast, kind, the codec's payload decoder): dispatch()'s
         # route for the identifiers it has decoded once (Codec.payload_decoder).
         self._routes: dict[int, tuple[_Client | None, str, Callable[[bytes | bytearray, float], Any]]] = {}
-        self.counters = BusCounters()
-        self.last_error: str | None = None
         self.kernel_filters = False
         # Called with every frame received (is_rx True) or sent, on the bus thread: keep them cheap
         # (a CAN log tap hands frames to a writer thread).
@@ -326,7 +353,7 @@ class BusOwner:
 
     def apply_filters(self) -> None:
         """Receive only our nodes' frames; the kernel does it where the interface can (socketcan)."""
-        self.kernel_filters = install_node_filters(self.bus, self._clients)
+        self.kernel_filters = install_node_filters(self.bus, self._clients, self._foreign)
 
     # Receiving ---------------------------------------------------------------
     def dispatch(self, msg: can.Message, stamp: float | None = None) -> None:
@@ -339,6 +366,14 @@ class BusOwner:
         if msg.is_error_frame:
             c.error_frames += 1
             return
+        if self._foreign:
+            takers = self._foreign.get(msg.arbitration_id)
+            if takers is not None and not msg.is_extended_id:
+                for d in takers:
+                    if d.on_frame(msg, stamp):
+                        return
+                c.unknown_ids += 1
+                return
         if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._clients:
             c.frames_in -= 1        # what a kernel filter would have kept out
             c.filtered += 1
@@ -476,10 +511,36 @@ class BusOwner:
         return sent
 
     def estop(self, reason: int = 0) -> bool:
-        return self.send(self.codec.estop(reason))
+        """The broadcast ESTOP (the project's modules and the base), then every other module's own stop."""
+        if not self.drivers:
+            return self.send(self.codec.estop(reason))
+        with self.send_lock:
+            ok = bool(self._send(self.codec.estop(reason)))
+            for d in self.drivers:
+                for f in d.estop_frames():
+                    ok = bool(self._send(f)) and ok
+        return ok
+
+    def estop_timed(self, reason: int = 0) -> float | None:
+        """estop() from any thread, returning send_timed()'s stamp of the broadcast ESTOP (None if it failed)."""
+        if not self.drivers:
+            return self.send_timed(self.codec.estop(reason))
+        with self.send_lock:
+            sent = self._send(self.codec.estop(reason), time.monotonic)
+            for d in self.drivers:
+                for f in d.estop_frames():
+                    self._send(f)
+        return sent
 
     def estop_clear(self) -> bool:
-        return self.send(self.codec.estop_clear())
+        if not self.drivers:
+            return self.send(self.codec.estop_clear())
+        with self.send_lock:
+            ok = bool(self._send(self.codec.estop_clear()))
+            for d in self.drivers:
+                for f in d.estop_clear_frames():
+                    ok = bool(self._send(f)) and ok
+        return ok
 
     # Plain data for the API and metrics ---------------------------------------
     def snapshot(self) -> dict[str, Any]:
@@ -493,18 +554,27 @@ class BusOwner:
 
 
 def robot_cycle_load(config: BusConfig, rate_hz: float, n_joints: int = 5, base_divider: int = 10,
-                     heartbeat_hz: float = 10.0, codec: Codec | None = None) -> LoadReport:
+                     heartbeat_hz: float = 10.0, codec: Codec | None = None,
+                     joints: Sequence[tuple[list, list[FrameSpec]]] | None = None, what: str | None = None) -> LoadReport:
     """Worst-case load of the service's own traffic: per cycle one COMMAND and one
     FEEDBACK per joint and a SYNC; the base's command, odometry and speeds every
-    base_divider cycles; every node's heartbeat at heartbeat_hz. Refuses above max_load."""
+    base_divider cycles; every node's heartbeat at heartbeat_hz. Refuses above max_load.
+
+    `joints`: each joint's own traffic instead, (per-cycle payload lengths, frames on their own
+    clocks), for modules of other protocols (mrr_hil.control.joint_drivers.joint_cycles)."""
     p = (codec or Codec()).protocol
     share = 1.0 / max(1, base_divider)
-    per_cycle = [p.joint["COMMAND"].length, p.joint["FEEDBACK"].length] * n_joints + [
-        p.broadcast["SYNC"].length, (p.base["COMMAND"].length, share), (p.base["ODOMETRY"].length, share),
-        (p.base["SPEEDS"].length, share)]
-    periodic = [FrameSpec("joint heartbeats", p.joint["HEARTBEAT"].length, heartbeat_hz * n_joints),
-                FrameSpec("base heartbeat", p.base["HEARTBEAT"].length, heartbeat_hz)]
+    base_cycle = [p.broadcast["SYNC"].length, (p.base["COMMAND"].length, share), (p.base["ODOMETRY"].length, share),
+                  (p.base["SPEEDS"].length, share)]
+    base_periodic = FrameSpec("base heartbeat", p.base["HEARTBEAT"].length, heartbeat_hz)
+    if joints is None:
+        per_cycle = [p.joint["COMMAND"].length, p.joint["FEEDBACK"].length] * n_joints + base_cycle
+        periodic = [FrameSpec("joint heartbeats", p.joint["HEARTBEAT"].length, heartbeat_hz * n_joints), base_periodic]
+    else:
+        n_joints = len(joints)
+        per_cycle = [e for cyc, _ in joints for e in cyc] + base_cycle
+        periodic = [f for _, fs in joints for f in fs] + [base_periodic]
     report = cycle_load(per_cycle, rate_hz, config.bitrate, periodic, config.fd,
                         config.data_bitrate if config.fd else None, config.max_load)
-    return require_fits(report, f"{n_joints} joints + base on {'CAN FD' if config.fd else 'classic CAN'} "
-                                f"at {config.bitrate / 1e6:g} Mbit/s")
+    return require_fits(report, f"{n_joints} joints{'' if what is None else ' (' + what + ')'} + base on "
+                                f"{'CAN FD' if config.fd else 'classic CAN'} at {config.bitrate / 1e6:g} Mbit/s")

@@ -17,9 +17,11 @@ from firmware_interface.protocol import NODE_SHIFT
 NODE_MASK = 0x7FF & ~((1 << NODE_SHIFT) - 1)
 
 
-def install_node_filters(bus: can.BusABC, nodes: Iterable[int]) -> bool:
-    """Filter to the given nodes' identifiers; True if the interface filters in the kernel."""
+def install_node_filters(bus: can.BusABC, nodes: Iterable[int], exact_ids: Iterable[int] = ()) -> bool:
+    """Filter to the given nodes' identifiers (and `exact_ids`: other protocols' identifiers, e.g. an MIT
+    module's); True if the interface filters in the kernel."""
     filters = [{"can_id": n << NODE_SHIFT, "can_mask": NODE_MASK, "extended": False} for n in nodes]
+    filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in exact_ids]
     bus.set_filters(filters)
     # python-can's socketcan sets _is_filtered once the kernel took the filters.
     if getattr(bus, "_is_filtered", False):

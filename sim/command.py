@@ -55,7 +55,7 @@ def main(args: argparse.Namespace) -> int:
     except (BusConfigError, ValueError) as exc:
         print(f"mrr-hil sim: {exc}", file=sys.stderr)
         return 2
-    codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id, fd=args.fd)
+    codec = Codec(joint_nodes=robot.mrr_node_ids, base_node=robot.base_node_id, fd=args.fd)
     emu = Emulator(bus, codec, robot, plant, Clock(args.clock), watchdog_timeout=args.watchdog,
                    faults=scenario.faults)
     try:

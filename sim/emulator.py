@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol as TypingProtocol, Sequence
 import can
 
 from firmware_interface.codec import Codec, UnknownFrame
+from firmware_interface.mit_firmware import MitFirmware
 from firmware_interface.module_firmware import BaseFirmware, JointFirmware
 from firmware_interface.filters import install_node_filters
 from firmware_interface.protocol import NODE_SHIFT, FrameError
@@ -87,10 +88,24 @@ class Emulator:
         self.plant = plant
         self.clock = Clock(clock)
         self._firmware_args = (watchdog_timeout, heartbeat_rate, base_feedback_divider)
-        self.joints = [self._joint_firmware(i) for i in range(len(codec.joint_nodes))]
+        # Per joint, the firmware of the protocol its module speaks (robot.toml's [joints.module]); the
+        # project's own modules take the codec's joint nodes in order.
+        self._mrr_index = [i for i, j in enumerate(robot.joints) if j.module.protocol == "mrr"] \
+            if len(robot.joints) != len(codec.joint_nodes) else list(range(len(codec.joint_nodes)))
+        self.joints = [self._joint_firmware(i) for i in range(len(robot.joints))]
         self.base = self._base_firmware()
-        self._by_node = {fw.node: fw for fw in self.joints}
+        self._by_node = {fw.node: fw for fw in self.joints if isinstance(fw, JointFirmware)}
         self._by_node[self.base.node] = self.base
+        # Other protocols' firmware by the identifiers each listens on (an MIT module's CAN id, an
+        # ODrive's node block): checked before the project's codec, which does not know them.
+        self.foreign = [fw for fw in self.joints if not isinstance(fw, JointFirmware)]
+        self._foreign_ids = {i: fw for fw in self.foreign for i in fw.receive_ids()}
+        if self.foreign:
+            # What they would answer before the first SYNC: the joints as they are (not zeros, which
+            # the host would take for an encoder jump on its next reading).
+            for fw, s in zip(self.joints, plant.all_joint_sensors()):
+                if not isinstance(fw, JointFirmware):
+                    fw.sense(s)
         # Fault insertion (sim.faults): None until a fault is scheduled; each hook None while no
         # active fault needs it, so a robot without faults pays one None test per frame / substep.
         self.faults: FaultInjector | None = None
@@ -111,17 +126,29 @@ class Emulator:
         self.realtime_set = False       # SCHED_FIFO was granted to the serving thread
         self.attached = False           # answering on the sender's thread (attach())
         self._listen = {0, *self._by_node}
-        self.kernel_filters = install_node_filters(bus, self._listen)
+        self.kernel_filters = install_node_filters(bus, self._listen, self._foreign_ids)
         self._heartbeats()    # the nodes boot and announce themselves
 
     @property
     def now(self) -> float:
         return self.plant.time
 
-    def _joint_firmware(self, i: int) -> JointFirmware:
+    def _joint_firmware(self, i: int) -> Any:
         watchdog, heartbeat, _ = self._firmware_args
-        return JointFirmware(self.codec.joint_nodes[i], self.robot.joints[i], self.codec,
-                             watchdog_timeout=watchdog, heartbeat_rate=heartbeat)
+        spec = self.robot.joints[i]
+        m = spec.module
+        if m.protocol == "mit":
+            return MitFirmware(self.robot.protocol_node_ids[i], m.master_id, m.ranges(), spec.max_torque,
+                               brake_on_rest=m.brake == "on_rest", name=spec.name,
+                               link_torque_sensor=m.torque_sensor == "link")
+        if m.protocol == "odrive":
+            from firmware_interface.odrive_firmware import OdriveFirmware
+            return OdriveFirmware(self.robot.protocol_node_ids[i], spec.gear_ratio, spec.max_torque, spec.max_velocity,
+                                  heartbeat_rate_ms=m.heartbeat_rate_ms, encoder_rate_ms=m.encoder_rate_ms,
+                                  torques_rate_ms=m.torques_rate_ms, watchdog_timeout=m.watchdog_timeout_s,
+                                  mechanical_brake=m.brake == "mechanical", name=spec.name)
+        node = self.codec.joint_nodes[self._mrr_index.index(i)]
+        return JointFirmware(node, spec, self.codec, watchdog_timeout=watchdog, heartbeat_rate=heartbeat)
 
     def _base_firmware(self) -> BaseFirmware:
         _, heartbeat, divider = self._firmware_args
@@ -154,7 +181,7 @@ class Emulator:
         if node == self.base.node:
             self.base = fw = self._base_firmware()
         else:
-            i = self.codec.joint_nodes.index(node)
+            i = self._mrr_index[self.codec.joint_nodes.index(node)]
             self.joints[i] = fw = self._joint_firmware(i)
         self._by_node[node] = fw
 
@@ -218,6 +245,14 @@ class Emulator:
         if msg.is_error_frame:
             self.stats.error_frames += 1
             return
+        if self._foreign_ids:
+            fw = self._foreign_ids.get(msg.arbitration_id)
+            if fw is not None and not msg.is_extended_id:
+                if self._drop_in is not None and self._drop_in(fw.node):
+                    return
+                for reply in fw.receive_frame(msg, self.plant.time):
+                    self._send(reply)
+                return
         if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._listen:
             self.stats.frames_in -= 1
             return
@@ -283,6 +318,9 @@ class Emulator:
     def _heartbeats(self) -> None:
         now = self.now
         for fw in self._by_node.values():
+            for f in fw.poll(now):
+                self._send(f)
+        for fw in self.foreign:     # their cyclic messages on their own clocks (an ODrive's), if any
             for f in fw.poll(now):
                 self._send(f)
 

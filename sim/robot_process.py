@@ -234,7 +234,7 @@ def _child(conn) -> None:
         plant = Plant(robot, scenario)
         cfg = BusConfig.model_validate(params["bus"])
         bus = make_bus(cfg)
-        codec = Codec(joint_nodes=robot.protocol_node_ids, base_node=robot.base_node_id, fd=cfg.fd)
+        codec = Codec(joint_nodes=robot.mrr_node_ids, base_node=robot.base_node_id, fd=cfg.fd)
         emu = Emulator(bus, codec, robot, plant, Clock.REALTIME, watchdog_timeout=params["watchdog_s"],
                        base_feedback_divider=params["base_divider"], faults=scenario.faults)
         req = _Requests(emu)

@@ -98,3 +98,9 @@ class ToyPlant:
     @property
     def knob_turned(self) -> bool:
         return self.grasped and self.knob != 0.0
+
+    @property
+    def gripper_closed(self) -> bool:
+        # What the emulator reads since the plant reports the gripper closed once the knob is centred
+        # (92cdcca); the toy's gripper is closed as soon as it grasps.
+        return self.grasped

@@ -5,6 +5,10 @@ it waits for the feedback that answers the previous SYNC, so a simulated
 robot and the host advance together), `write()` sends the five commands,
 the base's command every `base_divider` cycles, and the SYNC that closes the
 cycle, in one batched call.
+
+Each joint's frames are its driver's (firmware_interface.bus.JointModule for the project's own
+protocol, firmware_interface.mit_driver / odrive_driver for the others): the loop's commands and
+mode requests are the same whatever the module speaks.
 """
 from __future__ import annotations
 
@@ -29,6 +33,9 @@ class CanHardware:
         self.feedback_timeouts = 0
         self._awaiting: list | None = None
         self._nodes = tuple(j.node for j in owner.joints)
+        # All joints on the project's protocol: their commands straight from the codec (the hot path as
+        # it was); otherwise each joint's driver builds its frames.
+        self._all_mrr = not owner.drivers
 
     @property
     def n_joints(self) -> int:
@@ -52,8 +59,13 @@ class CanHardware:
 
     async def write(self, commands: HardwareCommands) -> None:
         owner = self.owner
-        command = owner.codec.command       # what JointModule.command_frame calls, without the hop
-        frames = [command(node, c) for node, c in zip(self._nodes, commands.joints)]
+        if self._all_mrr:
+            command = owner.codec.command       # what JointModule.command_frame calls, without the hop
+            frames = [command(node, c) for node, c in zip(self._nodes, commands.joints)]
+        else:
+            frames = []
+            for j, c in zip(owner.joints, commands.joints):
+                frames += j.cycle_frames(c)
         base_due = self.cycle % self.base_divider == 0
         if base_due:
             frames.append(owner.base.command_frame(commands.base))

@@ -695,7 +695,8 @@ class ControlLoop:
         """The two laws that compensate friction, built on `friction`."""
         return (ActiveLaw(ActiveAdaptiveLaw(friction, self.cfg.active, self.max_torque,
                                             self.robot.array("gear_ratio")), self.dyn, self.period),
-                PassiveLaw(friction, self.cfg.passive, self.max_torque, self.period))
+                PassiveLaw(friction, self.cfg.passive, self.max_torque, self.period,
+                           torque_sensors=self.robot.link_torque_sensors))
 
     def _hardware_call(self, name: str, what: str):
         fn = getattr(self.hw, name, None)

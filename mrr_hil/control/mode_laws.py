@@ -79,9 +79,14 @@ class PassiveLaw:
     afresh (at the present reading) for a joint that was not passive in the cycle before.
 
     Joint by joint on plain floats (mrr_hil.robot.friction.PassiveFloats): the same bits as the
-    vector formulas, without numpy's per-call dispatch on 5-vectors."""
+    vector formulas, without numpy's per-call dispatch on 5-vectors.
 
-    def __init__(self, friction: FrictionParams, cfg: PassiveConfig, max_torque: np.ndarray, period: float):
+    `torque_sensors`: per joint, whether its module's torque is a link-side sensor's.  One that reports
+    its motor current instead (MIT, ODrive) reads back the drive's own torque, not what pushes the
+    link: fed back as a trend it would chase itself, so such a joint gets no trend."""
+
+    def __init__(self, friction: FrictionParams, cfg: PassiveConfig, max_torque: np.ndarray, period: float,
+                 torque_sensors: Sequence[bool] | None = None):
         self.friction = friction
         self.cfg = cfg
         self.max_torque = max_torque
@@ -91,6 +96,8 @@ class PassiveLaw:
         self._tmax = _per_joint(max_torque, n)
         self._outside = [0.0] * n         # low-passed outside torque (g - tau_s) of the passive joints
         self._was_passive = [False] * n
+        sensors = (True,) * n if torque_sensors is None else tuple(bool(x) for x in torque_sensors)
+        self._no_sensor = None if all(sensors) else tuple(not x for x in sensors)
 
     def idle(self) -> None:
         """No joint is passive this cycle: every filter starts afresh when one becomes passive."""
@@ -105,6 +112,8 @@ class PassiveLaw:
                              for prev, was, g, ts in zip(self._outside, self._was_passive, gravity, tau_s.tolist())]
             self._was_passive = list(mask)
             trend = self._model.trend(qd, self._outside, pc.trend_gain)
+            if self._no_sensor is not None:
+                trend = [0.0 if none else tr for tr, none in zip(trend, self._no_sensor)]
             tau = [t + tr for t, tr in zip(tau, trend)]
         if pc.gravity_ff:
             tau = [t + g for t, g in zip(tau, gravity)]

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from mrr_hil.robot.module_specs import MitModule, ModuleSpec, MrrModule, identifier_plan
+
 Vec3 = tuple[float, float, float]
 
 
@@ -38,6 +40,8 @@ class JointSpec(_Strict):
     link_com: Vec3
     link_length: float = Field(ge=0, le=3)
     link_radius: float = Field(gt=0, le=0.5)
+    # The protocol its module speaks (mrr_hil.robot.module_specs); the project's own unless told.
+    module: ModuleSpec = Field(default_factory=MrrModule)
 
     @model_validator(mode="after")
     def _check(self) -> "JointSpec":
@@ -45,6 +49,8 @@ class JointSpec(_Strict):
             raise ValueError(f"{self.name}: lower limit {self.lower} must be below upper {self.upper}")
         if abs(np.linalg.norm(self.axis) - 1.0) > 1e-6:
             raise ValueError(f"{self.name}: axis {self.axis} must be a unit vector")
+        if isinstance(self.module, MitModule):
+            self.module.check_joint(self.name, self.lower, self.upper, self.max_velocity, self.max_torque)
         return self
 
     @property
@@ -96,9 +102,27 @@ class RobotDescription(_Strict):
         ids = list(self.protocol_node_ids) + [self.base_node_id]
         if len(set(ids)) != len(ids) or len(self.protocol_node_ids) != len(self.joints):
             raise ValueError(f"node ids must be unique, one per joint plus the base: {ids}")
-        if any(not 1 <= i <= 31 for i in ids):
-            raise ValueError(f"node ids must be in 1..31 (5-bit node field): {ids}")
+        if not 1 <= self.base_node_id <= 31:
+            raise ValueError(f"the base's node id must be in 1..31 (5-bit node field): {self.base_node_id}")
+        # Each node's range by its protocol, and no identifier shared between nodes of any protocol.
+        identifier_plan([(j.name, j.module, n) for j, n in zip(self.joints, self.protocol_node_ids)],
+                        self.base_node_id)
         return self
+
+    @property
+    def protocols(self) -> tuple[str, ...]:
+        """Each joint's module protocol, J1 first."""
+        return tuple(j.module.protocol for j in self.joints)
+
+    @property
+    def mrr_node_ids(self) -> tuple[int, ...]:
+        """The node ids of the joints on the project's own protocol (the mrr codec's joint nodes)."""
+        return tuple(n for j, n in zip(self.joints, self.protocol_node_ids) if j.module.protocol == "mrr")
+
+    @property
+    def link_torque_sensors(self) -> tuple[bool, ...]:
+        """Whether each joint's feedback torque is a link-side torque sensor's (else the motor current's)."""
+        return tuple(j.module.link_torque_sensor for j in self.joints)
 
     # Convenience arrays, joint order J1..J5.
     @property

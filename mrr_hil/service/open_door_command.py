@@ -98,13 +98,16 @@ def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
 
 
 def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float | None = None,
-             mcap: Path | None = None) -> dict[str, Any]:
+             mcap: Path | None = None, robot: Path | None = None) -> dict[str, Any]:
     """One lockstep run; returns the JSON-able result (success False with the reason on failure).
-    rate_hz: None for the service's default rate; mcap: also write the run's MCAP recording there."""
+    rate_hz: None for the service's default rate; mcap: also write the run's MCAP recording there;
+    robot: a robot description file (which protocol each joint's module speaks, ...), else the packaged one."""
     from mrr_hil.service.system import System, SystemSettings, SimMode
     from firmware_interface.bus import BusConfig
     channel = f"open-door-{id(request)}-{time.monotonic_ns()}"
     rate = {} if rate_hz is None else {"rate_hz": rate_hz}     # the default is declared once, in ServiceSettings
+    if robot is not None:
+        rate["robot"] = robot
     system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=channel), **rate), scenario=scenario)
     rec = Recording()
     system.emulator.probes.append(rec.probe(system))
@@ -167,6 +170,10 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, help="scenario TOML (default: the packaged default)")
+    p.add_argument("--robot", type=Path, metavar="FILE",
+                   help="robot description TOML: which protocol each joint module speaks (mrr, mit, odrive), its "
+                        "node id and settings (default: the packaged robot.toml, every module on the mrr protocol; "
+                        "mrr_hil/data/robot-mit.toml, robot-odrive.toml, robot-mixed.toml are shipped)")
     p.add_argument("--strategy", choices=["passive", "all-active"], default="passive",
                    help="passive: the paper's method (J1, J4, J5 passive); all-active: every joint "
                         "position-controlled along the path (the baseline)")
@@ -205,7 +212,11 @@ def main(args: argparse.Namespace) -> int:
             angle = "" if p.door_angle_deg is None else f" door {p.door_angle_deg:5.1f} deg"
             print(f"  {p.progress * 100:5.1f}%  {p.phase:<9}{angle}  {p.message}", file=sys.stderr, flush=True)
 
-    out = run_once(scenario, request, progress, mcap=args.mcap)
+    try:
+        out = run_once(scenario, request, progress, mcap=args.mcap, robot=args.robot)
+    except (ValueError, OSError) as exc:       # a robot description, bus or load refused: say which, and why
+        print(f"mrr-hil open-door: {exc}", file=sys.stderr)
+        return 2
     rec = out.pop("_recording")
     if args.mcap:
         out["mcap"] = str(args.mcap)

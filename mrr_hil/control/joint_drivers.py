@@ -1,0 +1,86 @@
+"""One driver per protocol, chosen per joint from the robot description (the host's driver layer).
+
+`driver_factories(robot, cfg)` is what the bus owner builds its joints from: None for a module of the
+project's own protocol (firmware_interface.bus.JointModule), a factory of the protocol's driver for
+the others.  `joint_cycles(robot)` is each joint's share of the bus' cycle, for the load model.
+The control loop sees none of this: every driver gives it the same feedback, statuses and acks.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+from firmware_interface.bus import DriverFactory
+from firmware_interface.bus_load import FrameSpec
+from firmware_interface.mit_driver import MitJoint
+from firmware_interface.mit_protocol import COMMAND_LENGTH as MIT_COMMAND, REPLY_LENGTH as MIT_REPLY
+from mrr_hil.control.config import ControlConfig
+from mrr_hil.robot.module_specs import MitModule, OdriveModule
+from mrr_hil.robot.robot_description import RobotDescription
+
+# One joint's traffic: (frames every cycle: payload lengths, frames on their own clocks).
+JointCycle = tuple[list[int | tuple[int, float]], list[FrameSpec]]
+
+
+def driver_factories(robot: RobotDescription, cfg: ControlConfig | None = None) -> list[DriverFactory | None] | None:
+    """Per joint, None (mrr) or its driver's factory; None altogether when every joint is mrr."""
+    if all(p == "mrr" for p in robot.protocols):
+        return None
+    cfg = cfg or ControlConfig()
+    out: list[DriverFactory | None] = []
+    for i, (spec, node) in enumerate(zip(robot.joints, robot.protocol_node_ids)):
+        m = spec.module
+        kp, kd = cfg.post_active.kp[i], cfg.post_active.kd[i]
+        if isinstance(m, MitModule):
+            out.append(_mit(node, m, kp, kd, spec.max_velocity))
+        elif isinstance(m, OdriveModule):
+            out.append(_odrive(node, m, kp, kd, spec.gear_ratio, spec.max_velocity))
+        else:
+            out.append(None)
+    return out
+
+
+def _mit(node: int, m: MitModule, kp: float, kd: float, max_velocity: float) -> DriverFactory:
+    def make(owner, name: str, index: int) -> MitJoint:
+        return MitJoint(owner, node, name, index, master_id=m.master_id, ranges=m.ranges(), hold_kp=kp, hold_kd=kd,
+                        max_velocity=max_velocity, brake_on_rest=m.brake == "on_rest", model=m.model)
+    return make
+
+
+def _odrive(node: int, m: OdriveModule, kp: float, kd: float, gear_ratio: float, max_velocity: float) -> DriverFactory:
+    from firmware_interface.odrive_driver import OdriveJoint
+
+    def make(owner, name: str, index: int) -> OdriveJoint:
+        return OdriveJoint(owner, node, name, index, gear_ratio=gear_ratio, hold_kp=kp, hold_kd=kd,
+                           max_velocity=max_velocity, watchdog_timeout=m.watchdog_timeout_s,
+                           mechanical_brake=m.brake == "mechanical")
+    return make
+
+
+def joint_cycles(robot: RobotDescription, codec_lengths: tuple[int, int, int], heartbeat_hz: float = 10.0,
+                 ) -> list[JointCycle]:
+    """Each joint's frames on the bus: `codec_lengths` = the mrr COMMAND, FEEDBACK and HEARTBEAT lengths."""
+    out: list[JointCycle] = []
+    for spec in robot.joints:
+        m = spec.module
+        if isinstance(m, MitModule):
+            # A command and its reply every cycle, and nothing else (no heartbeat).
+            out.append(([MIT_COMMAND, MIT_REPLY], []))
+        elif isinstance(m, OdriveModule):
+            from firmware_interface import odrive_protocol as op
+            periodic = [FrameSpec(f"{spec.name} encoder estimates", op.LENGTHS["Get_Encoder_Estimates"],
+                                  1000.0 / m.encoder_rate_ms),
+                        FrameSpec(f"{spec.name} heartbeat", op.LENGTHS["Heartbeat"], 1000.0 / m.heartbeat_rate_ms)]
+            if m.torques_rate_ms:
+                periodic.append(FrameSpec(f"{spec.name} torques", op.LENGTHS["Get_Torques"], 1000.0 / m.torques_rate_ms))
+            # The host's heaviest cycle: Set_Input_Torque every cycle (ACTIVE, PASSIVE); the position hold
+            # sends Set_Input_Pos every HOLD_EVERY-th cycle, less than that.
+            out.append(([op.LENGTHS["Set_Input_Torque"]], periodic))
+        else:
+            command, feedback, heartbeat = codec_lengths
+            out.append(([command, feedback], [FrameSpec(f"{spec.name} heartbeat", heartbeat, heartbeat_hz)]))
+    return out
+
+
+def protocols_label(protocols: Sequence[str]) -> str:
+    kinds = sorted(set(protocols))
+    return kinds[0] if len(kinds) == 1 else "mixed (" + ", ".join(f"{p} x{list(protocols).count(p)}" for p in kinds) + ")"
