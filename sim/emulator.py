@@ -25,6 +25,7 @@ import can
 
 from firmware_interface.codec import Codec, UnknownFrame
 from firmware_interface.mit_firmware import MitFirmware
+from firmware_interface.odrive_firmware import OdriveFirmware
 from firmware_interface.module_firmware import BaseFirmware, JointFirmware
 from firmware_interface.filters import install_node_filters
 from firmware_interface.protocol import NODE_SHIFT, FrameError
@@ -142,7 +143,6 @@ class Emulator:
                                brake_on_rest=m.brake == "on_rest", name=spec.name,
                                link_torque_sensor=m.torque_sensor == "link")
         if m.protocol == "odrive":
-            from firmware_interface.odrive_firmware import OdriveFirmware
             return OdriveFirmware(self.robot.protocol_node_ids[i], spec.gear_ratio, spec.max_torque, spec.max_velocity,
                                   heartbeat_rate_ms=m.heartbeat_rate_ms, encoder_rate_ms=m.encoder_rate_ms,
                                   torques_rate_ms=m.torques_rate_ms, watchdog_timeout=m.watchdog_timeout_s,

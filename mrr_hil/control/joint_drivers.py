@@ -9,10 +9,16 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from firmware_interface.bus import DriverFactory
-from firmware_interface.bus_load import FrameSpec
+from cantools.database import Database
+
+from firmware_interface.bus import BusConfig, DriverFactory, robot_cycle_load
+from firmware_interface.bus_load import FrameSpec, LoadReport
+from firmware_interface.codec import Codec
+from firmware_interface.dbc_export import MitNode, mit_database, odrive_database
 from firmware_interface.mit_driver import MitJoint
+from firmware_interface import odrive_protocol as op
 from firmware_interface.mit_protocol import COMMAND_LENGTH as MIT_COMMAND, REPLY_LENGTH as MIT_REPLY
+from firmware_interface.odrive_driver import OdriveJoint
 from mrr_hil.control.config import ControlConfig
 from mrr_hil.robot.module_specs import MitModule, OdriveModule
 from mrr_hil.robot.robot_description import RobotDescription
@@ -21,11 +27,14 @@ from mrr_hil.robot.robot_description import RobotDescription
 JointCycle = tuple[list[int | tuple[int, float]], list[FrameSpec]]
 
 
-def driver_factories(robot: RobotDescription, cfg: ControlConfig | None = None) -> list[DriverFactory | None] | None:
-    """Per joint, None (mrr) or its driver's factory; None altogether when every joint is mrr."""
+def driver_factories(robot: RobotDescription, cfg: ControlConfig | None = None,
+                     rate_hz: float | None = None) -> list[DriverFactory | None] | None:
+    """Per joint, None (mrr) or its driver's factory; None altogether when every joint is mrr.
+    `rate_hz`: the loop's rate (default: cfg's), which sets how often an ODrive's hold is refreshed."""
     if all(p == "mrr" for p in robot.protocols):
         return None
     cfg = cfg or ControlConfig()
+    rate = cfg.loop.rate_hz if rate_hz is None else rate_hz
     out: list[DriverFactory | None] = []
     for i, (spec, node) in enumerate(zip(robot.joints, robot.protocol_node_ids)):
         m = spec.module
@@ -33,7 +42,10 @@ def driver_factories(robot: RobotDescription, cfg: ControlConfig | None = None) 
         if isinstance(m, MitModule):
             out.append(_mit(node, m, kp, kd, spec.max_velocity))
         elif isinstance(m, OdriveModule):
-            out.append(_odrive(node, m, kp, kd, spec.gear_ratio, spec.max_velocity))
+            # Its position hold needs a frame only to move the target and to feed the watchdog: at least
+            # four per watchdog period, and every fifth cycle at most.
+            hold_every = max(1, min(5, int(m.watchdog_timeout_s * rate / 4)))
+            out.append(_odrive(node, m, kp, kd, spec.gear_ratio, spec.max_velocity, hold_every))
         else:
             out.append(None)
     return out
@@ -46,13 +58,12 @@ def _mit(node: int, m: MitModule, kp: float, kd: float, max_velocity: float) -> 
     return make
 
 
-def _odrive(node: int, m: OdriveModule, kp: float, kd: float, gear_ratio: float, max_velocity: float) -> DriverFactory:
-    from firmware_interface.odrive_driver import OdriveJoint
-
+def _odrive(node: int, m: OdriveModule, kp: float, kd: float, gear_ratio: float, max_velocity: float,
+            hold_every: int) -> DriverFactory:
     def make(owner, name: str, index: int) -> OdriveJoint:
         return OdriveJoint(owner, node, name, index, gear_ratio=gear_ratio, hold_kp=kp, hold_kd=kd,
                            max_velocity=max_velocity, watchdog_timeout=m.watchdog_timeout_s,
-                           mechanical_brake=m.brake == "mechanical")
+                           mechanical_brake=m.brake == "mechanical", hold_every=hold_every)
     return make
 
 
@@ -66,7 +77,6 @@ def joint_cycles(robot: RobotDescription, codec_lengths: tuple[int, int, int], h
             # A command and its reply every cycle, and nothing else (no heartbeat).
             out.append(([MIT_COMMAND, MIT_REPLY], []))
         elif isinstance(m, OdriveModule):
-            from firmware_interface import odrive_protocol as op
             periodic = [FrameSpec(f"{spec.name} encoder estimates", op.LENGTHS["Get_Encoder_Estimates"],
                                   1000.0 / m.encoder_rate_ms),
                         FrameSpec(f"{spec.name} heartbeat", op.LENGTHS["Heartbeat"], 1000.0 / m.heartbeat_rate_ms)]
@@ -84,3 +94,27 @@ def joint_cycles(robot: RobotDescription, codec_lengths: tuple[int, int, int], h
 def protocols_label(protocols: Sequence[str]) -> str:
     kinds = sorted(set(protocols))
     return kinds[0] if len(kinds) == 1 else "mixed (" + ", ".join(f"{p} x{list(protocols).count(p)}" for p in kinds) + ")"
+
+
+def robot_bus_load(config: BusConfig, rate_hz: float, robot: RobotDescription, base_divider: int = 10) -> LoadReport:
+    """The worst-case load of this robot's cycle (each joint's protocol); refused above the maximum."""
+    if all(p == "mrr" for p in robot.protocols):
+        return robot_cycle_load(config, rate_hz, robot.n, base_divider)
+    jp = Codec().protocol.joint
+    return robot_cycle_load(config, rate_hz, base_divider=base_divider, what=protocols_label(robot.protocols),
+                            joints=joint_cycles(robot, (jp["COMMAND"].length, jp["FEEDBACK"].length,
+                                                        jp["HEARTBEAT"].length)))
+
+
+def robot_databases(robot: RobotDescription) -> dict[str, Database]:
+    """The DBCs that decode this robot's other-protocol frames: {"mit_mode.dbc": ..., "odrive_cansimple.dbc": ...}
+    for the protocols it has (the mrr frames decode with firmware_interface/mrr_joint.dbc)."""
+    mit = [MitNode(j.name, n, j.module.master_id, j.module.ranges())
+           for j, n in zip(robot.joints, robot.protocol_node_ids) if isinstance(j.module, MitModule)]
+    od = [(j.name, n) for j, n in zip(robot.joints, robot.protocol_node_ids) if isinstance(j.module, OdriveModule)]
+    out: dict[str, Database] = {}
+    if mit:
+        out["mit_mode.dbc"] = mit_database(mit)
+    if od:
+        out["odrive_cansimple.dbc"] = odrive_database(od)
+    return out

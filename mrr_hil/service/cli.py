@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
-COMMANDS = ("sim", "open-door", "identify-friction", "sweep", "bus-load", "serve", "run")
+COMMANDS = ("sim", "open-door", "identify-friction", "sweep", "bus-load", "dbc", "serve", "run")
 
 
 def _command_of(argv: list[str]) -> str | None:
@@ -58,6 +59,13 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
     if wanted("bus-load"):
         _bus_load_arguments(b)
+    d = sub.add_parser("dbc", help="write the DBCs that decode a robot's MIT and ODrive frames",
+                       description="Write mit_mode.dbc and/or odrive_cansimple.dbc for the modules of a robot "
+                                   "description (their scales are the MIT models' ranges, their ids the nodes'); "
+                                   "the mrr frames decode with firmware_interface/mrr_joint.dbc.")
+    d.add_argument("--robot", type=Path, required=True, metavar="FILE", help="robot description TOML")
+    d.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="directory to write to (default .)")
+    d.set_defaults(func=_dbc)
     for name, help_, desc in (
             ("serve", "run the HTTP service (API + control loop + emulated robot by default)",
              "Run the service: the HTTP API on HOST:PORT, the control loop, and (unless --sim none) the emulated "
@@ -93,6 +101,8 @@ def _bus_load_arguments(p: argparse.ArgumentParser) -> None:
                    help="FD data bitrate, bit/s (default %(default)d)")
     p.add_argument("--max-load", type=float, default=bus["max_load"].default,
                    help="the highest load accepted, a fraction (default %(default)g)")
+    p.add_argument("--robot", type=Path, metavar="FILE",
+                   help="robot description TOML: each joint's protocol's cycle (default: every module mrr)")
     p.set_defaults(func=_bus_load)
 
 
@@ -168,12 +178,37 @@ def _bus_load(args: argparse.Namespace) -> int:
     from firmware_interface.bus_load import BusLoadError
     cfg = BusConfig(bitrate=args.bitrate, fd=args.fd, data_bitrate=args.data_bitrate, max_load=args.max_load)
     try:
-        r = robot_cycle_load(cfg, args.rate)
+        if args.robot is None:
+            r = robot_cycle_load(cfg, args.rate)
+        else:
+            from mrr_hil.control.joint_drivers import robot_bus_load
+            from mrr_hil.robot.robot_description import load_robot
+            r = robot_bus_load(cfg, args.rate, load_robot(args.robot))
     except BusLoadError as exc:
         print(f"refused: {exc}", file=sys.stderr)
         return 1
+    except ValueError as exc:
+        print(f"mrr-hil bus-load: {exc}", file=sys.stderr)
+        return 2
     print(f"{args.rate:g} Hz: {100 * r.load:.1f}% of the bus (max {100 * r.max_load:.0f}%); "
           f"highest rate that fits: {int(r.max_rate_hz)} Hz")
+    return 0
+
+
+def _dbc(args: argparse.Namespace) -> int:
+    from mrr_hil.control.joint_drivers import robot_databases
+    from mrr_hil.robot.robot_description import load_robot
+    try:
+        dbs = robot_databases(load_robot(args.robot))
+    except ValueError as exc:
+        print(f"mrr-hil dbc: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, db in dbs.items():
+        (args.out / name).write_text(db.as_dbc_string().replace("\r\n", "\n"))
+        print(f"wrote {args.out / name} ({len(db.messages)} messages)")
+    if not dbs:
+        print("every module speaks mrr: firmware_interface/mrr_joint.dbc decodes them")
     return 0
 
 

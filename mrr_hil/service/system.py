@@ -28,12 +28,12 @@ from typing import Any, Awaitable, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_interface.bus import BusConfig, BusOwner, make_bus, robot_cycle_load
+from firmware_interface.bus import BusConfig, BusOwner, make_bus
 from firmware_interface.codec import Codec
 from mrr_hil.control.can_hardware import CanHardware
 from mrr_hil.control.config import ControlConfig, LoopConfig
 from mrr_hil.control.control_loop import ControlLoop
-from mrr_hil.control.joint_drivers import driver_factories, joint_cycles, protocols_label
+from mrr_hil.control.joint_drivers import driver_factories, robot_bus_load
 from mrr_hil.robot.robot_description import RobotDescription, load_robot
 from mrr_hil.service.settings import ServiceSettings, SimMode, field_of      # SimMode: still importable from here
 
@@ -142,17 +142,10 @@ class System:
         self.robot = robot or load_robot(s.robot)
         # Refused here, before anything opens, if the bus cannot carry the cycle.
         self.base_divider = base_divider(s.rate_hz)
-        mrr_only = all(p == "mrr" for p in self.robot.protocols)
         # The project's codec knows the nodes of the modules that speak its protocol; the others' frames
-        # are their drivers' (mrr_hil.control.joint_drivers).
+        # are their drivers' (mrr_hil.control.joint_drivers), and so is their share of the bus.
         self.codec = Codec(joint_nodes=self.robot.mrr_node_ids, base_node=self.robot.base_node_id, fd=s.bus.fd)
-        if mrr_only:
-            self.bus_load = robot_cycle_load(s.bus, s.rate_hz, self.robot.n, self.base_divider)
-        else:
-            jp = self.codec.protocol.joint
-            self.bus_load = robot_cycle_load(
-                s.bus, s.rate_hz, base_divider=self.base_divider, what=protocols_label(self.robot.protocols),
-                joints=joint_cycles(self.robot, (jp["COMMAND"].length, jp["FEEDBACK"].length, jp["HEARTBEAT"].length)))
+        self.bus_load = robot_bus_load(s.bus, s.rate_hz, self.robot, self.base_divider)
         self.plant = None
         self.emulator = None
         self.scenario = None
@@ -170,7 +163,7 @@ class System:
         host_bus = self._open_bus()
         self._buses.append(host_bus)
         self.owner = BusOwner(host_bus, self.codec, liveness_timeout=s.liveness_timeout_s,
-                              drivers=driver_factories(self.robot, s.control))
+                              drivers=driver_factories(self.robot, s.control, s.rate_hz))
         period = 1.0 / s.rate_hz
         # In-process, the robot has answered a SYNC before `send` returns: waiting for a module that did
         # not answer (a fault) would only cost wall time, 0.25 s a cycle.
