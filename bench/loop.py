@@ -4,6 +4,7 @@
     .venv/bin/python bench/loop.py --hardware virtual --rates 500   # over the bus, emulated robot
     .venv/bin/python bench/loop.py --seconds 5 --json
     .venv/bin/python bench/loop.py --hardware fake --variants built,orig,built-no-gc --probe
+    .venv/bin/python bench/loop.py --protocols mrr,mit,odrive,mixed   # each driver's host cost per cycle
 
 For each rate, the same ControlLoop (5 joints all ACTIVE on moving
 trajectories -- the most expensive law -- plus the base) runs for N seconds
@@ -592,6 +593,115 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+# --protocols: each module protocol's host cost per cycle, side by side ---------------------------------
+PROTOCOL_ROBOTS = {"mrr": "robot.toml", "mit": "robot-mit.toml", "mit-ts": "robot-mit-torque-sensing.toml",
+                   "odrive": "robot-odrive.toml", "mixed": "robot-mixed.toml"}
+
+
+class _ProtocolRun:
+    """One robot description in lockstep, in this process (the emulated robot answers on the loop's thread
+    through the in-process bus): the host's CPU per cycle is the cycle's thread time less the time spent in
+    the robot's frame handler (its firmware and plant), the driver's the same inside hw.read() + hw.write()."""
+
+    def __init__(self, name: str, rate_hz: float):
+        from importlib import resources
+        from pathlib import Path
+        from firmware_interface.bus import BusConfig
+        from mrr_hil.service.system import SimMode, System, SystemSettings
+        self.name = name
+        path = Path(str(resources.files("mrr_hil.data").joinpath(PROTOCOL_ROBOTS[name])))
+        self.system = System(SystemSettings(sim=SimMode.LOCKSTEP, rate_hz=rate_hz,
+                                            bus=BusConfig(channel=f"bench-proto-{name}-{os.getpid()}"), robot=path))
+        self.system._start_robot()
+        self.loop = self.system.loop
+        self.robot_s = 0.0
+        handle = self.system.emulator.handle
+        clock = time.thread_time
+
+        def timed(msg):
+            t0 = clock()
+            handle(msg)
+            self.robot_s += clock() - t0
+        self.system.emulator.bus.set_handler(timed)
+        hw = self.loop.hw
+        self.io_s = 0.0
+        read, write = hw.read, hw.write
+
+        async def timed_read():
+            t0 = clock()
+            out = await read()
+            self.io_s += clock() - t0
+            return out
+
+        async def timed_write(cmds):
+            t0 = clock()
+            await write(cmds)
+            self.io_s += clock() - t0
+        hw.read, hw.write = timed_read, timed_write
+        self.goals = ({0: 0.6, 1: 0.8, 2: -0.9, 3: 0.4, 4: -0.5}, {0: -0.4, 1: 0.3, 2: -0.3, 3: -0.3, 4: 0.5})
+        self.flip = False
+        self._cycles(60)        # every module's first heartbeat (10 Hz) before the first mode request
+        for targets, goals in (({j: Mode.POST_ACTIVE for j in range(5)}, None),
+                               ({j: Mode.ACTIVE for j in range(5)}, self.goals[0])):
+            fut = self.loop.switch_modes(targets, goals=goals)
+            for _ in range(100):
+                self._cycles(1)
+                if fut.done():
+                    break
+            fut.result(0)
+        self._cycles(50)
+        self.host: list[float] = []         # us per cycle, per chunk
+        self.driver: list[float] = []
+
+    def _cycles(self, n: int) -> None:
+        import asyncio
+        asyncio.run(self.loop.run(cycles=n, safe_on_exit=False))
+
+    def chunk(self, n: int) -> None:
+        snap = self.loop.snapshot()
+        ends = [e for e in snap.trajectory_end if e is not None]
+        if ends and snap.time >= max(ends):
+            self.flip = not self.flip
+            self.loop.move_joints(self.goals[1] if self.flip else self.goals[0])
+        r0, io0, t0 = self.robot_s, self.io_s, time.thread_time()
+        self._cycles(n)
+        total, robot, io = time.thread_time() - t0, self.robot_s - r0, self.io_s - io0
+        self.host.append((total - robot) / n * 1e6)
+        self.driver.append((io - robot) / n * 1e6)
+        if self.loop.snapshot().safe_stopped:
+            raise SystemExit(f"bench: {self.name} safe-stopped: {self.loop.snapshot().safe_stop_reason}")
+
+    def close(self) -> None:
+        self.system.stop()
+
+
+def protocol_bench(names: list[str], cycles: int, rate_hz: float = 500.0, chunk: int = 250) -> list[dict]:
+    """Round-robin chunks of `chunk` cycles over the protocols (they share the machine's load alike)."""
+    runs = [_ProtocolRun(n, rate_hz) for n in names]
+    try:
+        for _ in range(max(1, cycles // chunk)):
+            for r in runs:
+                r.chunk(chunk)
+        return [{"protocol": r.name, "robot": PROTOCOL_ROBOTS[r.name], "cycles": chunk * len(r.host),
+                 "host_us_median": float(np.median(r.host)), "host_us_min": float(np.min(r.host)),
+                 "driver_us_median": float(np.median(r.driver)), "driver_us_min": float(np.min(r.driver)),
+                 "bus_load": r.system.bus_load.load} for r in runs]
+    finally:
+        for r in runs:
+            r.close()
+
+
+def protocol_table(rows: list[dict]) -> str:
+    base = next((r for r in rows if r["protocol"] == "mrr"), rows[0])
+    out = ["| protocol (robot) | host CPU per cycle, median of chunks (min) | of which the driver: frames in and "
+           "out (min) | vs mrr | bus load at 500 Hz |", "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        out.append(f"| {r['protocol']} ({r['robot']}) | {r['host_us_median']:.1f} us ({r['host_us_min']:.1f}) | "
+                   f"{r['driver_us_median']:.1f} us ({r['driver_us_min']:.1f}) | "
+                   f"{r['host_us_median'] / base['host_us_median']:.2f}x | {100 * r['bus_load']:.1f} % |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="per rate and per loop (default 60)")
@@ -615,7 +725,19 @@ def main(argv=None) -> int:
     ap.add_argument("--probe", nargs="?", type=float, const=5.0, default=0.0, metavar="SECONDS",
                     help="first run a bare busy-loop gap probe (default 5 s) as context")
     ap.add_argument("--json", action="store_true", help="one JSON object per rate")
+    ap.add_argument("--protocols", default=None, metavar="LIST",
+                    help=f"instead: each module protocol's host cost per cycle in lockstep, side by side "
+                         f"(comma-separated: {', '.join(PROTOCOL_ROBOTS)}); 5 joints ACTIVE on moving trajectories")
+    ap.add_argument("--cycles", type=int, default=10_000, help="--protocols: cycles per protocol (default 10000)")
     a = ap.parse_args(argv)
+    if a.protocols:
+        names = [n.strip() for n in a.protocols.split(",") if n.strip()]
+        bad = [n for n in names if n not in PROTOCOL_ROBOTS]
+        if bad:
+            raise SystemExit(f"unknown protocol(s) {bad}; one of {list(PROTOCOL_ROBOTS)}")
+        rows = protocol_bench(names, a.cycles, a.rates[0] if len(a.rates) == 1 else 500.0)
+        print("\n".join(json.dumps(r) for r in rows) if a.json else protocol_table(rows))
+        return 0
     names = [n.strip() for n in a.variants.split(",") if n.strip()]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
