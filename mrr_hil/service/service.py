@@ -502,7 +502,7 @@ class Service:
         lv = jm.liveness(now)
         fin = _finite
         return {
-            "id": i + 1, "name": jm.name, "node": jm.node,
+            "id": i + 1, "name": jm.name, "node": jm.node, "protocol": jm.protocol,
             "mode": snap.modes[i].value,
             "module_state": None if st is None else st.state.name,
             "module_mode": None if st is None else st.mode.name,
@@ -517,6 +517,9 @@ class Service:
                          "feedback_age_s": fin(lv.feedback_age), "feedback_age_cycles": snap.feedback_age[i],
                          "version_mismatch": jm.version_mismatch},
             "pending": next(({"target": t, "cycles_left": c} for j, t, c in snap.pending if j == i), None),
+            # The protocol's own words where it is not the project's (an ODrive's axis error and disarm
+            # reason, an MIT module's motor/rest mode): firmware_interface.joint_driver.
+            "module": jm.module_snapshot() if hasattr(jm, "module_snapshot") else {},
         }
 
     async def set_joint_mode(self, joint_id: int, mode: HostMode, timeout_s: float = 2.0) -> dict[str, Any]:
