@@ -156,3 +156,22 @@ def test_estop_reaches_every_axis(virtual_channel):
         assert snap.modes == (HostMode.ESTOPPED,) * 5
     finally:
         h.close()
+
+
+def test_odrive_cycle_on_the_bus_load_model():
+    from firmware_interface.bus import BusConfig, robot_cycle_load
+    from firmware_interface.bus_load import BusLoadError
+    from mrr_hil.control.joint_drivers import joint_cycles, robot_bus_load
+    from mrr_hil.robot.robot_description import load_robot
+    from drivers_harness import shipped_robot
+    robot = load_robot(shipped_robot("robot-odrive.toml"))
+    r = robot_bus_load(BusConfig(), 500.0, robot)
+    # 5 x 4-byte Set_Input_Torque a cycle; 5 x 8-byte encoder estimates at 500 Hz, heartbeats at 50 Hz and
+    # torques at 10 Hz on the axes' own clocks; SYNC and the base.
+    assert 0.66 < r.load < 0.69
+    with pytest.raises(BusLoadError, match="highest rate that fits is 537 Hz"):
+        robot_bus_load(BusConfig(), 600.0, robot)
+    # ODrive's published DBC's 8-byte Set_Input_Torque would not fit five axes at 500 Hz.
+    cycles = [([8], periodic) for _, periodic in joint_cycles(robot, (7, 7, 6))]
+    with pytest.raises(BusLoadError, match="77.7%"):
+        robot_cycle_load(BusConfig(), 500.0, joints=cycles)

@@ -204,4 +204,6 @@ def codec_and_names(owner: Any) -> tuple[Codec, list[str]]:
     """A codec of its own for the recorder's thread (the bus owner's belongs to the loop's) and the
     joints' names, from a bus owner."""
     c = owner.codec
-    return Codec(c.protocol, c.joint_nodes, c.base_node, c.fd), [j.name for j in owner.joints]
+    # The codec decodes the project's protocol only: the names of the joints it knows, in its nodes' order
+    # (an MIT or ODrive joint's frames are recorded raw, on /can/frames, not as joint states).
+    return Codec(c.protocol, c.joint_nodes, c.base_node, c.fd), [j.name for j in owner.joints if j.protocol == "mrr"]
