@@ -377,6 +377,13 @@ class Emulator:
             if behind >= chunk:
                 self.advance(chunk)
                 self.stats.max_lag_s = max(self.stats.max_lag_s, behind - chunk)
+                if self.foreign:
+                    # Their cyclic messages (an ODrive's encoder estimates) on their own clocks, every
+                    # chunk: not only after the host's SYNC, which is not their protocol.
+                    now = self.plant.time
+                    for fw in self.foreign:
+                        for f in fw.poll(now):
+                            self._send(f)
                 if self.stats.steps % 50 == 0:
                     if self.faults is not None:
                         self.faults.on_sync()     # faults end on time even while no SYNC gets through

@@ -175,3 +175,28 @@ def test_odrive_cycle_on_the_bus_load_model():
     cycles = [([8], periodic) for _, periodic in joint_cycles(robot, (7, 7, 6))]
     with pytest.raises(BusLoadError, match="77.7%"):
         robot_cycle_load(BusConfig(), 500.0, joints=cycles)
+
+
+def test_realtime_axes_send_their_cyclic_messages_on_their_own_clock(virtual_bus_pair):
+    """The real-time emulator: encoder estimates at the axis' rate with no SYNC on the bus at all."""
+    import time
+    from firmware_interface.codec import Codec
+    from mrr_hil.robot.robot_description import load_robot
+    from drivers_harness import shipped_robot
+    from sim.emulator import Clock, Emulator
+    from sim.plant import Plant
+    from sim.scenario import load_scenario
+    a, b = virtual_bus_pair
+    robot = load_robot(shipped_robot("robot-odrive.toml"))
+    emu = Emulator(a, Codec(joint_nodes=robot.mrr_node_ids, base_node=robot.base_node_id), robot,
+                   Plant(robot, load_scenario()), Clock.REALTIME)
+    emu.start()
+    try:
+        t0, n = time.perf_counter(), 0
+        while time.perf_counter() - t0 < 0.5:
+            m = b.recv(0.05)
+            n += m is not None and m.arbitration_id == (1 << 5 | Cmd.GET_ENCODER_ESTIMATES)
+        sim_s = emu.plant.time
+    finally:
+        emu.stop()
+    assert n == pytest.approx(sim_s / 0.002, abs=3)     # every 2 ms of the robot's time (it may lag the wall)
