@@ -32,13 +32,15 @@ from typing import Any
 import can
 
 from firmware_interface.joint_driver import ENABLED, JointDriver
-from firmware_interface.mit_protocol import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MitCodec, MitCommand,
+from firmware_interface.mit_protocol import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MitCodec,
                                              MitRanges)
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import (Fault, JointCommand, JointFeedback, JointStatus, Mode, ModeResult,
                                       ModuleState)
 
 STATUS_EVERY = 10           # replies per renewed status (the loop's heartbeat check counts cycles)
+# Enum members bound once: an Enum class attribute costs ~0.3 us to look up, every joint every cycle.
+_ACTIVE, _PASSIVE, _POST_ACTIVE = Mode.ACTIVE, Mode.PASSIVE, Mode.POST_ACTIVE
 OVER_VELOCITY_FACTOR = 1.5
 _REST_MODES = (Mode.DISABLED, Mode.BRAKED)
 
@@ -88,7 +90,7 @@ class MitJoint(JointDriver):
     def _hold_here(self) -> can.Message:
         fb = self.feedback
         q = 0.0 if fb is None else fb.position
-        return self._frame(self.codec.command(MitCommand(q, 0.0, self.hold_kp, self.hold_kd, 0.0)))
+        return self._frame(self.codec.command_fields(q, 0.0, self.hold_kp, self.hold_kd, 0.0))
 
     def cycle_frames(self, c: JointCommand) -> list[can.Message]:
         if self._state is ModuleState.FAULT or self._state is ModuleState.ESTOP:
@@ -102,13 +104,16 @@ class MitJoint(JointDriver):
         if c.mode is not mode:
             self.counters.refused += 1      # a command meant for another mode: never applied
             return [self._hold_here() if mode in ENABLED else self._rest()]
-        if mode is Mode.ACTIVE or mode is Mode.PASSIVE:
-            return [self._frame(self.codec.command(MitCommand(c.position, c.velocity, 0.0, 0.0, c.torque)))]
-        if mode is Mode.POST_ACTIVE:
-            return [self._frame(self.codec.command(self._hold(c)))]
-        return [self._rest()]
+        if mode is _ACTIVE or mode is _PASSIVE:
+            f = self.codec.command_fields(c.position, c.velocity, 0.0, 0.0, c.torque)
+        elif mode is _POST_ACTIVE:
+            f = self.codec.command_fields(*self._hold(c))
+        else:
+            return [self._rest()]
+        self._sent += 1                 # counted once built: a refused value (FrameError) sends nothing
+        return [f]
 
-    def _hold(self, c: JointCommand) -> MitCommand:
+    def _hold(self, c: JointCommand) -> tuple[float, float, float, float, float]:
         fb = self.feedback
         kp, kd = self.hold_kp, self.hold_kd
         q, qd = (c.position, 0.0) if fb is None else (fb.position, fb.velocity)
@@ -118,7 +123,7 @@ class MitJoint(JointDriver):
             # The module saturates the sum anyway; a feed-forward at its range's end is still a command.
             self.counters.extra["hold_ff_clamped"] = self.counters.extra.get("hold_ff_clamped", 0) + 1
             ff = r.t_min if ff < r.t_min else r.t_max
-        return MitCommand(c.position, 0.0, kp, kd, ff)
+        return c.position, 0.0, kp, kd, ff
 
     def mode_frames(self, mode: Mode) -> list[can.Message]:
         now = self.owner.clock()

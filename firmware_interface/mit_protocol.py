@@ -34,6 +34,7 @@ EXIT_MOTOR_MODE = 0xFD
 ZERO_POSITION = 0xFE
 COMMAND_LENGTH = 8
 REPLY_LENGTH = 6
+_SPECIAL_KINDS = (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION)
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,7 +81,7 @@ def to_uint(x: float, lo: float, hi: float, bits: int, what: str) -> int:
     if not lo <= x <= hi:
         raise FrameError(f"MIT {what} {x!r} outside the model's range [{lo}, {hi}]")
     top = (1 << bits) - 1
-    return int(round((x - lo) * top / (hi - lo)))
+    return int(round((x - lo) * (top / (hi - lo))))      # the factor as MitCodec.command_fields has it
 
 
 def to_uint_truncated(x: float, lo: float, hi: float, bits: int) -> int:
@@ -128,6 +129,11 @@ class MitCodec:
         self.can_id = can_id
         self.master_id = master_id
         self.r = ranges
+        r = ranges
+        # (2^bits - 1) / span per field, as to_uint multiplies (the same operations, in the same order).
+        self._scales = tuple(((1 << bits) - 1) / (hi - lo) for bits, lo, hi in (
+            (16, r.p_min, r.p_max), (12, r.v_min, r.v_max), (12, r.kp_min, r.kp_max), (12, r.kd_min, r.kd_max),
+            (12, r.t_min, r.t_max)))
 
     def special(self, kind: int) -> can.Message:
         return codec_frame(self.can_id, special(kind), False)
@@ -135,16 +141,31 @@ class MitCodec:
     def command(self, c: MitCommand) -> can.Message:
         """The packed command.  Position and velocity are clamped where their gain is zero (the motor
         multiplies them by it: any value is the same command); everything else must be in range."""
+        return self.command_fields(c.position, c.velocity, c.kp, c.kd, c.torque)
+
+    def command_fields(self, p: float, v: float, kp: float, kd: float, t: float) -> can.Message:
+        """command() from the values themselves (every joint, every cycle: no MitCommand in between);
+        the same checks and rounding as to_uint, inline."""
         r = self.r
-        p, v = c.position, c.velocity
-        if c.kp == 0.0 and p == p:
+        if kp == 0.0 and p == p:
             p = r.p_min if p < r.p_min else r.p_max if p > r.p_max else p
-        if c.kd == 0.0 and v == v:
+        if kd == 0.0 and v == v:
             v = r.v_min if v < r.v_min else r.v_max if v > r.v_max else v
-        data = pack_command(to_uint(p, r.p_min, r.p_max, 16, "position"), to_uint(v, r.v_min, r.v_max, 12, "velocity"),
-                            to_uint(c.kp, r.kp_min, r.kp_max, 12, "kp"), to_uint(c.kd, r.kd_min, r.kd_max, 12, "kd"),
-                            to_uint(c.torque, r.t_min, r.t_max, 12, "torque"))
-        if special_kind(data) is not None:
+        if not (r.p_min <= p <= r.p_max and r.v_min <= v <= r.v_max and r.kp_min <= kp <= r.kp_max
+                and r.kd_min <= kd <= r.kd_max and r.t_min <= t <= r.t_max):
+            # The slow path names the field (and raises for it).
+            to_uint(p, r.p_min, r.p_max, 16, "position"), to_uint(v, r.v_min, r.v_max, 12, "velocity")
+            to_uint(kp, r.kp_min, r.kp_max, 12, "kp"), to_uint(kd, r.kd_min, r.kd_max, 12, "kd")
+            to_uint(t, r.t_min, r.t_max, 12, "torque")
+        sp, sv, skp, skd, st = self._scales
+        pi = int(round((p - r.p_min) * sp))
+        vi = int(round((v - r.v_min) * sv))
+        kpi = int(round((kp - r.kp_min) * skp))
+        kdi = int(round((kd - r.kd_min) * skd))
+        ti = int(round((t - r.t_min) * st))
+        data = bytes((pi >> 8, pi & 0xFF, vi >> 4, ((vi & 0xF) << 4) | (kpi >> 8), kpi & 0xFF, kdi >> 4,
+                      ((kdi & 0xF) << 4) | (ti >> 8), ti & 0xFF))
+        if data[7] in _SPECIAL_KINDS and data[:7] == SPECIAL_PREFIX:
             # Every field at its maximum packs as a special frame: the motor would change mode instead.
             raise FrameError("MIT command with every field at its maximum reads as a mode frame; refused")
         return codec_frame(self.can_id, data, False)
