@@ -154,17 +154,51 @@ class RobotDescription(_Strict):
         return self.joints[0].offset[2] + self.joints[1].offset[2]
 
 
+#: How many descriptions an `extends` chain may stack (a loop is an error, not a hang).
+_MAX_EXTENDS = 4
+
+
+def _read_table(path: Path, depth: int = 0) -> dict:
+    """A description file's table, its `extends` resolved: a variant names the description it
+    differs from (a path relative to itself) and gives only what differs: top-level keys, and per
+    joint the module its joint speaks through ([modules], keyed by joint name)."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    base_name = data.pop("extends", None)
+    modules = data.pop("modules", None)
+    if base_name is None:
+        if modules is not None:
+            raise ValueError(f"{path}: [modules] belongs in a variant that extends a description "
+                             f"(give each joint's module in its [[joints]] table otherwise)")
+        return data
+    if depth >= _MAX_EXTENDS:
+        raise ValueError(f"{path}: 'extends' nests deeper than {_MAX_EXTENDS} descriptions (a loop?)")
+    base = _read_table(path.parent / str(base_name), depth + 1)
+    joints = [dict(j) for j in base.get("joints", [])]
+    for name, module in (modules or {}).items():
+        match = [j for j in joints if j.get("name") == name]
+        if not match:
+            raise ValueError(f"{path}: [modules] names {name!r}, which {base_name} has no joint of")
+        match[0]["module"] = module
+    return {**base, **data, "joints": joints}
+
+
 def load_robot(path: str | Path | None = None) -> RobotDescription:
-    """Load and validate a robot description; the packaged nominal one by default."""
+    """Load and validate a robot description; the packaged nominal one by default.
+
+    A file may be a variant of another (`extends = "robot.toml"`, say): see _read_table."""
     if path is None:
-        text = resources.files("mrr_hil.data").joinpath("robot.toml").read_text()
         where = "mrr_hil/data/robot.toml"
+        try:
+            data = tomllib.loads(resources.files("mrr_hil.data").joinpath("robot.toml").read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{where}: not valid TOML: {exc}") from exc
     else:
         where = str(path)
-        text = Path(path).read_text()
+        data = _read_table(Path(path))
     try:
-        return RobotDescription.model_validate(tomllib.loads(text))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{where}: not valid TOML: {exc}") from exc
+        return RobotDescription.model_validate(data)
     except ValidationError as exc:
         raise ValueError(f"{where}: invalid robot description:\n{exc}") from exc
