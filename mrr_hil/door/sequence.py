@@ -57,6 +57,7 @@ PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob fi
 HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
 HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
 LEVEL_TOLERANCE = 0.035         # rad: |q2 + q3 + q4| within this (2 deg), the gripper is level and J5 upright
+HOLD_PASSIVE_S = 1.5            # s, loop time: the passive joints are held then at the latest
 HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by then fails the task
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
@@ -526,7 +527,10 @@ class OpenDoor:
         # With the base stopped and J2, J3 held, the passive J1, J4, J5 already hold the door (base, arm,
         # knob and hinge close a loop without freedom); the joints take hold once the door has come to
         # rest, since holding an arm still swinging with the door is a jolt through the grasp.
-        await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the door at rest")
+        # (A passive joint whose friction the model overestimates creeps: it is held after
+        # HOLD_PASSIVE_S whether or not it came to rest.)
+        await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES, round(HOLD_PASSIVE_S / self.loop.period)),
+                         HOLD_SETTLE_S, "the door at rest")
         await self._switch({j: HostMode.POST_ACTIVE for j in ALL}, what="hold every joint")
         await self._wait(_still(HOLD_STILL_SPEED, HOLD_STILL_CYCLES), HOLD_SETTLE_S, "the arm at rest, holding")
         self.phases[-1].ended_loop_s = self.loop.snapshot().time
@@ -540,13 +544,15 @@ async def open_door(system, request: OpenDoorRequest | None = None,
     return await OpenDoor(system, request or OpenDoorRequest(), on_progress).run()
 
 
-def _still(speed: float, cycles: int) -> Callable:
-    """A wait_until predicate: every joint slower than `speed` (rad/s) for `cycles` cycles in a row."""
-    count = [0]
+def _still(speed: float, cycles: int, give_up_after: int | None = None) -> Callable:
+    """A wait_until predicate: every joint slower than `speed` (rad/s) for `cycles` cycles in a row;
+    with give_up_after, also true once that many cycles have passed (counted in loop cycles)."""
+    count, seen = [0], [0]
 
     def still(loop) -> bool:
         count[0] = count[0] + 1 if float(np.max(np.abs(loop.qd))) < speed else 0
-        return count[0] >= cycles
+        seen[0] += 1
+        return count[0] >= cycles or (give_up_after is not None and seen[0] >= give_up_after)
     return still
 
 
