@@ -6,19 +6,22 @@ Phases (each with a timeout in loop time, i.e. simulated time in lockstep):
             yet grasped, eq. 2 fitted and put in force (mrr_hil.control.friction_identification)
   approach  locate the knob (vision), drive the base so the opening
             configuration reaches it, move the arm in active mode (IK)
-  grasp     close the gripper on the knob and turn it (unlatches the door)
-  estimate  J2, J3 held (post-active), J1, J4, J5 passive; the base backs a
-            short way, the door follows; tool poses from the encoders and the
-            odometry are fitted (mrr_hil.door.estimation)
+  grasp     the arm passive, close the gripper on the knob (the fingers centre it), then J2, J3
+            held and J1, J4, J5 passive; turn the knob (unlatches the door)
+  estimate  the base backs a short way, gently, the door follows; tool poses from the encoders
+            and the odometry are fitted (mrr_hil.door.estimation)
   set-j2    J2 to the angle the estimated knob height needs (eq. 24 corrected),
-            J3 keeping the forearm level
+            J3 keeping the forearm level; in the passive method, J2 and J3 keep
+            the grasp's angles instead when the gripper is level (the plan takes
+            the reach they give)
   plan      the base path to the target angle, checked against every joint
             limit before anything moves (mrr_hil.door.planning)
   align     with the door at rest, the base turns to the path's heading (the
             arc planner first swings the arm square to the leaf about J5)
   pull      the base follows the path (J1, J4, J5 passive: the arm is a rod
             free at both ends) until the door reaches the target angle
-  hold      base stopped, every joint holding
+  hold      base stopped; once the door is at rest (the passive arm holds it with the base),
+            every joint holding
 Cancelling (asyncio) or any failure brings the robot to a safe state: the
 base stopped and every joint holding (braked if holding fails).
 """
