@@ -50,6 +50,23 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert 0.0 < by_phase["align"]["radial_peak"] < 5.0
 
 
+def test_passive_against_all_active_at_20_mm_hinge_error():
+    """The paper's claim, guarded where it is measured: the hinge believed 20 mm off, the passive
+    method's whole-grasp radial peak against the all-active baseline's (17 Dec 2026: 2.87 N against
+    67.72 N, 23.6x; the goal is < 2 N, not met: the alignment's J1 reversal, issue 12)."""
+    out = {s: run_once(load_scenario(), OpenDoorRequest(strategy=s, hinge_error_mm=20.0))
+           for s in ("passive", "all-active")}
+    for s, o in out.items():
+        assert o["success"], (s, o["message"])
+        assert o["true_door_angle_deg"] == pytest.approx(90.0, abs=2.0), s
+    passive, active = (out[s]["grasp_force_n"]["radial_peak"] for s in ("passive", "all-active"))
+    assert passive < 3.5
+    assert active / passive >= 20.0
+    # the pull alone: the arm a rod free at both ends against a stiff one
+    assert out["passive"]["grasp_force_by_phase_n"]["pull"]["radial_peak"] < 2.0
+    assert out["all-active"]["grasp_force_by_phase_n"]["pull"]["radial_peak"] > 20.0
+
+
 def test_a_plan_that_breaks_a_limit_is_refused_before_the_base_moves(virtual_channel):
     system = _system(virtual_channel)
     system.start()
