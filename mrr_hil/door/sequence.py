@@ -427,8 +427,9 @@ class OpenDoor:
             # only the reach J2, J3 give, not eq. 24's angles. Re-posing the arm while it holds the
             # door would press the knob (J2, J3 move the wrist, the welded grasp does not let it).
             self.held_arm = (float(q[1]), float(q[2]))
+            reach = dataclasses.replace(g, held_arm=self.held_arm).d15
             self.phases[-1].detail = (f"J2, J3 keep the grasp's angles ({q[1] - g.q2d:+.4f}, {q[2] + g.q2d:+.4f} rad "
-                                      f"from eq. 24's); reach {g.upper_arm * math.cos(q[1]) + g.forearm * math.cos(q[1] + q[2]):.4f} m")
+                                      f"from eq. 24's); reach {reach:.4f} m")
             return
         await self._switch({1: HostMode.ACTIVE, 2: HostMode.ACTIVE}, goals={1: g.q2d, 2: -g.q2d}, what="J2, J3 active")
         try:
