@@ -134,9 +134,13 @@ def shared(tmp_path_factory):
 
 
 # ------------------------------------------------------------------ the whole task
+#: A short opening (the whole task, every phase): the API is what is tested, not the 90 deg door.
+SHORT_OPENING = {"target_angle_deg": 30.0, "planner": "shortest"}
+
+
 def test_open_door_end_to_end(server):
     c = server.client
-    t = server.start_task({}, **{"Idempotency-Key": "open-1"})
+    t = server.start_task(SHORT_OPENING, **{"Idempotency-Key": "open-1"})
     tid = t["id"]
     assert t["status"] in ("queued", "running") and t["url"] == f"/tasks/{tid}"
 
@@ -145,7 +149,7 @@ def test_open_door_end_to_end(server):
     body = assert_error_json(r, 409)
     assert tid in body["detail"] and body["task_id"] == tid
     # Idempotent retry: the same task; the same key with another body: 422.
-    r = c.post("/tasks/open-door", json={}, headers={**AUTH, "Idempotency-Key": "open-1"})
+    r = c.post("/tasks/open-door", json=SHORT_OPENING, headers={**AUTH, "Idempotency-Key": "open-1"})
     assert r.status_code == 202 and r.json()["id"] == tid and r.headers["Location"] == f"/tasks/{tid}"
     assert r.headers["Idempotent-Replayed"] == "true"
     r = c.post("/tasks/open-door", json={"target_angle_deg": 45}, headers={**AUTH, "Idempotency-Key": "open-1"})
@@ -159,10 +163,10 @@ def test_open_door_end_to_end(server):
     assert len(events) == 3 and all(e["task"]["id"] == tid for e in events)
     assert len(events[0]["joints"]) == 5
 
-    t = server.wait(tid, done, timeout=120)
+    t = server.wait(tid, done, timeout=300)      # a hang's guard: a loaded CI machine runs lockstep slowly
     assert t["status"] == "succeeded", t["errors"]
     assert t["progress"] == 1.0
-    assert t["door_angle_deg"] == pytest.approx(90.0, abs=10.0)
+    assert t["door_angle_deg"] == pytest.approx(30.0, abs=2.0)
     assert {"radius_m", "knob_height_m"} <= set(t["estimate"])
     names = [p["phase"] for p in t["phases"]]
     assert names[0] in ("prepare", "approach") and "pull" in names

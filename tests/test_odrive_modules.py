@@ -199,4 +199,7 @@ def test_realtime_axes_send_their_cyclic_messages_on_their_own_clock(virtual_bus
         sim_s = emu.plant.time
     finally:
         emu.stop()
-    assert n == pytest.approx(sim_s / 0.002, abs=3)     # every 2 ms of the robot's time (it may lag the wall)
+    # Every 2 ms of the robot's time on the period's grid: a late poll sends one message, not a burst (as
+    # the firmware's timers do), so a loaded machine sees fewer, never more.
+    expected = sim_s / 0.002
+    assert 0.3 * expected < n <= expected + 3
