@@ -9,8 +9,8 @@ set, a free port; bench/realtime_openings.py's Service), then --n times: POST /s
 the first: a fresh System, bus, loop and robot in the same process), POST /tasks/open-door, GET
 /tasks/{id} until it ends, its recording.mcap.  After each opening, from /proc/<pid>: the process'
 resident memory (VmRSS), open files (/proc/<pid>/fd) and threads.  At the end every record is read
-back: GET /tasks (all of them, each succeeded), each task's CAN log parsed to its last frame, its
-telemetry lines parsed, and `PRAGMA integrity_check` on the SQLite store (opened read-only beside
+back: GET /tasks (all of them, each succeeded), each task's CAN log parsed to its last frame (with
+`--parse-logs N`, only the last N; the others' ASC lines scanned and counted), its telemetry lines parsed, and `PRAGMA integrity_check` on the SQLite store (opened read-only beside
 the running service, as WAL allows).
 
 "Flat": after the first `--warmup` openings (caches, lazily imported modules, the allocator's arenas),
@@ -69,14 +69,33 @@ def settled_usage(pid: int, tasks_dir: Path, timeout: float = 15.0) -> dict[str,
     return {**process_usage(pid), "task_files_open": len(still)}
 
 
-def check_records(client, url: str, data_dir: Path, ids: list[str]) -> dict:
-    """Every task's record, CAN log and telemetry read back whole; the SQLite store's integrity."""
+def scan_asc(path: str | Path) -> int:
+    """The frames of an ASC log counted line by line, without python-can's parser (~20 us a line, against its
+    ~300): every line read, the header and the closing `End TriggerBlock` required (a task whose writer
+    was never stopped leaves none). ValueError where the file is not a whole log."""
+    lines = Path(path).read_text().splitlines()
+    begin = next((i for i, line in enumerate(lines[:8]) if line.startswith("Begin Triggerblock")), None)
+    if not lines or not lines[0].startswith("date ") or begin is None:
+        raise ValueError(f"{path}: no ASC header")
+    if lines[-1].strip() != "End TriggerBlock":
+        raise ValueError(f"{path}: no End TriggerBlock (the log was not closed)")
+    body = lines[begin + 1:-1]
+    return sum(1 for line in body if "Start of measurement" not in line)
+
+
+def check_records(client, url: str, data_dir: Path, ids: list[str], parsed: int | None = None) -> dict:
+    """Every task's record, CAN log and telemetry read back whole; the SQLite store's integrity.
+
+    `parsed`: how many of the tasks' CAN logs (the last ones) python-can's LogReader parses to their last
+    frame (None: all); the others are scanned line by line (scan_asc): python-can's ASC reader takes
+    ~20 s for a short opening's 60,000 frames here, more than the opening."""
     import can
     listed = client.get(f"{url}/tasks", params={"limit": 1000}, headers=AUTH).json()["tasks"]
     by_id = {t["id"]: t for t in listed}
     problems: list[str] = []
     frames = lines = 0
-    for tid in ids:
+    first_parsed = 0 if parsed is None else max(0, len(ids) - parsed)
+    for k, tid in enumerate(ids):
         t = by_id.get(tid)
         if t is None:
             problems.append(f"{tid}: not in GET /tasks")
@@ -84,7 +103,8 @@ def check_records(client, url: str, data_dir: Path, ids: list[str]) -> dict:
         if t["status"] != "succeeded":
             problems.append(f"{tid}: {t['status']}")
         try:
-            n = sum(1 for _ in can.LogReader(t["can_log"]))
+            scan = k < first_parsed and t["can_log"].endswith(".asc")
+            n = scan_asc(t["can_log"]) if scan else sum(1 for _ in can.LogReader(t["can_log"]))
             frames += n
             if n == 0:
                 problems.append(f"{tid}: empty CAN log")
@@ -102,7 +122,7 @@ def check_records(client, url: str, data_dir: Path, ids: list[str]) -> dict:
         problems.append(f"no SQLite store found in {data_dir}")
     problems += [i for i in integrity if not i.endswith(": ok")]
     return {"tasks_listed": len(listed), "can_frames": frames, "telemetry_lines": lines, "sqlite": integrity,
-            "problems": problems}
+            "parsed_by_python_can": len(ids) - first_parsed, "problems": problems}
 
 
 def flatness(usage: list[dict[str, float]], warmup: int) -> dict:
@@ -120,7 +140,8 @@ def flatness(usage: list[dict[str, float]], warmup: int) -> dict:
             "open_files_growth": floor_growth("open_files"), "threads_growth": floor_growth("threads")}
 
 
-def soak(n: int, body: dict, warmup: int, verbose: bool = True) -> dict:
+def soak(n: int, body: dict, warmup: int, verbose: bool = True, parsed: int | None = None) -> dict:
+    """`parsed`: how many CAN logs (the last ones) python-can parses whole (check_records); None: all."""
     import httpx
     tmp = tempfile.TemporaryDirectory(prefix="mrr-soak-")
     data = Path(tmp.name)
@@ -151,7 +172,8 @@ def soak(n: int, body: dict, warmup: int, verbose: bool = True) -> dict:
                           + (f"  | {row['message']}" if row["outcome"] != "succeeded" else ""),
                           file=sys.stderr, flush=True)
             out["wall_s"] = round(time.monotonic() - t0, 1)
-            out["records"] = check_records(c, svc.url, data, [o["id"] for o in out["openings"] if o["id"]])
+            out["records"] = check_records(c, svc.url, data, [o["id"] for o in out["openings"] if o["id"]],
+                                           parsed)
     except Exception as exc:
         out["error"] = f"{exc!r}; log: {svc.log_tail()}"
     finally:
@@ -192,10 +214,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target-deg", type=float, default=None, help="door angle to open to (default: the API's, 90)")
     ap.add_argument("--warmup", type=int, default=5, help="openings before memory, files and threads must be flat")
     ap.add_argument("--max-rss-growth-mb", type=float, default=20.0, help="allowed resident-memory growth after warm-up")
+    ap.add_argument("--parse-logs", type=int, default=None, metavar="N",
+                    help="parse only the last N tasks' CAN logs with python-can's reader (~20 s each for a short "
+                         "opening), scan the others line by line (default: parse all)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     body = {} if a.target_deg is None else {"target_angle_deg": a.target_deg}
-    r = soak(a.n, body, a.warmup, verbose=not a.json)
+    r = soak(a.n, body, a.warmup, verbose=not a.json, parsed=a.parse_logs)
     bad = verdict(r, a.max_rss_growth_mb)
     r["verdict"] = bad or "ok"
     if a.json:

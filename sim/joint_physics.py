@@ -49,6 +49,8 @@ _FRICTION_TENDON = int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON)
 
 from mrr_hil.robot.robot_description import JointSpec
 
+from .noise import NormalStream
+
 BRAKE_FACTOR = 2.5
 
 
@@ -129,6 +131,7 @@ class JointModules:
         self.home_window = home_window
         self.noise_std = torque_noise_std
         self.rng = rng
+        self._noise = NormalStream(rng)
         self.hold = BRAKE_FACTOR * self.max_torque
         self.brake_eq = np.asarray(brake_eq_ids, int)
         # Plain lists of bools: read every substep, where numpy's any() on five elements costs more
@@ -270,7 +273,7 @@ class JointModules:
         if torque:
             tau = self._coupling_floats(data)
             if self.noise_std > 0:
-                tau = [t + e for t, e in zip(tau, self.rng.normal(0.0, self.noise_std, self.n).tolist())]
+                tau = [t + e for t, e in zip(tau, self._noise.normal(self.noise_std, self.n))]
             self._torque = tau
         q = self._pick_qadr(self._views(data)[0].tolist())
         now = self._hist[self._hist_i]

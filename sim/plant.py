@@ -21,6 +21,7 @@ from mrr_hil.robot.robot_description import RobotDescription
 
 from . import scene as S
 from .joint_physics import JointModules, JointSensors, clamp, equality_rows
+from .noise import NormalStream
 from .probes import GroundTruth
 from .scenario import Scenario, opening_configuration
 from mrr_hil.robot.angles import wrap_angle
@@ -101,6 +102,7 @@ class Plant:
         self._eq_dims = equality_rows(m)
         seeds = np.random.SeedSequence(scenario.seed).spawn(3)
         self._rng_torque, self._rng_odo, self._rng_vision = (np.random.default_rng(s) for s in seeds)
+        self._odo_stream = NormalStream(self._rng_odo)
         sc = scenario.sensors
         brake_eq = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, e) for e in S.BRAKE_EQ])
         self.joints = JointModules(
@@ -329,7 +331,7 @@ class Plant:
     def _draw_odometry_noise(self) -> None:
         o = self.scenario.odometry
         if o.speed_noise_std > 0 or o.yaw_rate_noise_std > 0:
-            e = self._rng_odo.normal(0.0, 1.0, 2).tolist()    # floats: the substeps' odometry stays in Python floats
+            e = self._odo_stream.normal(1.0, 2)    # floats: the substeps' odometry stays in Python floats
             self._odo_noise = (o.speed_noise_std * e[0], o.yaw_rate_noise_std * e[1])
 
     def _integrate_odometry(self) -> None:

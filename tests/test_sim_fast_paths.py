@@ -1,6 +1,7 @@
 """The plant's per-substep shortcuts give exactly what the general numpy code gives."""
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -57,3 +58,11 @@ def test_efc_head_matches_the_general_masks_while_grasped_and_braked():
         brake, dry = j._efc_forces(d)
         gbrake, gdry = j._efc_forces_general(d)
         assert brake == gbrake.tolist() and dry == gdry.tolist()
+
+
+def test_block_drawn_noise_is_what_the_generator_gives_call_by_call():
+    from sim.noise import NormalStream
+    sizes = [5, 2, 5, 7, 1, 5, 3] * 40          # across several blocks of 16, and a call bigger than one
+    a, b = np.random.default_rng(11), NormalStream(np.random.default_rng(11), block=16)
+    for n, scale in zip(sizes + [40], itertools.cycle((0.03, 1.0, 0.2))):
+        assert b.normal(scale, n) == a.normal(0.0, scale, n).tolist()

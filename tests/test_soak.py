@@ -17,7 +17,8 @@ pytestmark = pytest.mark.timeout(600)
 def test_three_short_openings_in_one_service_leave_nothing_behind():
     # the `shortest` planner: no turns in place before the pull (half the simulated time of the
     # default `arc`); what is watched here is the service's files, threads and memory, not the path
-    r = soak.soak(3, {"target_angle_deg": 15.0, "planner": "shortest"}, warmup=1, verbose=False)
+    # python-can parses the last task's CAN log whole (~20 s here), the others' lines are scanned and counted
+    r = soak.soak(3, {"target_angle_deg": 15.0, "planner": "shortest"}, warmup=1, verbose=False, parsed=1)
     # Each sample waits for the ended task's files (its MCAP file is built after it ends); two samples
     # after the warm-up still cannot tell a socket closing at one of them from a leak: one file is
     # allowed here, the 50-opening bench judges the floor.
@@ -26,7 +27,7 @@ def test_three_short_openings_in_one_service_leave_nothing_behind():
     assert r["succeeded"] == 3
     rec = r["records"]
     assert rec["tasks_listed"] == 3 and rec["can_frames"] > 3 * 10_000 and rec["telemetry_lines"] > 0
-    assert rec["sqlite"] == ["records.sqlite3: ok"]
+    assert rec["sqlite"] == ["records.sqlite3: ok"] and rec["parsed_by_python_can"] == 1
     assert r["flat"]["open_files_growth"] <= 1 and r["flat"]["threads_growth"] <= 0
     assert all(u["task_files_open"] == 0 for u in r["usage"])
 
@@ -57,3 +58,24 @@ def test_a_settled_sample_waits_for_the_files_under_the_folder_and_names_one_lef
     finally:
         f.close()
     assert soak.settled_usage(os.getpid(), tmp_path, timeout=0.3)["task_files_open"] == 0
+
+
+def test_the_log_scan_counts_what_python_can_reads_and_refuses_an_unclosed_log(tmp_path):
+    import can
+    path = tmp_path / "can.asc"
+    writer = can.ASCWriter(path)
+    frames = [can.Message(arbitration_id=0x100 + i, data=bytes(i % 9), timestamp=10.0 + i * 1e-3, is_extended_id=False)
+              for i in range(40)]
+    frames += [can.Message(arbitration_id=0x20, data=bytes(12), is_fd=True, timestamp=11.0),
+               can.Message(is_error_frame=True, timestamp=11.1)]
+    for m in frames:
+        writer.on_message_received(m)
+    writer.stop()
+    assert soak.scan_asc(path) == sum(1 for _ in can.LogReader(path)) == 42
+    text = path.read_text()
+    (tmp_path / "open.asc").write_text(text[:text.rindex("End TriggerBlock")])
+    with pytest.raises(ValueError, match="not closed"):
+        soak.scan_asc(tmp_path / "open.asc")
+    (tmp_path / "other.asc").write_text("not a log\n")
+    with pytest.raises(ValueError, match="no ASC header"):
+        soak.scan_asc(tmp_path / "other.asc")

@@ -85,7 +85,9 @@ def pytest_cmd(python: str, extra: list[str]) -> list[str]:
     # Explicit test paths/node ids in the extra args replace the default tests/vcan.
     names_path = any(not a.startswith("-") and (REPO / a.split("::")[0]).exists() for a in extra)
     where = [] if names_path else [TEST_DIR]
-    return [python, "-m", "pytest", "-m", "vcan", *where, "-p", "no:cacheprovider", "--durations=8", *extra]
+    # No vcan test uses Hypothesis or anyio; their plugins cost the TCG guest ~20 s of imports at start-up
+    unused = ["-p", "no:hypothesispytest", "-p", "no:anyio"]
+    return [python, "-m", "pytest", "-m", "vcan", *where, "-p", "no:cacheprovider", *unused, "--durations=8", *extra]
 
 
 # ----------------------------------------------------------------------- native path
