@@ -136,6 +136,7 @@ class Plant:
         imp, pc = S.GRASP_IMPEDANCE, scenario.plant
         self._grasp_solref_per_a = (-pc.grasp_stiffness * (1 - imp) / imp**2, -pc.grasp_damping * (1 - imp) / imp)
         self._grasp_solref = m.eq_solref[self._grasp_eq]      # a view: the model's arrays stay put
+        self._rows_by_active: dict[bytes, int] = {}     # active equalities -> the grasp weld's first row
         # Views of the arrays the substep touches (each attribute access builds a new one).
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
@@ -461,16 +462,20 @@ class Plant:
         solref[1] = b_per_a * a
 
     def _grasp_row(self) -> int | None:
-        """The grasp weld's first constraint row: equality rows come first, in equality order."""
+        """The grasp weld's first constraint row: equality rows come first, in equality order.
+
+        Where it should be depends only on which equalities are active (brakes, latch, grasp), which
+        changes a few times a run: that count is cached per active set. The rows themselves are those
+        of the last step, made before a brake or the grasp changed since: checked every time."""
         d = self.data
         active = self._eq_active
-        row = 0
-        for e, dim in self._eq_dims:
-            if e == self._grasp_eq:
-                break
-            if active[e]:
-                row += dim
-        if not active[self._grasp_eq] or row + 3 > d.nefc:
+        if not active[self._grasp_eq]:
+            return None
+        key = active.tobytes()
+        row = self._rows_by_active.get(key)
+        if row is None:
+            row = self._rows_by_active[key] = sum(dim for e, dim in self._eq_dims if e < self._grasp_eq and active[e])
+        if row + 3 > d.nefc:
             return None
         if d.efc_type.item(row) != _EQUALITY or d.efc_id.item(row) != self._grasp_eq:   # MuJoCo's order changed
             rows = np.nonzero((d.efc_type[:d.nefc] == _EQUALITY) & (d.efc_id[:d.nefc] == self._grasp_eq))[0]
