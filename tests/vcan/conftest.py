@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from mrr_hil.control.config import ActiveGains, ControlConfig
+
 VCAN_CHANNEL = "vcan0"
 
 
@@ -161,7 +163,10 @@ SIM_START_TIMEOUT = 300.0 if GUEST else 60.0
 PERIOD = 0.02                           # s of plant time per SYNC in the tests (50 Hz)
 JOINT_NODES = (1, 2, 3, 4, 5)
 BASE_NODE = 8
-EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_bus_down_vcan", "test_open_door_vcan")   # need the bus without the shared robot
+# The loop at 250 Hz (half the cycles of the default 500 Hz, the same frames per cycle), J1's damping
+# gain k_r lowered from 60 to 50 so that the discrete-time check (k_r dt / armature < 1) holds
+CONTROL_250_HZ = ControlConfig(active=ActiveGains(k_r=(50.0, 80.0, 40.0, 6.0, 6.0)))
+EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_bus_down_vcan", "test_open_door_vcan", "test_protocols_vcan")   # need the bus without the shared robot
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -297,9 +302,14 @@ def pytest_unconfigure(config):
 class SimProcess:
     """`mrr-hil sim --bus socketcan --channel vcan0 ...` as a child process."""
 
-    def __init__(self, channel: str, clock: str = "lockstep", extra: tuple[str, ...] = ()):
+    def __init__(self, channel: str, clock: str = "lockstep", extra: tuple[str, ...] = (),
+                 heartbeat_ids: dict[int, str] | None = None):
+        """heartbeat_ids: identifier -> node name of every boot heartbeat start() waits for (default:
+        the packaged robot's mrr nodes; a robot file's other modules announce themselves their way)."""
         self.channel = channel
         self.clock = clock
+        self.heartbeat_ids = heartbeat_ids if heartbeat_ids is not None else \
+            {(n << 5) | 3: str(n) for n in (*JOINT_NODES, BASE_NODE)}
         self.cmd = [*_sim_command(), "--bus", "socketcan", "--channel", channel, "--clock", clock, "--json", *extra]
         self.proc: subprocess.Popen | None = None
         self.stdout: list[str] = []
@@ -327,7 +337,7 @@ class SimProcess:
         """Start it and wait until it serves and every node has sent its boot heartbeat."""
         import can
 
-        heartbeat_ids = {(n << 5) | 3: n for n in (*JOINT_NODES, BASE_NODE)}
+        heartbeat_ids = self.heartbeat_ids
         # Listen before the child exists: the nodes announce themselves once, at boot.
         watch = can.Bus(channel=self.channel, interface="socketcan",
                         can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in heartbeat_ids])

@@ -20,19 +20,17 @@ import time
 import pytest
 
 from firmware_interface.bus import BusConfig
-from mrr_hil.control.config import ActiveGains, ControlConfig
 from mrr_hil.robot.robot_description import load_robot
 from mrr_hil.door.sequence import OpenDoorRequest, open_door
 from mrr_hil.service.system import SimMode, System, SystemSettings
 from sim.plant import Plant
 from sim.scenario import load_scenario
 
-from .conftest import SLOW, SimProcess
+from .conftest import CONTROL_250_HZ as CONTROL, SLOW, SimProcess
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(2400 if SLOW > 1 else 300)]
 TARGET_DEG = 25.0          # the estimation arc ends near 15 deg: ten degrees of passive pulling
-RATE_HZ = 250.0
-CONTROL = ControlConfig(active=ActiveGains(k_r=(50.0, 80.0, 40.0, 6.0, 6.0)))
+RATE_HZ = 250.0            # with CONTROL's J1 gain (conftest)
 
 
 def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):

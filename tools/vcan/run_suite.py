@@ -20,6 +20,7 @@ Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
 ``MRR_HIL_VCAN_FORCE_GUEST=1`` (use the guest even if vcan0 is up natively),
 ``MRR_HIL_VCAN_KERNEL_ARGS`` (extra guest kernel command-line arguments).
 ``MRR_HIL_VCAN_NICE`` (the guest's niceness, default 0).
+``MRR_HIL_VCAN_KERNEL_REFRESH=1`` (ask apt for the current kernel even when one is cached).
 """
 
 from __future__ import annotations
@@ -178,6 +179,10 @@ def ensure_packages() -> None:
 
 def ensure_kernel(cache: Path) -> guest_image.Kernel:
     cached = guest_image.cached_kernels(cache)
+    if cached and os.environ.get("MRR_HIL_VCAN_KERNEL_REFRESH") != "1":
+        # Any stock kernel with vcan serves: asking apt which one is current took 10-25 s of every run
+        log(f"cached kernel {cached[-1].root.name} (MRR_HIL_VCAN_KERNEL_REFRESH=1 asks apt for the current one)")
+        return cached[-1]
     try:
         try:
             pkg, ver = guest_image.current_kernel_package()

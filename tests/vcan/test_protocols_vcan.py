@@ -1,0 +1,87 @@
+"""The other module protocols through the kernel: one mixed arm (J2 an MIT-mode actuator, J3 an ODrive,
+the rest the project's own modules; mrr_hil/data/robot-mixed.toml) against its own `mrr-hil sim`.
+
+The unit suite runs each protocol's opening on python-can's virtual bus, which filters nothing. Here
+the host's socket carries kernel filters: the mrr and ODrive nodes' blocks and the MIT module's
+exact identifiers (its CAN id and the shared reply id). A filter that left one of them out would
+starve that joint of feedback; one too wide would let the other nodes' frames in as unknown ids.
+The arm is made ACTIVE, moved a little, held (each protocol's own hold for J2 and J3), all in
+lockstep: a short run, not an opening (one opening in the guest takes minutes; the openings per
+protocol are the unit suite's).
+"""
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from firmware_interface.bus import BusConfig
+from mrr_hil.control.joint_modes import HostMode
+from mrr_hil.robot.robot_description import load_robot
+from mrr_hil.service.system import SimMode, System, SystemSettings
+
+from .conftest import CONTROL_250_HZ, SLOW, SimProcess
+
+pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1200 if SLOW > 1 else 120)]
+MIXED = Path(str(resources.files("mrr_hil.data").joinpath("robot-mixed.toml")))
+RATE_HZ = 250.0       # with CONTROL_250_HZ's J1 gain (conftest)
+MOVE = 0.05           # rad, each joint
+WAIT = 60.0 * SLOW    # s of the wall clock for one loop future (the TCG guest is ~50x slower)
+
+
+def _mrr_heartbeats(robot) -> dict[int, str]:
+    """The boot heartbeats of the robot's mrr nodes (the base's too): MIT modules send none, an ODrive
+    axis sends its own on its clock, which in lockstep runs only with the SYNCs."""
+    joints = {(n << 5) | 3: j.name for j, n in zip(robot.joints, robot.protocol_node_ids)
+              if j.module.protocol == "mrr"}
+    return {**joints, (robot.base_node_id << 5) | 3: "base"}
+
+
+def test_a_mixed_arm_moves_and_holds_through_the_kernels_filters(vcan_channel, shared_sim_manager):
+    shared_sim_manager.stop()          # this robot alone on the bus
+    robot = load_robot(MIXED)
+    assert [j.module.protocol for j in robot.joints] == ["mrr", "mit", "odrive", "mrr", "mrr"]
+    sim = SimProcess(vcan_channel, clock="lockstep", extra=("--robot", str(MIXED)),
+                     heartbeat_ids=_mrr_heartbeats(robot)).start()
+    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, robot=MIXED,
+                                   control=CONTROL_250_HZ, bus=BusConfig(interface="socketcan", channel=vcan_channel),
+                                   liveness_timeout_s=min(60.0, 5.0 * SLOW),
+                                   feedback_timeout_s=min(60.0, 2.0 * SLOW)))
+    try:
+        system.start()
+        assert system.owner.kernel_filters
+        move_and_hold(system, robot)
+    finally:
+        system.stop()
+        stats = sim.stop()
+    assert stats is not None and stats["malformed"] == 0 and stats["syncs"] > 100
+
+
+def move_and_hold(system: System, robot) -> None:
+    """Every joint held, ACTIVE and MOVE rad on, then held 0.3 s: each fresh every cycle, at its goal."""
+    loop = system.loop
+
+    def heard(lp) -> bool:      # as the door task's `prepare`: a module asked for a mode before it is heard drops it
+        snap = lp.snapshot()
+        return max(snap.feedback_age) < 3 and snap.base is not None and all(st is not None for st in snap.joint_status)
+
+    loop.wait_until(heard, 5.0, "feedback and heartbeats from every joint and the base").result(WAIT)
+    loop.switch_modes({j: HostMode.POST_ACTIVE for j in range(robot.n)}).result(WAIT)
+    q0 = loop.snapshot().q
+    goals = {j: q0[j] + MOVE for j in range(robot.n)}
+    loop.switch_modes({j: HostMode.ACTIVE for j in range(robot.n)}, goals=goals, duration=0.4).result(WAIT)
+    loop.wait_until(lambda lp: all(abs(q - goals[j]) < 0.01 for j, q in enumerate(lp.snapshot().q)), 3.0,
+                    "every joint at its goal").result(WAIT)
+    loop.switch_modes({j: HostMode.POST_ACTIVE for j in range(robot.n)}).result(WAIT)
+    t_hold = loop.snapshot().time
+    loop.wait_until(lambda lp: lp.snapshot().time > t_hold + 0.3, 5.0, "0.3 s of holding").result(WAIT)
+    snap = loop.snapshot()
+    assert not snap.safe_stopped, snap.safe_stop_reason
+    assert snap.modes == (HostMode.POST_ACTIVE,) * robot.n
+    # every joint's feedback fresh each cycle, whatever its protocol: its frames passed the filter
+    assert max(snap.feedback_age) <= 1, snap.feedback_age
+    assert all(math.isclose(q, goals[j], abs_tol=0.01) for j, q in enumerate(snap.q)), snap.q
+    c = system.owner.counters
+    assert c.malformed == 0 and c.tx_errors == 0 and c.unknown_ids == 0 and c.frames_in > 500
