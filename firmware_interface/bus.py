@@ -323,6 +323,8 @@ class BusOwner:
         self.liveness_timeout = liveness_timeout
         self.counters = BusCounters()
         self.last_error: str | None = None
+        # Per-bus state the drivers of one protocol share (CiA 402: the one canopen Network of the bus).
+        self.shared: dict[str, Any] = {}
         drivers = list(drivers) if drivers is not None else [None] * len(codec.joint_nodes)
         names = list(joint_names or (f"J{i + 1}" for i in range(len(drivers))))
         mrr_nodes = iter(codec.joint_nodes)
@@ -339,6 +341,11 @@ class BusOwner:
         for d in self.drivers:
             for i in d.receive_ids():
                 self._foreign.setdefault(i, []).append(d)
+        # Frames a protocol needs once per cycle for all its modules, sent before the project's SYNC (the
+        # CiA 402 drives' own SYNC: they take their RPDOs and send their TPDOs on it).
+        self.sync_frames: list[can.Message] = list({f.arbitration_id: f for d in self.drivers
+                                                    if (f := getattr(d, "cycle_sync", None)) is not None}.values())
+        self.drivers_started = not any(hasattr(d, "start") for d in self.drivers)
         # identifier -> (client or None for a broadcast, kind, the codec's payload decoder): dispatch()'s
         # route for the identifiers it has decoded once (Codec.payload_decoder).
         self._routes: dict[int, tuple[_Client | None, str, Callable[[bytes | bytearray, float], Any]]] = {}
@@ -350,6 +357,17 @@ class BusOwner:
         self.send_lock = threading.Lock()
         if use_kernel_filters:
             self.apply_filters()
+
+    def start_drivers(self) -> None:
+        """Configure the modules whose drivers need it before the first cycle (a CiA 402 drive's SDO
+        configuration and NMT start), once, on the thread that does the bus I/O; their errors propagate."""
+        if self.drivers_started:
+            return
+        for d in self.drivers:
+            start = getattr(d, "start", None)
+            if start is not None:
+                start()
+        self.drivers_started = True
 
     def apply_filters(self) -> None:
         """Receive only our nodes' frames; the kernel does it where the interface can (socketcan)."""

@@ -105,5 +105,54 @@ def odrive_database(nodes: Sequence[tuple[str, int]]) -> Database:
     return Database(messages)
 
 
+@dataclass(frozen=True)
+class Cia402Node:
+    name: str
+    node: int
+    encoder_counts: int          # 0x608F: increments per revolution
+    rated_torque_nm: float       # 0x6076: the per mille torques' unit
+
+
+_TITLE = {0x6040: "Controlword", 0x6041: "Statusword", 0x6060: "Modes_of_operation",
+          0x6061: "Modes_of_operation_display", 0x6064: "Position_actual_value", 0x606C: "Velocity_actual_value",
+          0x6071: "Target_torque", 0x6077: "Torque_actual_value", 0x607A: "Target_position", 0x60B2: "Torque_offset"}
+
+
+def cia402_database(nodes: Sequence[Cia402Node], eds: str | None = None) -> Database:
+    """The PDOs this project maps on each CiA 402 drive (cia402_protocol.RPDO_MAPS / TPDO_MAPS), their
+    signals typed from the drive's EDS (its data types and names) and scaled to SI (increments -> rad with
+    the joint's encoder, per mille -> N m with its rated torque); EMCY, heartbeat, SYNC and NMT too. The
+    EDS is the drive's full description; this is what candump needs of it."""
+    import canopen
+
+    from firmware_interface import cia402_protocol as cp
+    od = canopen.import_od(eds or str(cp.eds_path()), 1)
+    signed = {0x02, 0x03, 0x04}
+    messages = [Message(cp.SYNC_ID, "CANopen_SYNC", 0, []),
+                Message(cp.NMT_ID, "CANopen_NMT", 2, [_u32("Command", 0, 8), _u32("Node_ID", 8, 8)])]
+    for n in nodes:
+        rad = 2 * 3.141592653589793 / n.encoder_counts
+        unit = {0x6064: (rad, "rad"), 0x607A: (rad, "rad"), 0x606C: (rad, "rad/s"),
+                0x6071: (n.rated_torque_nm / 1000, "N.m"), 0x6077: (n.rated_torque_nm / 1000, "N.m"),
+                0x60B2: (n.rated_torque_nm / 1000, "N.m")}
+        ids = cp.drive_ids(n.node)
+        for kind, maps in (("RPDO", cp.RPDO_MAPS), ("TPDO", cp.TPDO_MAPS)):
+            for number, entries in maps.items():
+                sigs, start = [], 0
+                for index, _sub, bits in entries:
+                    var = od[index]
+                    scale, u = unit.get(index, (1, None))
+                    sigs.append(Signal(_TITLE.get(index, var.name.replace(" ", "_")), start, bits, "little_endian",
+                                       var.data_type in signed, conversion=BaseConversion.factory(scale, 0), unit=u,
+                                       comment=f"0x{index:04X} {var.name}"))
+                    start += bits
+                messages.append(Message(ids[f"{kind}{number}"], f"{n.name}_{kind}{number}", start // 8, sigs))
+        messages += [
+            Message(ids["EMCY"], f"{n.name}_EMCY", 8, [_u32("Error_code", 0, 16), _u32("Error_register", 16, 8)]),
+            Message(ids["HEARTBEAT"], f"{n.name}_Heartbeat", 1, [_u32("NMT_state", 0, 7)]),
+        ]
+    return Database(messages)
+
+
 def dbc_text(db: Database) -> str:
     return db.as_dbc_string()

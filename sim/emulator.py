@@ -23,6 +23,7 @@ from typing import Any, Callable, Protocol as TypingProtocol, Sequence
 
 import can
 
+from firmware_interface.cia402_firmware import Cia402Firmware
 from firmware_interface.codec import Codec, UnknownFrame
 from firmware_interface.mit_firmware import MitFirmware
 from firmware_interface.odrive_firmware import OdriveFirmware
@@ -58,6 +59,27 @@ class PlantPort(TypingProtocol):
     def release(self) -> None: ...
     def turn_knob(self, angle: float) -> None: ...
     def release_knob(self) -> None: ...
+
+
+@dataclass
+class _CanopenBroadcast:
+    """The CiA 402 drives' shared identifiers: NMT (0x000, 2 bytes) and SYNC (0x080), to every drive.  A frame
+    on 0x000 of another length is the project's ESTOP (1 byte): not theirs (None), the codec's."""
+
+    node = None         # a broadcast, for the fault injector's drops
+
+    def __init__(self, drives: list[Cia402Firmware]):
+        self.drives = drives
+
+    def receive_frame(self, msg: can.Message, now: float) -> list[can.Message] | None:
+        if msg.arbitration_id == 0 and len(msg.data) != 2:
+            return None
+        out: list[can.Message] = []
+        for d in self.drives:
+            r = d.receive_frame(msg, now)
+            if r:
+                out += r
+        return out
 
 
 @dataclass
@@ -101,6 +123,10 @@ class Emulator:
         # ODrive's node block): checked before the project's codec, which does not know them.
         self.foreign = [fw for fw in self.joints if not isinstance(fw, JointFirmware)]
         self._foreign_ids = {i: fw for fw in self.foreign for i in fw.receive_ids()}
+        drives = [fw for fw in self.foreign if isinstance(fw, Cia402Firmware)]
+        if drives:
+            shared = _CanopenBroadcast(drives)
+            self._foreign_ids[0x000] = self._foreign_ids[0x080] = shared
         if self.foreign:
             # What they would answer before the first SYNC: the joints as they are (not zeros, which
             # the host would take for an encoder jump on its next reading).
@@ -147,6 +173,10 @@ class Emulator:
                                   heartbeat_rate_ms=m.heartbeat_rate_ms, encoder_rate_ms=m.encoder_rate_ms,
                                   torques_rate_ms=m.torques_rate_ms, watchdog_timeout=m.watchdog_timeout_s,
                                   mechanical_brake=m.brake == "mechanical", name=spec.name)
+        if m.protocol == "cia402":
+            return Cia402Firmware(self.robot.protocol_node_ids[i], encoder_counts=spec.encoder_counts,
+                                  rated_torque_nm=m.rated_torque_nm, brake=m.brake == "drive", eds=m.eds,
+                                  name=spec.name)
         node = self.codec.joint_nodes[self._mrr_index.index(i)]
         return JointFirmware(node, spec, self.codec, watchdog_timeout=watchdog, heartbeat_rate=heartbeat)
 
@@ -250,9 +280,11 @@ class Emulator:
             if fw is not None and not msg.is_extended_id:
                 if self._drop_in is not None and self._drop_in(fw.node):
                     return
-                for reply in fw.receive_frame(msg, self.plant.time):
-                    self._send(reply)
-                return
+                replies = fw.receive_frame(msg, self.plant.time)
+                if replies is not None:      # None: not the protocol's after all (the ESTOP on 0x000)
+                    for reply in replies:
+                        self._send(reply)
+                    return
         if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._listen:
             self.stats.frames_in -= 1
             return

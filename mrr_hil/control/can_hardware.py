@@ -46,6 +46,8 @@ class CanHardware:
         return all(j.feedback is not prev for j, prev in zip(self.owner.joints, self._awaiting))
 
     async def read(self) -> HardwareState:
+        if not self.owner.drivers_started:
+            self.owner.start_drivers()         # (System starts them with the robot; a bare CanHardware here)
         if self.lockstep and self._awaiting is not None:
             # The robot answers the SYNC we sent last cycle; wait for all of it (in this thread:
             # the loop thread owns the bus, and in lockstep there is nothing else to do).
@@ -69,6 +71,8 @@ class CanHardware:
         base_due = self.cycle % self.base_divider == 0
         if base_due:
             frames.append(owner.base.command_frame(commands.base))
+        if owner.sync_frames:
+            frames += owner.sync_frames        # the CiA 402 drives' SYNC: before ours, which steps a lockstep plant
         frames.append(owner.codec.sync(self.cycle, self.period))
         if self.lockstep:
             self._awaiting = [j.feedback for j in owner.joints]

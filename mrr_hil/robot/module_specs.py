@@ -111,32 +111,65 @@ class OdriveModule(_Strict):
 
 
 class Cia402Module(_Strict):
-    """A CiA 402 drive over CANopen: declared so a description can say it; not implemented yet."""
+    """A CiA 402 drive over CANopen (firmware_interface.cia402_driver): its node id (1..127) in
+    `protocol_node_ids`, its object dictionary from an EDS (the shipped one by default).
+
+    The drive's own data (its motor's rated torque 0x6076, its encoder's increments 0x608F) are set with
+    the vendor's tool; the description says what they are, and the host refuses at start-up a drive
+    that says otherwise (every torque is in per mille of the rated torque, every position in
+    increments: a mismatch would scale every value wrongly)."""
 
     protocol: Literal["cia402"]
+    rated_torque_nm: float = Field(gt=0, le=2000, description="the motor's rated torque at the joint (0x6076): "
+                                   "the unit of every torque, per mille")
+    heartbeat_rate_ms: int = Field(100, ge=1, le=10_000, description="the drive's producer heartbeat (0x1017)")
+    rpdo_deadline_ms: int = Field(50, ge=1, le=10_000, description="RPDO1's event timer (0x1400:05): the "
+                                  "drive's deadline monitoring of the host, its watchdog")
+    torque_rate_ms: int = Field(100, ge=1, le=10_000, description="the statusword/torque TPDO's event timer "
+                                "(it is also sent on every change of the statusword or the mode display)")
+    brake: Literal["none", "drive"] = Field(
+        "drive", description="drive: a holding brake the drive controls, engaged whenever its power stage is off")
+    eds: str | None = Field(None, description="the drive's EDS (default: firmware_interface/cia402_drive.eds)")
+    torque_sensor: Literal["current"] = "current"
 
-    @model_validator(mode="after")
-    def _not_yet(self) -> "Cia402Module":
-        raise ValueError("protocol 'cia402' (CiA 402 over CANopen) is not implemented yet; "
-                         "use 'mrr', 'mit' or 'odrive'")
+    @property
+    def link_torque_sensor(self) -> bool:
+        return False        # 0x6077 is the drive's torque (its current loop's), not a link-side sensor's
+
+    def check_joint(self, joint: str, max_torque: float) -> None:
+        """The joint's torque rating must be a target torque (INTEGER16, per mille of the rated torque)."""
+        if max_torque / self.rated_torque_nm * 1000.0 > 32767:
+            raise ValueError(f"{joint}: a CiA 402 target torque is INTEGER16 per mille of the rated torque: "
+                             f"{max_torque:g} N m is beyond 32.767 x {self.rated_torque_nm:g} N m")
 
 
 ModuleSpec = Annotated[Union[MrrModule, MitModule, OdriveModule, Cia402Module], Field(discriminator="protocol")]
 
 
-def identifiers(module: MrrModule | MitModule | OdriveModule, node: int) -> frozenset[int]:
+# CANopen's predefined connection set (firmware_interface.cia402_protocol): SYNC is one identifier for every
+# drive; NMT (0x000, 2 bytes) shares the project's ESTOP identifier (1 byte), told apart by their length.
+CANOPEN_SYNC = 0x080
+CANOPEN_NODE_IDS = (0x080, 0x180, 0x280, 0x200, 0x300, 0x580, 0x600, 0x700)   # EMCY, TPDO1/2, RPDO1/2, SDO, HB
+
+
+def identifiers(module: "MrrModule | MitModule | OdriveModule | Cia402Module", node: int) -> frozenset[int]:
     """The 11-bit identifiers a node occupies on the bus."""
     if isinstance(module, MitModule):
         return frozenset({node})          # its replies' master id is checked apart (it may be shared)
+    if isinstance(module, Cia402Module):
+        return frozenset(base + node for base in CANOPEN_NODE_IDS)
     return frozenset(range(node << NODE_SHIFT, (node + 1) << NODE_SHIFT))
 
 
-def check_node_id(joint: str, module: MrrModule | MitModule | OdriveModule, node: int) -> None:
+def check_node_id(joint: str, module: "MrrModule | MitModule | OdriveModule | Cia402Module", node: int) -> None:
     if isinstance(module, MitModule):
         # Its replies name it in one byte (data[0]): the id must fit that byte.
         if not 1 <= node <= 0xFF:
             raise ValueError(f"{joint}: an MIT module's CAN id must be in 1..0xFF (its replies carry it in "
                              f"one byte), not {node}")
+    elif isinstance(module, Cia402Module):
+        if not 1 <= node <= 127:
+            raise ValueError(f"{joint}: a CANopen node id must be in 1..127, not {node}")
     elif isinstance(module, OdriveModule):
         if not 1 <= node <= 63:
             raise ValueError(f"{joint}: an ODrive node id must be in 1..63 (6-bit node field), not {node}")
@@ -144,7 +177,7 @@ def check_node_id(joint: str, module: MrrModule | MitModule | OdriveModule, node
         raise ValueError(f"{joint}: an mrr node id must be in 1..31, not {node}")
 
 
-def identifier_plan(joints: list[tuple[str, MrrModule | MitModule | OdriveModule, int]],
+def identifier_plan(joints: list[tuple[str, "MrrModule | MitModule | OdriveModule | Cia402Module", int]],
                     base_node: int) -> dict[str, frozenset[int]]:
     """Every node's identifiers, refusing any overlap (and MIT reply ids on another node's)."""
     owners: dict[int, str] = {i: "broadcast (ESTOP/SYNC)" for i in BROADCAST_BLOCK}
@@ -159,6 +192,9 @@ def identifier_plan(joints: list[tuple[str, MrrModule | MitModule | OdriveModule
             owners[i] = who
         plan[who] = ids
 
+    if any(isinstance(m, Cia402Module) for _, m, _ in joints):
+        # Before the nodes: an mrr or ODrive node 4 (0x080-0x09F) is refused as the drives' SYNC's.
+        claim("CANopen SYNC", frozenset({CANOPEN_SYNC}))
     claim("base", frozenset(range(base_node << NODE_SHIFT, (base_node + 1) << NODE_SHIFT)))
     for name, module, node in joints:
         check_node_id(name, module, node)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mrr_hil.robot.module_specs import MitModule, ModuleSpec, MrrModule, identifier_plan
+from mrr_hil.robot.module_specs import Cia402Module, MitModule, ModuleSpec, MrrModule, identifier_plan
 
 Vec3 = tuple[float, float, float]
 
@@ -51,6 +51,8 @@ class JointSpec(_Strict):
             raise ValueError(f"{self.name}: axis {self.axis} must be a unit vector")
         if isinstance(self.module, MitModule):
             self.module.check_joint(self.name, self.lower, self.upper, self.max_velocity, self.max_torque)
+        elif isinstance(self.module, Cia402Module):
+            self.module.check_joint(self.name, self.max_torque)
         return self
 
     @property

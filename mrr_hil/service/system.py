@@ -297,6 +297,9 @@ class System:
             prio = self.settings.realtime_priority
             prio = None if prio is None or self.settings.sim is not SimMode.REALTIME else prio - 10
             self.emulator.start(realtime_priority=prio)
+        # Modules that need configuring before the first cycle (CiA 402 drives: SDO, PDO mapping, NMT start),
+        # here, before the loop's thread exists: a drive that refuses it stops the start with its reason.
+        self.owner.start_drivers()
 
     async def run_with(self, main: Awaitable[T]) -> T:
         """Run the control loop on the current event loop, one cycle per turn of it, while `main`
