@@ -104,10 +104,7 @@ class Cia402Firmware:
         self.local.associate_network(canopen.Network(_Outbox(self._replies)))
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
-        # The commissioning (the vendor's tool): the motor and encoder data, read-only on the bus.
-        ds = self.local.data_store
-        ds[0x6076] = {0: struct.pack("<I", round(self.rated_torque_nm * 1000))}
-        ds[0x608F] = {1: struct.pack("<I", self.encoder_counts)}
+        self.commission(self.rated_torque_nm, self.encoder_counts)
         self.nmt_state = NmtState.PRE_OPERATIONAL
         self.state = DriveState.SWITCH_ON_DISABLED          # not ready -> switch on disabled at once (1)
         self.controlword = 0
@@ -126,6 +123,15 @@ class Cia402Firmware:
         self._last_sw = -1
         self._last_mode = -1
         self._outbox.append(cp.heartbeat(self.node, NmtState.BOOTUP))   # the boot-up message
+
+    def commission(self, rated_torque_nm: float, encoder_counts: int) -> None:
+        """What the vendor's tool sets: the motor's rated torque (0x6076) and the encoder's increments per
+        revolution (0x608F), read-only on the bus."""
+        self.rated_torque_nm, self.encoder_counts = rated_torque_nm, encoder_counts
+        ds = self.local.data_store
+        ds[0x6076] = {0: struct.pack("<I", round(rated_torque_nm * 1000))}
+        ds[0x608F] = {1: struct.pack("<I", encoder_counts)}
+        self._cache.clear()
 
     def _param(self, index: int, sub: int = 0) -> Any:
         """A parameter's value: written by SDO, else the EDS' (cached: the drive's tick reads several)."""

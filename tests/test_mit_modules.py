@@ -112,14 +112,14 @@ def test_a_wrong_range_is_a_configuration_error_at_load():
                                                           node=0x21))
 
 
-def test_identifiers_must_not_overlap_across_protocols_and_cia402_is_refused():
+def test_identifiers_must_not_overlap_across_protocols():
     with pytest.raises(ValueError, match="already"):      # 0x41 is mrr node 2's block
         RobotDescription.model_validate(_description_with(MIT_OK, node=0x41))
     with pytest.raises(ValueError, match="already"):      # the broadcast block (SYNC is 0x001)
         RobotDescription.model_validate(_description_with(MIT_OK, node=0x01))
     with pytest.raises(ValueError, match="master_id"):    # replies on the base's identifiers
         RobotDescription.model_validate(_description_with(MIT_OK.replace("0x20", "0x101"), node=0x21))
-    with pytest.raises(ValueError, match="not implemented yet"):
+    with pytest.raises(ValueError, match="rated_torque_nm"):   # a CiA 402 drive needs its rated torque
         RobotDescription.model_validate(_description_with('{ protocol = "cia402" }'))
 
 
