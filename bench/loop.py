@@ -4,7 +4,7 @@
     .venv/bin/python bench/loop.py --hardware virtual --rates 500   # over the bus, emulated robot
     .venv/bin/python bench/loop.py --seconds 5 --json
     .venv/bin/python bench/loop.py --hardware fake --variants built,orig,built-no-gc --probe
-    .venv/bin/python bench/loop.py --protocols mrr,mit,odrive,mixed   # each driver's host cost per cycle
+    .venv/bin/python bench/loop.py --protocols mrr,mit,odrive,mixed,cia402   # each driver's host cost per cycle
 
 For each rate, the same ControlLoop (5 joints all ACTIVE on moving
 trajectories -- the most expensive law -- plus the base) runs for N seconds
@@ -595,7 +595,7 @@ def table(results: list[dict]) -> str:
 
 # --protocols: each module protocol's host cost per cycle, side by side ---------------------------------
 PROTOCOL_ROBOTS = {"mrr": "robot.toml", "mit": "robot-mit.toml", "mit-ts": "robot-mit-torque-sensing.toml",
-                   "odrive": "robot-odrive.toml", "mixed": "robot-mixed.toml"}
+                   "odrive": "robot-odrive.toml", "mixed": "robot-mixed.toml", "cia402": "robot-cia402.toml"}
 
 
 class _ProtocolRun:

@@ -369,7 +369,7 @@ class Cia402Firmware:
                 keys, values = self._pending[cid]
                 self._apply(keys, values, now)
             self._pending.clear()
-        return out + self._events(now) + self._flush()
+        return out + self._flush() + self._events(now)
 
     def _events(self, now: float) -> list[can.Message]:
         """The event-driven TPDOs if the statusword or the mode display changed."""
@@ -423,7 +423,7 @@ class Cia402Firmware:
         if was is NmtState.OPERATIONAL and self.nmt_state is not NmtState.OPERATIONAL:
             self._pending.clear()
             self._communication_error(Emcy.COMMUNICATION, now)
-        return self._events(now) + self._flush()
+        return self._flush() + self._events(now)
 
     def _build_pdos(self, now: float) -> None:
         """The PDO layouts from the mapping objects, as the drive takes them on entering OPERATIONAL."""
@@ -549,9 +549,9 @@ class Cia402Firmware:
         """What is due by `now`: what actuate() raised (EMCY, the statusword's TPDO), the heartbeat, event
         timers."""
         self._now = now
-        out = self._events(now)
-        if self._outbox:
-            out = out + self._flush()
+        # The EMCY before the statusword that shows the fault (it has the higher priority on the bus too).
+        out = self._flush() if self._outbox else _NO_REPLY
+        out = out + self._events(now)
         hb = self._param(0x1017)
         if hb and now + 1e-9 >= self._hb_due:
             period = hb / 1000.0

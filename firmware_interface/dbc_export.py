@@ -1,5 +1,9 @@
 """DBC files for the other protocols' frames, so candump logs of a robot decode with plain cantools.
 
+For a CiA 402 drive the EDS (firmware_interface/cia402_drive.eds) is the description; the DBC written
+here is the part of it candump needs: the PDOs as this project maps them, with SI scales
+(firmware_interface/cia402_pdos.dbc is robot-cia402.toml's).
+
 The MIT frames' scales are each model's ranges, and an ODrive's identifiers its node id: both DBCs
 are written for a robot's modules (`mrr-hil dbc --robot FILE`); the shipped ones
 (firmware_interface/mit_mode.dbc, odrive_cansimple.dbc) are those of mrr_hil/data/robot-mit.toml and
@@ -121,15 +125,15 @@ _TITLE = {0x6040: "Controlword", 0x6041: "Statusword", 0x6060: "Modes_of_operati
 def cia402_database(nodes: Sequence[Cia402Node], eds: str | None = None) -> Database:
     """The PDOs this project maps on each CiA 402 drive (cia402_protocol.RPDO_MAPS / TPDO_MAPS), their
     signals typed from the drive's EDS (its data types and names) and scaled to SI (increments -> rad with
-    the joint's encoder, per mille -> N m with its rated torque); EMCY, heartbeat, SYNC and NMT too. The
+    the joint's encoder, per mille -> N m with its rated torque); EMCY, heartbeat and SYNC too. The
     EDS is the drive's full description; this is what candump needs of it."""
     import canopen
 
     from firmware_interface import cia402_protocol as cp
     od = canopen.import_od(eds or str(cp.eds_path()), 1)
     signed = {0x02, 0x03, 0x04}
-    messages = [Message(cp.SYNC_ID, "CANopen_SYNC", 0, []),
-                Message(cp.NMT_ID, "CANopen_NMT", 2, [_u32("Command", 0, 8), _u32("Node_ID", 8, 8)])]
+    # (NMT is left out: its identifier 0x000 is mrr_joint.dbc's ESTOP, the two told apart only by length.)
+    messages = [Message(cp.SYNC_ID, "CANopen_SYNC", 0, [])]
     for n in nodes:
         rad = 2 * 3.141592653589793 / n.encoder_counts
         unit = {0x6064: (rad, "rad"), 0x607A: (rad, "rad"), 0x606C: (rad, "rad/s"),

@@ -17,7 +17,8 @@ def _shipped(name: str) -> str:
     return resources.files("firmware_interface").joinpath(name).read_text()
 
 
-@pytest.mark.parametrize("robot,dbc", [("robot-mit.toml", "mit_mode.dbc"), ("robot-odrive.toml", "odrive_cansimple.dbc")])
+@pytest.mark.parametrize("robot,dbc", [("robot-mit.toml", "mit_mode.dbc"), ("robot-odrive.toml", "odrive_cansimple.dbc"),
+                                       ("robot-cia402.toml", "cia402_pdos.dbc")])
 def test_shipped_dbcs_are_the_exporters(robot, dbc):
     written = robot_databases(load_robot(shipped_robot(robot)))[dbc].as_dbc_string().replace("\r\n", "\n")
     assert written == _shipped(dbc)

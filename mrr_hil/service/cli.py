@@ -59,9 +59,11 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
                        description="Print the worst-case load of the service's own traffic; refuse above the maximum.")
     if wanted("bus-load"):
         _bus_load_arguments(b)
-    d = sub.add_parser("dbc", help="write the DBCs that decode a robot's MIT and ODrive frames",
-                       description="Write mit_mode.dbc and/or odrive_cansimple.dbc for the modules of a robot "
-                                   "description (their scales are the MIT models' ranges, their ids the nodes'); "
+    d = sub.add_parser("dbc", help="write the DBCs that decode a robot's MIT, ODrive and CiA 402 frames",
+                       description="Write mit_mode.dbc, odrive_cansimple.dbc and/or cia402_pdos.dbc for the modules "
+                                   "of a robot description (their scales are the MIT models' ranges and the CiA 402 "
+                                   "drives' rated torques and encoders, their ids the nodes'; a CiA 402 drive's "
+                                   "full description is its EDS); "
                                    "the mrr frames decode with firmware_interface/mrr_joint.dbc.")
     d.add_argument("--robot", type=Path, required=True, metavar="FILE", help="robot description TOML")
     d.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="directory to write to (default .)")
