@@ -342,10 +342,16 @@ class Cia402Joint(JointDriver):
         if p is not None:
             # Walking to the mode: every period until the drive shows it.
             if p in ENABLED:
+                # The torque goes on as it was through the switch (no dip while the drive takes the mode):
+                # CSP starts holding where the joint is with the last torque as its offset, CST with the
+                # loop's torque for the mode once it commands it.
                 fb = self.feedback
-                q = c.position if fb is None else fb.position
-                return [self._rpdo2_frame(q, self._last_torque if p is Mode.POST_ACTIVE else 0.0, _OPMODE[p]),
-                        self._rpdo1_frame(cw, 0.0)]
+                q, qd = (c.position, 0.0) if fb is None else (fb.position, fb.velocity)
+                if p is Mode.POST_ACTIVE:
+                    return [self._rpdo2_frame(q, self._last_torque + self.hold_kd * qd, OpMode.CSP),
+                            self._rpdo1_frame(cw, 0.0)]
+                tq = c.torque if c.mode is p else self._last_torque
+                return [self._rpdo2_frame(q, 0.0, OpMode.CST), self._rpdo1_frame(cw, tq)]
             return [self._rpdo1_frame(cw, 0.0)]
         mode = self._mode
         if mode is Mode.ACTIVE or mode is Mode.PASSIVE:
