@@ -171,9 +171,9 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, help="scenario TOML (default: the packaged default)")
     p.add_argument("--robot", type=Path, metavar="FILE",
-                   help="robot description TOML: which protocol each joint module speaks (mrr, mit, odrive), its "
+                   help="robot description TOML: which protocol each joint module speaks (mrr, mit, odrive, cia402), its "
                         "node id and settings (default: the packaged robot.toml, every module on the mrr protocol; "
-                        "mrr_hil/data/robot-mit.toml, robot-odrive.toml, robot-mixed.toml are shipped)")
+                        "mrr_hil/data/robot-mit.toml, robot-odrive.toml, robot-mixed.toml, robot-cia402.toml are shipped)")
     p.add_argument("--strategy", choices=["passive", "all-active"], default="passive",
                    help="passive: the paper's method (J1, J4, J5 passive); all-active: every joint "
                         "position-controlled along the path (the baseline)")
