@@ -91,6 +91,9 @@ class _PumpedSdoClient(SdoClient):
     instead of on a queue another thread fills: in lockstep the answer is already there after the send."""
 
     pump: Callable[[Callable[[], bool], float], bool]
+    # A drive answers in a few ms; canopen's 0.3 s is too short for an emulated robot's process on a loaded
+    # machine (seen: a timeout during the PDO mapping at load 6.5).
+    RESPONSE_TIMEOUT = 1.0
 
     def read_response(self) -> bytes:
         responses = self.responses
