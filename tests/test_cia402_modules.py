@@ -310,6 +310,9 @@ def test_bad_configurations_are_refused_with_the_reason(virtual_channel, tmp_pat
         RobotDescription.model_validate(_description(J1=(ok, 128)))
     with pytest.raises(ValueError, match="already"):        # node 12's block holds TPDO1 0x181..
         RobotDescription.model_validate(_description(J1=(ok, 1), J2=('{ protocol = "odrive" }', 12)))
+    with pytest.raises(ValueError, match="no such file"):
+        RobotDescription.model_validate(_description(J1=('{ protocol = "cia402", rated_torque_nm = 40.0, '
+                                                          'eds = "/nonexistent.eds" }', 1), J4=(ok, 4)))
     with pytest.raises(ValueError, match="INTEGER16 per mille"):
         RobotDescription.model_validate(_description(J2=('{ protocol = "cia402", rated_torque_nm = 2.0 }', 2)))
     # At start-up: a drive commissioned otherwise than described, and an EDS without CST.

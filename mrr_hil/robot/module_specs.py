@@ -11,6 +11,7 @@ identifiers of all the robot's nodes must not overlap (`identifier_plan`).
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -129,8 +130,15 @@ class Cia402Module(_Strict):
                                 "(it is also sent on every change of the statusword or the mode display)")
     brake: Literal["none", "drive"] = Field(
         "drive", description="drive: a holding brake the drive controls, engaged whenever its power stage is off")
-    eds: str | None = Field(None, description="the drive's EDS (default: firmware_interface/cia402_drive.eds)")
+    eds: str | None = Field(None, description="the drive's EDS, absolute or relative to the working directory "
+                             "(default: firmware_interface/cia402_drive.eds)")
     torque_sensor: Literal["current"] = "current"
+
+    @model_validator(mode="after")
+    def _eds_exists(self) -> "Cia402Module":
+        if self.eds is not None and not Path(self.eds).is_file():
+            raise ValueError(f"CiA 402 drive EDS {self.eds!r}: no such file")
+        return self
 
     @property
     def link_torque_sensor(self) -> bool:
