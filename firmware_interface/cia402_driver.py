@@ -234,6 +234,9 @@ class Cia402Joint(JointDriver):
         except SdoAbortedError as exc:
             raise Cia402ConfigError(f"{self.name} (CiA 402 node {self.node}): the drive refused {what}: "
                                     f"{exc}") from exc
+        except KeyError as exc:
+            raise Cia402ConfigError(f"{self.name} (CiA 402 node {self.node}): its EDS ({self.eds}) has no object "
+                                    f"for {what} ({exc})") from exc
         except SdoCommunicationError as exc:
             raise Cia402ConfigError(f"{self.name} (CiA 402 node {self.node}): no SDO answer for {what} ({exc}): "
                                     f"is a drive with node id {self.node} on the bus?") from exc
