@@ -83,12 +83,16 @@ def test_the_402_state_machine_takes_what_a_drive_takes_and_nothing_else():
             (Controlword.ENABLE_OPERATION, DriveState.OPERATION_ENABLED),     # (3 + 4)
             (Controlword.QUICK_STOP, DriveState.QUICK_STOP_ACTIVE),           # (11)
             (Controlword.QUICK_STOP, DriveState.QUICK_STOP_ACTIVE)]
+    before = fw.state
     for cw, state in walk:
         _rpdo1(fw, cw)
         out = _sync(fw)
         assert fw.state is state, (cw, fw.state)
         assert cp.state_of(fw.statusword) is state
-    assert any(f.arbitration_id == 0x283 for f in out) or fw.state is DriveState.QUICK_STOP_ACTIVE
+        # The statusword's TPDO2 goes out on each change of state (event-driven), and only then.
+        events = [struct.unpack("<Hbh", f.data)[0] for f in out if f.arbitration_id == 0x283]
+        assert events == ([fw.statusword] if state is not before else []), (cw, events)
+        before = state
     a = fw.actuate(0.01, _S(0.0, 0.3))                    # decelerating (0x605A = 2) ...
     assert a.torque < 0 and not a.brake
     a = fw.actuate(0.02, _S(0.0, 0.0))                    # ... stopped: switch on disabled, the brake on
@@ -172,8 +176,11 @@ def test_the_drive_refuses_the_sdo_writes_a_drive_refuses():
     with pytest.raises(SdoAbortedError) as exc:
         _write(fw, 0x1A00, 0, "<B", 3)
     assert exc.value.code == 0x06040042
-    _write(fw, 0x1A00, 3, "<I", 0x60400010)               # the controlword: not mappable in a TPDO? it is (rw)
-    _write(fw, 0x1A00, 0, "<B", 2)
+    _write(fw, 0x1A00, 2, "<I", 0x60400010)               # a TPDO may read back a writable object too
+    _write(fw, 0x1A00, 0, "<B", 2)                        # 32 + 16 bits: taken
+    with pytest.raises(SdoAbortedError) as exc:
+        _write(fw, 0x1600, 0, "<B", 2)                    # RPDO1 is valid: its mapping is locked
+    assert exc.value.code == 0x08000022
 
 
 @pytest.fixture
