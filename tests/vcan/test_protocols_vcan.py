@@ -1,9 +1,11 @@
 """The other module protocols through the kernel: one mixed arm (J2 an MIT-mode actuator, J3 an ODrive,
-the rest the project's own modules; mrr_hil/data/robot-mixed.toml) against its own `mrr-hil sim`.
+the rest the project's own modules; mrr_hil/data/robot-mixed.toml) and one on CiA 402 drives
+(robot-cia402.toml, the base on mrr), each against its own `mrr-hil sim`.
 
 The unit suite runs each protocol's opening on python-can's virtual bus, which filters nothing. Here
-the host's socket carries kernel filters: the mrr and ODrive nodes' blocks and the MIT module's
-exact identifiers (its CAN id and the shared reply id). A filter that left one of them out would
+the host's socket carries kernel filters: the mrr and ODrive nodes' blocks, the MIT module's exact
+identifiers (its CAN id and the shared reply id), the CANopen drives' PDO, SDO, EMCY and heartbeat
+identifiers; the drives are configured by SDO through the kernel before the loop's first cycle. A filter that left one of them out would
 starve that joint of feedback; one too wide would let the other nodes' frames in as unknown ids.
 The arm is made ACTIVE, moved a little, held (each protocol's own hold for J2 and J3), all in
 lockstep: a short run, not an opening (one opening in the guest takes minutes; the openings per
@@ -25,7 +27,7 @@ from mrr_hil.service.system import SimMode, System, SystemSettings
 from .conftest import CONTROL_250_HZ, SLOW, SimProcess
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1200 if SLOW > 1 else 120)]
-MIXED = Path(str(resources.files("mrr_hil.data").joinpath("robot-mixed.toml")))
+ARMS = {"robot-mixed.toml": ["mrr", "mit", "odrive", "mrr", "mrr"], "robot-cia402.toml": ["cia402"] * 5}
 RATE_HZ = 250.0       # with CONTROL_250_HZ's J1 gain (conftest)
 MOVE = 0.05           # rad, each joint
 WAIT = 60.0 * SLOW    # s of the wall clock for one loop future (the TCG guest is ~50x slower)
@@ -33,19 +35,25 @@ WAIT = 60.0 * SLOW    # s of the wall clock for one loop future (the TCG guest i
 
 def _mrr_heartbeats(robot) -> dict[int, str]:
     """The boot heartbeats of the robot's mrr nodes (the base's too): MIT modules send none, an ODrive
-    axis sends its own on its clock, which in lockstep runs only with the SYNCs."""
+    axis and a CANopen drive send theirs on their clock, which in lockstep runs only with the SYNCs."""
     joints = {(n << 5) | 3: j.name for j, n in zip(robot.joints, robot.protocol_node_ids)
               if j.module.protocol == "mrr"}
     return {**joints, (robot.base_node_id << 5) | 3: "base"}
 
 
-def test_a_mixed_arm_moves_and_holds_through_the_kernels_filters(vcan_channel, shared_sim_manager):
+def shipped(name: str) -> Path:
+    return Path(str(resources.files("mrr_hil.data").joinpath(name)))
+
+
+@pytest.mark.parametrize("arm", list(ARMS))
+def test_an_arm_of_other_modules_moves_and_holds_through_the_kernels_filters(arm, vcan_channel, shared_sim_manager):
     shared_sim_manager.stop()          # this robot alone on the bus
-    robot = load_robot(MIXED)
-    assert [j.module.protocol for j in robot.joints] == ["mrr", "mit", "odrive", "mrr", "mrr"]
-    sim = SimProcess(vcan_channel, clock="lockstep", extra=("--robot", str(MIXED)),
+    path = shipped(arm)
+    robot = load_robot(path)
+    assert [j.module.protocol for j in robot.joints] == ARMS[arm]
+    sim = SimProcess(vcan_channel, clock="lockstep", extra=("--robot", str(path)),
                      heartbeat_ids=_mrr_heartbeats(robot)).start()
-    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, robot=MIXED,
+    system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, robot=path,
                                    control=CONTROL_250_HZ, bus=BusConfig(interface="socketcan", channel=vcan_channel),
                                    liveness_timeout_s=min(60.0, 5.0 * SLOW),
                                    feedback_timeout_s=min(60.0, 2.0 * SLOW)))
