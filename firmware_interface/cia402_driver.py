@@ -41,7 +41,7 @@ from firmware_interface import cia402_protocol as cp
 from firmware_interface.cia402_firmware import load_od
 from firmware_interface.cia402_protocol import Controlword, DriveState, Emcy, NmtState, OpMode
 from firmware_interface.frames import codec_frame
-from firmware_interface.joint_driver import ENABLED, JointDriver
+from firmware_interface.joint_driver import ENABLED, FrameReader, FrameReading, JointDriver
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import (Fault, JointCommand, JointFeedback, JointStatus, Mode, ModeResult,
                                       ModuleState)
@@ -52,6 +52,53 @@ _OE, _QSA, _FAULT, _FRA = (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_A
                            DriveState.FAULT_REACTION_ACTIVE)
 _OFF = frozenset({DriveState.SWITCH_ON_DISABLED, DriveState.READY_TO_SWITCH_ON})
 _OPMODE = {Mode.ACTIVE: OpMode.CST, Mode.PASSIVE: OpMode.CST, Mode.POST_ACTIVE: OpMode.CSP}
+
+
+class Cia402FrameReader(FrameReader):
+    """A CiA 402 drive's frames as this project maps its PDOs (the layouts the drive reported back at
+    configuration), in SI units: TPDO1 position and velocity, TPDO2 statusword, mode and torque, the
+    host's RPDOs; EMCY, heartbeat and SDO by name.  The torque the host commands is RPDO1's target
+    torque, or in CSP RPDO2's torque offset (RPDO1's is then 0): the reader keeps the last mode the
+    host sent to tell them apart."""
+
+    def __init__(self, ids: dict[str, int], pdos: dict[str, tuple[int, struct.Struct]], inc_per_rad: float,
+                 nm_per_mille: float):
+        self._pdos = {cob: (name, st) for name, (cob, st) in pdos.items()}
+        self._names = {cid: name for name, cid in ids.items()}
+        self._rad, self._nm = 1.0 / inc_per_rad, nm_per_mille
+        self._mode = OpMode.NONE
+        self.ids = frozenset(self._names) | frozenset(self._pdos)
+        self.shared_names = {cp.SYNC_ID: "CANopen.SYNC"}     # (NMT shares 0x000 with the mrr ESTOP)
+
+    def read(self, arbitration_id: int, data: bytes) -> FrameReading | None:
+        pdo = self._pdos.get(arbitration_id)
+        if pdo is None:
+            name = self._names.get(arbitration_id)
+            return None if name is None else FrameReading(name)
+        name, st = pdo
+        if len(data) < st.size:
+            raise FrameError(f"{name}: {len(data)} bytes, needs {st.size}")
+        values = st.unpack_from(data)
+        if name == "TPDO1":
+            pos, vel = values
+            return FrameReading(name, position=pos * self._rad, velocity=vel * self._rad)
+        if name == "TPDO2":
+            sw, mode, torque = values
+            return FrameReading(name, torque=torque * self._nm, mode_ack=f"{cp.state_of(sw).name} {_op_name(mode)}")
+        if name == "RPDO2":
+            _target, offset, mode = values
+            self._mode = mode
+            return FrameReading(name, mode_command=_op_name(mode),
+                                torque_command=offset * self._nm if mode == OpMode.CSP else None)
+        _cw, torque = values                                   # RPDO1
+        return FrameReading(name, torque_command=None if self._mode == OpMode.CSP else torque * self._nm)
+
+
+def _op_name(mode: int) -> str:
+    try:
+        return OpMode(mode).name
+    except ValueError:
+        return str(mode)
 
 
 class Cia402ConfigError(ValueError):
@@ -183,6 +230,17 @@ class Cia402Joint(JointDriver):
     def receive_ids(self) -> frozenset[int]:
         i = self.ids
         return frozenset({i["EMCY"], i["TPDO1"], i["TPDO2"], i["SDO_TX"], i["HEARTBEAT"]})
+
+    def frame_reader(self) -> Cia402FrameReader:
+        """The PDOs as configuration maps them (cia402_protocol's maps, typed by the EDS: what start()
+        writes and checks the drive reports back), so a reader made before the drive is configured
+        reads them too."""
+        od = self.canopen.object_dictionary
+        pdos = {f"{kind}{number}": (self.ids[f"{kind}{number}"], struct.Struct(
+                    "<" + "".join(cp.STRUCT_CODE[od[index].data_type] for index, _sub, _bits in entries)))
+                for kind, maps in (("RPDO", cp.RPDO_MAPS), ("TPDO", cp.TPDO_MAPS)) for number, entries in maps.items()}
+        ids = {k: v for k, v in self.ids.items() if k not in pdos}
+        return Cia402FrameReader(ids, pdos, self._inc_per_rad, self._nm_per_mille)
 
     # Configuration (SDO from the EDS, PDO mapping, NMT) ----------------------------------
     def start(self) -> None:

@@ -16,7 +16,7 @@ identifier it claimed (`receive_ids`).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -27,6 +27,33 @@ if TYPE_CHECKING:
     from firmware_interface.bus import BusOwner, Liveness
 
 ENABLED = frozenset({Mode.PASSIVE, Mode.ACTIVE, Mode.POST_ACTIVE})
+
+
+@dataclass(frozen=True, slots=True)
+class FrameReading:
+    """What one frame of a joint's module says, in SI units at the joint: the recorder's view of the
+    bus (MCAP joint states), decoded afterwards, never the loop's.  None: the frame does not say it."""
+
+    kind: str                              # the frame's name in its protocol, e.g. "Get_Encoder_Estimates"
+    position: float | None = None          # rad
+    velocity: float | None = None          # rad/s
+    torque: float | None = None            # N m, what the module reports (a sensor, or its motor's estimate)
+    torque_command: float | None = None    # N m, the host's torque (feed-forward) setpoint
+    mode_command: str | None = None        # what the host asked the module to be, in the protocol's words
+    mode_ack: str | None = None            # what the module says it is
+
+
+class FrameReader:
+    """Decodes one joint module's frames into FrameReadings without any of the driver's state, so a
+    recording can be read on another thread, or after the task.  `ids` are the identifiers it reads;
+    read() answers None for a frame of a shared identifier that is another module's, and raises
+    FrameError for a malformed one."""
+
+    ids: frozenset[int] = frozenset()
+    shared_names: dict[int, str] = {}      # identifiers of the protocol no one module owns: their names
+
+    def read(self, arbitration_id: int, data: bytes) -> FrameReading | None:
+        raise NotImplementedError
 
 
 class JointDriver:
@@ -75,6 +102,10 @@ class JointDriver:
 
     def estop_clear_frames(self) -> list[can.Message]:
         return []
+
+    def frame_reader(self) -> FrameReader:
+        """A reader of this module's frames as it is configured now (for the task's recording)."""
+        raise NotImplementedError
 
     # What the loop and the API call (the mrr JointModule's names) -------------------
     def send_mode(self, mode: Mode) -> int:

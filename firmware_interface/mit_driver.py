@@ -31,9 +31,9 @@ from typing import Any
 
 import can
 
-from firmware_interface.joint_driver import ENABLED, JointDriver
+from firmware_interface.joint_driver import ENABLED, FrameReader, FrameReading, JointDriver
 from firmware_interface.mit_protocol import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MitCodec,
-                                             MitRanges)
+                                             MitRanges, special_kind)
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import (Fault, JointCommand, JointFeedback, JointStatus, Mode, ModeResult,
                                       ModuleState)
@@ -43,6 +43,39 @@ STATUS_EVERY = 10           # replies per renewed status (the loop's heartbeat c
 _ACTIVE, _PASSIVE, _POST_ACTIVE = Mode.ACTIVE, Mode.PASSIVE, Mode.POST_ACTIVE
 OVER_VELOCITY_FACTOR = 1.5
 _REST_MODES = (Mode.DISABLED, Mode.BRAKED)
+
+
+_SPECIAL_NAMES = {ENTER_MOTOR_MODE: ("Enter_Motor_Mode", "MOTOR"), EXIT_MOTOR_MODE: ("Exit_Motor_Mode", "REST"),
+                  ZERO_POSITION: ("Zero_Position", None)}
+
+
+class MitFrameReader(FrameReader):
+    """An MIT module's frames: the host's command or mode frame on its CAN id, its reply on the master
+    id (told from the other modules' by the motor id in its first byte).  The reply carries no mode:
+    the one that answers a mode frame acknowledges it (the module answers every frame, in order), so
+    the reader keeps the mode frame it last saw."""
+
+    def __init__(self, codec: MitCodec):
+        self.codec = codec
+        self.ids = frozenset({codec.can_id, codec.master_id})
+        self._asked: str | None = None
+
+    def read(self, arbitration_id: int, data: bytes) -> FrameReading | None:
+        c = self.codec
+        if arbitration_id == c.master_id:
+            if not data or data[0] != c.can_id:
+                return None
+            r = c.decode_reply(data)
+            ack, self._asked = self._asked, None
+            return FrameReading("MIT_Reply", position=r.position, velocity=r.velocity, torque=r.torque, mode_ack=ack)
+        kind = special_kind(data)
+        if kind is not None:
+            name, mode = _SPECIAL_NAMES[kind]
+            self._asked = mode
+            # rest: the motor's current off, which is what the host then commands
+            return FrameReading(name, mode_command=mode, torque_command=0.0 if kind == EXIT_MOTOR_MODE else None)
+        cmd = c.decode_command(data)
+        return FrameReading("MIT_Command", torque_command=cmd.torque)
 
 
 class MitJoint(JointDriver):
@@ -77,6 +110,9 @@ class MitJoint(JointDriver):
 
     def receive_ids(self) -> frozenset[int]:
         return frozenset({self.codec.master_id})
+
+    def frame_reader(self) -> MitFrameReader:
+        return MitFrameReader(self.codec)
 
     # Frames out -------------------------------------------------------------------
     def _frame(self, msg: can.Message) -> can.Message:

@@ -26,7 +26,7 @@ from typing import Any
 import can
 
 from firmware_interface import odrive_protocol as op
-from firmware_interface.joint_driver import ENABLED, JointDriver
+from firmware_interface.joint_driver import ENABLED, FrameReader, FrameReading, JointDriver
 from firmware_interface.odrive_protocol import AxisError, AxisState, Cmd, ControlMode
 from firmware_interface.protocol import FrameError
 from firmware_interface.types import (Fault, JointCommand, JointFeedback, JointStatus, Mode, ModeResult,
@@ -45,6 +45,59 @@ def faults_of(error: int) -> Fault:
         if error & bit:
             out |= f
     return out
+
+
+def _enum_name(enum_type, value: int) -> str:
+    try:
+        return enum_type(value).name
+    except ValueError:
+        return str(value)
+
+
+class OdriveFrameReader(FrameReader):
+    """An ODrive axis' CAN Simple frames, at the joint (through the gear): its encoder estimates, torques
+    and heartbeat, the host's torque and position inputs, axis-state and controller-mode requests."""
+
+    _REQUESTS = (Cmd.GET_ENCODER_ESTIMATES, Cmd.GET_TORQUES, Cmd.GET_ERROR)
+
+    def __init__(self, node: int, gear_ratio: float):
+        self.node, self.gear = node, gear_ratio
+        self.ids = frozenset(range(node << op.NODE_SHIFT, (node + 1) << op.NODE_SHIFT))
+
+    def read(self, arbitration_id: int, data: bytes) -> FrameReading | None:
+        node, cmd = op.split(arbitration_id)
+        if node != self.node:
+            return None
+        # ODrive's own message names (Get_Encoder_Estimates), as the DBC has them
+        name = "_".join(w.capitalize() for w in _enum_name(Cmd, cmd).split("_"))
+        g = self.gear
+        if cmd in self._REQUESTS and not data:
+            return FrameReading(f"{name} (request)")       # an RTR: the axis answers with the data
+        if cmd == Cmd.GET_ENCODER_ESTIMATES:
+            pos, vel = op.unpack("<ff", data, name)
+            return FrameReading(name, position=pos * TURN / g, velocity=vel * TURN / g)
+        if cmd == Cmd.GET_TORQUES:
+            _target, estimate = op.unpack("<ff", data, name)
+            return FrameReading(name, torque=estimate * g)
+        if cmd == Cmd.SET_INPUT_TORQUE:
+            (torque,) = op.unpack("<f", data, name)
+            return FrameReading(name, torque_command=torque * g)
+        if cmd == Cmd.SET_INPUT_POS:
+            _pos, _vel_ff, torque_ff = op.unpack("<fhh", data, name)
+            return FrameReading(name, torque_command=torque_ff * 0.001 * g)
+        if cmd == Cmd.HEARTBEAT:
+            error, state, _result = op.unpack("<IBB", data, name)
+            state_name = _enum_name(AxisState, state)
+            return FrameReading(name, mode_ack=f"{state_name} (error {error:#x})" if error else state_name)
+        if cmd == Cmd.SET_AXIS_STATE:
+            (state,) = op.unpack("<I", data, name)
+            return FrameReading(name, mode_command=_enum_name(AxisState, state))
+        if cmd == Cmd.SET_CONTROLLER_MODE:
+            (control,) = op.unpack("<I", data, name)
+            return FrameReading(name, mode_command=_enum_name(ControlMode, control))
+        if cmd == Cmd.ESTOP:
+            return FrameReading(name, mode_command="ESTOP")
+        return FrameReading(name)
 
 
 class OdriveJoint(JointDriver):
@@ -80,6 +133,9 @@ class OdriveJoint(JointDriver):
 
     def receive_ids(self) -> frozenset[int]:
         return frozenset(range(self.node << op.NODE_SHIFT, (self.node + 1) << op.NODE_SHIFT))
+
+    def frame_reader(self) -> OdriveFrameReader:
+        return OdriveFrameReader(self.node, self.gear)
 
     # Frames out -----------------------------------------------------------------------
     def _q_turns(self, q: float) -> float:

@@ -17,16 +17,20 @@ samples that thread takes, the task's progress events and (simulation only) grou
     /truth/grasp_wrench   mrr_hil.GraspWrench (JSON)     ground-truth sample (sim only; metadata ground_truth=true)
 
 Joint states follow sensor_msgs/JointState's layout (parallel arrays, so Foxglove's plot panel takes
-`/joint_states.position[0]`): measured position, velocity and torque from each module's FEEDBACK,
-the commanded torque and mode from the host's COMMAND, the mode the module acknowledged from its
-MODE_ACK (or, before any, its HEARTBEAT).  Times are wall-clock (the frames' stamps), ns.
+`/joint_states.position[0]`), every joint in the robot's order: for the project's modules the measured
+position, velocity and torque from each module's FEEDBACK, the commanded torque and mode from the
+host's COMMAND, the mode the module acknowledged from its MODE_ACK (or, before any, its HEARTBEAT);
+for a module of another protocol the same from its own frames, through its driver's FrameReader (an
+MIT reply and command, ODrive's encoder estimates, torques, inputs and heartbeat, a CiA 402 drive's
+PDOs), the modes in that protocol's words (MOTOR/REST, ODrive's axis states, the 402 state and mode).
+Times are wall-clock (the frames' stamps), ns.
 """
 from __future__ import annotations
 
 import json
 import math
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import can
 import foxglove
@@ -35,6 +39,7 @@ from foxglove.messages import Log, LogLevel, Pose, PoseInFrame, Quaternion, Time
 from scipy.spatial.transform import Rotation
 
 from firmware_interface.codec import Codec
+from firmware_interface.joint_driver import FrameReader
 from firmware_interface.protocol import BROADCAST_NODE, FrameError, split_id
 from firmware_interface.types import Mode
 from mrr_hil.service.records import dumps
@@ -53,7 +58,7 @@ JOINT_STATES_SCHEMA = _obj("mrr_hil.JointStates", {
     "name": _STRS,
     "position": {**_NUMS, "description": "rad, from the encoder (FEEDBACK)"},
     "velocity": {**_NUMS, "description": "rad/s (FEEDBACK)"},
-    "effort": {**_NUMS, "description": "N m, the joint torque sensor (FEEDBACK)"},
+    "effort": {**_NUMS, "description": "N m, the joint torque sensor (FEEDBACK), or the module's motor torque"},
     "effort_command": {**_NUMS, "description": "N m, the host's torque setpoint (COMMAND)"},
     "mode_command": {**_STRS, "description": "the mode the host's COMMAND was meant for"},
     "mode_ack": {**_STRS, "description": "the mode the module reported (MODE_ACK actual, else HEARTBEAT)"},
@@ -104,10 +109,17 @@ class RobotChannels:
     """The channels on one foxglove Context, and the conversions into them.  Not thread-safe: one
     thread feeds it (the task recorder's, or the live publisher's)."""
 
-    def __init__(self, context: foxglove.Context, codec: Codec, joint_names: list[str] | None = None):
+    def __init__(self, context: foxglove.Context, codec: Codec, joint_names: list[str] | None = None,
+                 readers: Sequence[tuple[int, FrameReader]] = ()):
+        """joint_names: every joint's, in the robot's order; readers: (joint index, reader) of each joint
+        whose module speaks another protocol than the project's (the codec's nodes are the others, in
+        order)."""
         self.codec = codec
-        n = len(codec.joint_nodes)
+        n = len(codec.joint_nodes) + len(readers)
         self.names = list(joint_names or [f"J{i + 1}" for i in range(n)])
+        if len(self.names) != n:
+            raise ValueError(f"{len(self.names)} joint names for {len(codec.joint_nodes)} mrr and {len(readers)} "
+                             f"other joints")
         ctx = context
         self.joint_states = foxglove.Channel("/joint_states", schema=JOINT_STATES_SCHEMA, context=ctx)
         self.odometry = PoseInFrameChannel("/base/odometry", context=ctx)
@@ -126,7 +138,16 @@ class RobotChannels:
         self._tau_cmd = [math.nan] * n
         self._mode_cmd = [""] * n
         self._mode_ack = [""] * n
-        self._index = {node: i for i, node in enumerate(codec.joint_nodes)}
+        other = {i for i, _ in readers}
+        self._index = dict(zip(codec.joint_nodes, (i for i in range(n) if i not in other)))
+        # The other protocols' identifiers: each with the readers that claim it (an MIT master id is
+        # every MIT module's on it), and the names of frames no one joint owns (CANopen's SYNC).
+        self._readers: dict[int, list[tuple[int, FrameReader]]] = {}
+        self._shared_names: dict[int, str] = {}
+        for i, r in readers:
+            for aid in r.ids:
+                self._readers.setdefault(aid, []).append((i, r))
+            self._shared_names.update(r.shared_names)
         self._routes: dict[int, tuple[str, bytes, int, Any]] = {}
         # The busiest two channels are logged through the SDK's base channel: its wrapper's checks cost
         # as much as the logging itself, and these messages are bytes already.
@@ -145,6 +166,10 @@ class RobotChannels:
         return feed, f'{{"id":{aid},"name":"{name}","dlc":'.encode(), index, layout
 
     def _route_of(self, aid: int) -> tuple[str, str, int, Any]:
+        if aid in self._readers:
+            return "other", "", -1, self._readers[aid]
+        if aid in self._shared_names:
+            return "", self._shared_names[aid], -1, None
         node, cmd = split_id(aid)
         p = self.codec.protocol
         if node == BROADCAST_NODE:
@@ -177,10 +202,12 @@ class RobotChannels:
         if route is None:
             route = self._routes[aid] = self._route(aid)
         feed, head, i, layout = route
+        if feed == "other":
+            head = self._other_frame(aid, data, layout)
         self._log_can(b"".join((head, str(len(data)).encode(), b',"data":"', data.hex().encode(),
                                 b'","rx":true}' if is_rx else b'","rx":false}')), ns, None)
         self.counts["/can/frames"] += 1
-        if not feed:
+        if not feed or feed == "other":
             return
         try:
             v = layout.decode(data)
@@ -209,6 +236,33 @@ class RobotChannels:
             self.base_command.log({"speed": v["speed"], "yaw_rate": v["yaw_rate"], "enable": v["enable"] != 0},
                                   log_time=ns)
             self.counts["/base/command"] += 1
+
+    def _other_frame(self, aid: int, data: bytes, readers: list[tuple[int, FrameReader]]) -> bytes:
+        """A frame of another protocol's module: into its joint's signals; the start of its
+        /can/frames message (named by the joint and the frame's kind)."""
+        for i, reader in readers:
+            try:
+                r = reader.read(aid, data)
+            except FrameError:
+                self.undecodable += 1
+                return f'{{"id":{aid},"name":"{self.names[i]}.?","dlc":'.encode()
+            if r is None:
+                continue            # another module's frame on a shared identifier
+            if r.position is not None:
+                self._q[i] = r.position
+            if r.velocity is not None:
+                self._qd[i] = r.velocity
+            if r.torque is not None:
+                self._tau[i] = r.torque
+            if r.torque_command is not None:
+                self._tau_cmd[i] = r.torque_command
+            if r.mode_command is not None:
+                self._mode_cmd[i] = r.mode_command
+            if r.mode_ack is not None:
+                self._mode_ack[i] = r.mode_ack
+            return f'{{"id":{aid},"name":"{self.names[i]}.{r.kind}","dlc":'.encode()
+        self.undecodable += 1       # a shared identifier's frame that none of its modules claims
+        return f'{{"id":{aid},"name":"id{aid}","dlc":'.encode()
 
     # The host's and the task's side --------------------------------------------------
     def sample(self, s: dict[str, Any]) -> None:

@@ -32,7 +32,7 @@ from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Times
 
 from mrr_hil.service.door_task import OpenDoorRecord
 from mrr_hil.recording.foxglove_channels import RobotChannels
-from mrr_hil.recording.mcap_recording import codec_and_names
+from mrr_hil.recording.mcap_recording import frame_decoding
 from mrr_hil.robot.urdf import joint_transforms
 
 log = logging.getLogger("mrr_hil.recording.live_foxglove")
@@ -95,8 +95,7 @@ class LiveFoxglove:
 
     def start(self) -> "LiveFoxglove":
         sys_ = self.service.system
-        codec, names = codec_and_names(sys_.owner)
-        self.channels = RobotChannels(self.context, codec, names)
+        self.channels = RobotChannels(self.context, *frame_decoding(sys_.owner))
         self.channels.wrench.close()        # ground truth is the recordings' business, not the live view's
         self.tf = FrameTransformsChannel("/tf", context=self.context)
         self.server = foxglove.start_server(name="mrr-hil", host=self.host, port=self.requested_port,

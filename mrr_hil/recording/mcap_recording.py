@@ -15,13 +15,14 @@ import struct
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from foxglove.messages import LogLevel
 
 from firmware_interface.codec import Codec
+from firmware_interface.joint_driver import FrameReader
 from mrr_hil.recording.foxglove_channels import RobotChannels, grasp_wrench_sample
 from mrr_hil.service.records import MCAP_NAME  # noqa: F401  (re-exported: the file's name in a task's directory)
 
@@ -42,7 +43,7 @@ class McapSink:
     opening on this 2-core machine (docs/api.md, "Records")."""
 
     def __init__(self, path: Path | str, codec: Codec, joint_names: list[str] | None = None,
-                 yield_gil: bool = True):
+                 readers: Sequence[tuple[int, FrameReader]] = (), yield_gil: bool = True):
         """yield_gil: the builder hands the GIL over every 64 frames, for a loop paced in real time (a
         free-running lockstep loop always wants it: the build would take ten times longer)."""
         self.path = Path(path)
@@ -50,7 +51,7 @@ class McapSink:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.part = self.path.with_name(self.path.name + ".part")
         self.spill_path = self.path.with_name(self.path.name + ".frames")
-        self._codec, self._names = codec, joint_names
+        self._codec, self._names, self._readers = codec, joint_names, list(readers)
         self._spill = open(self.spill_path, "wb", buffering=1 << 20)
         self._pack = _FRAME_HEAD.pack
         self._samples: list[dict[str, Any]] = []
@@ -113,7 +114,7 @@ class McapSink:
         writer = foxglove.open_mcap(self.part, allow_overwrite=True, context=context,
                                     writer_options=MCAPWriteOptions(compression=MCAPCompression.Zstd,
                                                                     compression_threads=0))
-        ch = RobotChannels(context, self._codec, self._names)
+        ch = RobotChannels(context, self._codec, self._names, self._readers)
         try:
             self._replay_frames(ch)
             for s in self._samples:
@@ -200,10 +201,10 @@ class GraspWrenchProbe:
         emu.probes = [p for p in emu.probes if p is not self]
 
 
-def codec_and_names(owner: Any) -> tuple[Codec, list[str]]:
-    """A codec of its own for the recorder's thread (the bus owner's belongs to the loop's) and the
-    joints' names, from a bus owner."""
+def frame_decoding(owner: Any) -> tuple[Codec, list[str], list[tuple[int, FrameReader]]]:
+    """What the recorder's thread decodes the bus with, from a bus owner: a codec of its own for the
+    project's modules (the owner's belongs to the loop), every joint's name in the robot's order, and a
+    reader of each other protocol's module (MIT, ODrive, CiA 402: joint index, reader)."""
     c = owner.codec
-    # The codec decodes the project's protocol only: the names of the joints it knows, in its nodes' order
-    # (an MIT or ODrive joint's frames are recorded raw, on /can/frames, not as joint states).
-    return Codec(c.protocol, c.joint_nodes, c.base_node, c.fd), [j.name for j in owner.joints if j.protocol == "mrr"]
+    readers = [(i, j.frame_reader()) for i, j in enumerate(owner.joints) if j.protocol != "mrr"]
+    return Codec(c.protocol, c.joint_nodes, c.base_node, c.fd), [j.name for j in owner.joints], readers

@@ -86,11 +86,11 @@ def grasp_forces(rec: Recording, phase: str | None = None) -> dict[str, float]:
 def _mcap_recorder(system, path: Path, sample_hz: float = 20.0):
     """The run's MCAP file, written as a service task's is (mrr_hil/recording/mcap_recording.py): the recorder's
     thread, fed by the bus tap, telemetry samples, progress and a ground-truth probe."""
-    from mrr_hil.recording.mcap_recording import GraspWrenchProbe, McapSink, codec_and_names
+    from mrr_hil.recording.mcap_recording import GraspWrenchProbe, McapSink, frame_decoding
     from mrr_hil.service.records import TaskRecorder
     from mrr_hil.service.telemetry_frame import telemetry_frame
     path = Path(path)
-    sink = McapSink(path, *codec_and_names(system.owner), yield_gil=False)    # (lockstep: the loop runs free)
+    sink = McapSink(path, *frame_decoding(system.owner), yield_gil=False)    # (lockstep: the loop runs free)
     rec = TaskRecorder(path.parent, lambda: telemetry_frame(system), telemetry_hz=sample_hz, sinks=[sink],
                        can_log=False, telemetry_log=False, yield_gil=False)
     rec.on_stop.append(GraspWrenchProbe(system, rec, round(system.settings.rate_hz / sample_hz)).attach().detach)

@@ -378,9 +378,9 @@ class Service:
         d = self.store.task_dir(task.id)
         sinks = []
         if self.settings.record_mcap:
-            from mrr_hil.recording.mcap_recording import MCAP_NAME, McapSink, codec_and_names
+            from mrr_hil.recording.mcap_recording import MCAP_NAME, McapSink, frame_decoding
             try:
-                sinks.append(McapSink(d / MCAP_NAME, *codec_and_names(sys_.owner), yield_gil=not sys_.lockstep))
+                sinks.append(McapSink(d / MCAP_NAME, *frame_decoding(sys_.owner), yield_gil=not sys_.lockstep))
             except Exception as exc:     # the CAN log and the telemetry are still worth having
                 log.warning("task %s: no MCAP recording: %s", task.id, exc)
                 task.errors.append({"phase": None, "error": "recording failed", "detail": f"MCAP: {exc}",
