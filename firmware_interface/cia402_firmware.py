@@ -42,7 +42,7 @@ from canopen.sdo import SdoAbortedError
 
 from firmware_interface import cia402_protocol as cp
 from firmware_interface.cia402_protocol import DriveState, Emcy, NmtCommand, NmtState, OpMode
-from firmware_interface.module_firmware import Actuation, Sensors
+from firmware_interface.module_firmware import FEEDBACK, HEARTBEAT, OTHER, Actuation, ReportOffset, Sensors
 
 _NO_REPLY: list = []
 TURN = 2.0 * math.pi
@@ -72,10 +72,11 @@ class _Outbox:
         self.out.append(msg)
 
 
-class Cia402Firmware:
+class Cia402Firmware(ReportOffset):
     """One CiA 402 drive (one joint) on the bus."""
 
     protocol = "cia402"
+    frame_kinds = frozenset({FEEDBACK, HEARTBEAT})
 
     def __init__(self, node: int, *, encoder_counts: int, rated_torque_nm: float, brake: bool = True,
                  eds: str | None = None, name: str = "drive"):
@@ -157,6 +158,21 @@ class Cia402Firmware:
 
     def sense(self, s: Sensors) -> None:
         self._q, self._qd = s.position, s.velocity
+
+    def frame_kind(self, msg: can.Message) -> str:
+        """Its TPDOs are its feedback, the NMT heartbeat (0x700 + node) its heartbeat; EMCY, SDO: other."""
+        cid = msg.arbitration_id
+        if cid == self.ids["HEARTBEAT"]:
+            return HEARTBEAT
+        return FEEDBACK if any(t[0] == cid for t in self._tpdos) else OTHER
+
+    def _position_out(self) -> int:
+        """The actual position 0x6064 as reported, increments."""
+        return self._inc(self.reported(self._q, 0.0)[0])
+
+    def _torque_out(self) -> int:
+        """The actual torque 0x6077 as reported, per mille of the rated torque."""
+        return round(self.reported(0.0, self._torque)[1] / self._per_mille_nm())
 
     def _inc(self, x: float) -> int:
         return round(x * self.encoder_counts / TURN)
@@ -437,8 +453,8 @@ class Cia402Firmware:
         self._tpdos = []
         getters: dict[int, Callable[[], int]] = {
             0x6041: lambda: self.statusword, 0x6061: lambda: self.mode_display,
-            0x6064: lambda: self._inc(self._q), 0x606C: lambda: self._inc(self._qd),
-            0x6077: lambda: max(-32768, min(32767, round(self._torque / self._per_mille_nm()))),
+            0x6064: self._position_out, 0x606C: lambda: self._inc(self._qd),
+            0x6077: lambda: max(-32768, min(32767, self._torque_out())),
             0x603F: lambda: self.error_code, 0x1001: lambda: self.error_register}
         for n in range(2):
             cob = self._param(0x1800 + n, 1)
@@ -476,11 +492,11 @@ class Cia402Firmware:
         if index in self._LIVE:
             return getattr(self, self._LIVE[index])
         if index == 0x6064:
-            return self._inc(self._q)
+            return self._position_out()
         if index == 0x606C:
             return self._inc(self._qd)
         if index == 0x6077:
-            return round(self._torque / self._per_mille_nm())
+            return self._torque_out()
         if index == 0x1003:
             return len(self.errors) if subindex == 0 else (self.errors[subindex - 1] if subindex <= len(self.errors)
                                                            else 0)

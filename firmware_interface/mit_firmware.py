@@ -21,15 +21,16 @@ import can
 
 from firmware_interface.mit_protocol import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MitCodec, MitCommand,
                                              MitRanges, special_kind)
-from firmware_interface.module_firmware import Actuation, Sensors
+from firmware_interface.module_firmware import FEEDBACK, Actuation, ReportOffset, Sensors
 
 _NO_REPLY: list = []
 
 
-class MitFirmware:
+class MitFirmware(ReportOffset):
     """One MIT actuator on the bus."""
 
     protocol = "mit"
+    frame_kinds = frozenset({FEEDBACK})     # its reply is its feedback; it has no heartbeat
 
     def __init__(self, can_id: int, master_id: int, ranges: MitRanges, max_torque: float, *, brake_on_rest: bool,
                  name: str = "MIT", link_torque_sensor: bool = False):
@@ -51,6 +52,13 @@ class MitFirmware:
 
     def receive_ids(self) -> frozenset[int]:
         return frozenset({self.node})
+
+    @property
+    def has_brake(self) -> bool:
+        return self.brake_on_rest
+
+    def frame_kind(self, msg: can.Message) -> str:
+        return FEEDBACK                       # all it sends is the reply
 
     def sense(self, s: Sensors) -> None:
         """The module's own sensing between ticks (the emulator calls it after each advance)."""
@@ -77,7 +85,8 @@ class MitFirmware:
             self.command = self.codec.decode_command(data)
         else:
             self.ignored += 1
-        return [self.codec.reply(self._q - self.offset, self._qd, self._tau)]
+        q, tau = self.reported(self._q - self.offset, self._tau)
+        return [self.codec.reply(q, self._qd, tau)]
 
     def actuate(self, now: float, s: Sensors) -> Actuation:
         self._q, self._qd = s.position, s.velocity

@@ -18,6 +18,7 @@ from typing import Protocol as TypingProtocol
 import can
 
 from firmware_interface.codec import Codec, Decoded
+from firmware_interface.protocol import NODE_SHIFT
 from firmware_interface.types import (
     BaseCommand, BaseOdometry, BaseSpeeds, BaseStatus, BrakeRequest, ClearFaults, Estop, EstopClear, Fault,
     GripperCommand, HomingRequest, JointCommand, JointStatus, Mode, ModeAck, ModeResult,
@@ -31,6 +32,7 @@ ENABLED_MODES = frozenset({Mode.PASSIVE, Mode.ACTIVE, Mode.POST_ACTIVE})
 _BOOT, _READY = ModuleState.BOOT, ModuleState.READY
 _ACTIVE, _POST_ACTIVE = Mode.ACTIVE, Mode.POST_ACTIVE
 OVER_VELOCITY_FACTOR = 1.5
+_CMD_MASK = (1 << NODE_SHIFT) - 1
 _NO_REPLY: list = []          # shared, never appended to: what most frames are answered with
 HOMING_GAIN = 20.0            # N m s/rad, the homing velocity loop
 HOMING_TIMEOUT = 30.0         # s
@@ -66,6 +68,25 @@ class Sensors(TypingProtocol):
 class Actuation:
     torque: float             # N m at the output, to the drive
     brake: bool               # brake engaged
+
+
+# How a module's outgoing frames count for a fault that silences some of them (sim/faults.py, `silent`
+# with `frames`): its feedback, its heartbeat, or neither (an EMCY, a parameter reply: silenced only by
+# frames = "all").  Each firmware class says which of the first two it has and classifies its own frames.
+FEEDBACK, HEARTBEAT, OTHER = "feedback", "heartbeat", "other"
+
+
+class ReportOffset:
+    """What a fault (sim/faults.py) adds to the position and torque a module reports, at the joint (rad,
+    N m), set by the fault injector; None: nothing, what a module without a fault pays is one None test
+    per frame it sends.  Its control runs on the true readings: only what goes on the bus is off."""
+
+    report_offset: tuple[float, float] | None = None
+
+    def reported(self, q: float, tau: float, q_scale: float = 1.0, tau_scale: float = 1.0) -> tuple[float, float]:
+        """(q, tau) as reported, the offsets scaled into the module's units (motor turns, ...)."""
+        o = self.report_offset
+        return (q, tau) if o is None else (q + o[0] * q_scale, tau + o[1] * tau_scale)
 
 
 JOINT_READ_ONLY = frozenset({"gear_ratio", "encoder_counts"})
@@ -168,6 +189,15 @@ class _Node:
     def status_frame(self) -> can.Message:
         raise NotImplementedError
 
+    frame_kinds = frozenset({FEEDBACK, HEARTBEAT})
+    _feedback_cmds: frozenset[int] = frozenset()
+    _heartbeat_cmd = -1
+
+    def frame_kind(self, msg: can.Message) -> str:
+        """One of its own frames: feedback, heartbeat or other (the fault injector's `silent`)."""
+        cmd = msg.arbitration_id & _CMD_MASK
+        return FEEDBACK if cmd in self._feedback_cmds else HEARTBEAT if cmd == self._heartbeat_cmd else OTHER
+
     def poll(self, now: float) -> list[can.Message]:
         """The heartbeat, when it is due."""
         if self.state is _BOOT:
@@ -191,6 +221,7 @@ class JointFirmware(_Node):
     """One joint module's protocol handler and drive logic."""
 
     read_only = JOINT_READ_ONLY
+    has_brake = True
 
     def __init__(self, node: int, spec, codec: Codec, *, watchdog_timeout: float = 0.05,
                  watchdog_reaction: WatchdogReaction = WatchdogReaction.BRAKE, heartbeat_rate: float = 10.0,
@@ -205,6 +236,9 @@ class JointFirmware(_Node):
             "gear_ratio": spec.gear_ratio, "encoder_counts": float(spec.encoder_counts),
         }
         super().__init__(node, codec, params)
+        joint = codec.protocol.joint
+        self._feedback_cmds = frozenset({joint["FEEDBACK"].cmd})
+        self._heartbeat_cmd = joint["HEARTBEAT"].cmd
         self.name = spec.name
         self.mode = Mode.DISABLED
         self.brake = True
@@ -442,6 +476,9 @@ class BaseFirmware(_Node):
         params = {"watchdog_timeout": watchdog_timeout, "feedback_divider": float(feedback_divider),
                   "heartbeat_rate": heartbeat_rate, "max_speed": max_speed, "max_yaw_rate": max_yaw_rate}
         super().__init__(codec.base_node, codec, params)
+        base = codec.protocol.base
+        self._feedback_cmds = frozenset({base["ODOMETRY"].cmd, base["SPEEDS"].cmd})
+        self._heartbeat_cmd = base["HEARTBEAT"].cmd
         self.max_accel = max_accel
         self.max_yaw_accel = max_yaw_accel
         self.command = BaseCommand(0.0, 0.0, False)

@@ -30,7 +30,7 @@ import math
 import can
 
 from firmware_interface import odrive_protocol as op
-from firmware_interface.module_firmware import Actuation, Sensors
+from firmware_interface.module_firmware import FEEDBACK, HEARTBEAT, OTHER, Actuation, ReportOffset, Sensors
 from firmware_interface.odrive_protocol import AxisError, AxisState, Cmd, ControlMode, ProcedureResult
 from firmware_interface.protocol import FrameError
 
@@ -38,10 +38,12 @@ _NO_REPLY: list = []
 TURN = 2.0 * math.pi
 
 
-class OdriveFirmware:
+class OdriveFirmware(ReportOffset):
     """One ODrive axis (one joint) on the bus."""
 
     protocol = "odrive"
+    frame_kinds = frozenset({FEEDBACK, HEARTBEAT})
+    _KINDS = {Cmd.HEARTBEAT: HEARTBEAT, Cmd.GET_ENCODER_ESTIMATES: FEEDBACK, Cmd.GET_TORQUES: FEEDBACK}
 
     def __init__(self, node: int, gear_ratio: float, max_torque: float, max_velocity: float, *,
                  heartbeat_rate_ms: int = 100, encoder_rate_ms: int = 10, torques_rate_ms: int = 0,
@@ -80,6 +82,22 @@ class OdriveFirmware:
     def sense(self, s: Sensors) -> None:
         self._pos, self._vel = s.position * self.gear / TURN, s.velocity * self.gear / TURN
 
+    @property
+    def has_brake(self) -> bool:
+        return self.mechanical_brake
+
+    def frame_kind(self, msg: can.Message) -> str:
+        """Encoder estimates and torques are its feedback, the heartbeat its heartbeat (Get_Error: other)."""
+        return self._KINDS.get(msg.arbitration_id & 0x1F, OTHER)
+
+    def _encoder_estimates(self) -> can.Message:
+        pos, _ = self.reported(self._pos, 0.0, self.gear / TURN)
+        return op.encoder_estimates(self.node, pos, self._vel)
+
+    def _torques(self) -> can.Message:
+        _, torque = self.reported(0.0, self._torque, tau_scale=1.0 / self.gear)      # motor N m
+        return op.torques(self.node, self._torque_target, torque)
+
     # Frames in ---------------------------------------------------------------------
     def receive_frame(self, msg: can.Message, now: float) -> list[can.Message]:
         self.frames_in += 1
@@ -95,7 +113,7 @@ class OdriveFirmware:
         d = msg.data
         if msg.is_remote_frame:
             if cmd == Cmd.GET_ENCODER_ESTIMATES:
-                return [op.encoder_estimates(self.node, self._pos, self._vel)]
+                return [self._encoder_estimates()]
             if cmd == Cmd.GET_ERROR:
                 return [op.get_error(self.node, int(self.error), int(self.disarm_reason))]
             if cmd == Cmd.HEARTBEAT:
@@ -196,9 +214,9 @@ class OdriveFirmware:
             if cmd is Cmd.HEARTBEAT:
                 out.append(self._heartbeat())
             elif cmd is Cmd.GET_ENCODER_ESTIMATES:
-                out.append(op.encoder_estimates(self.node, self._pos, self._vel))
+                out.append(self._encoder_estimates())
             else:
-                out.append(op.torques(self.node, self._torque_target, self._torque))
+                out.append(self._torques())
         return out
 
     def snapshot(self) -> dict:

@@ -23,6 +23,7 @@ from typing import Any, Callable, Protocol as TypingProtocol, Sequence
 
 import can
 
+from firmware_interface import cia402_protocol as cp
 from firmware_interface.cia402_firmware import Cia402Firmware
 from firmware_interface.codec import Codec, UnknownFrame
 from firmware_interface.mit_firmware import MitFirmware
@@ -61,25 +62,17 @@ class PlantPort(TypingProtocol):
     def release_knob(self) -> None: ...
 
 
-@dataclass
 class _CanopenBroadcast:
-    """The CiA 402 drives' shared identifiers: NMT (0x000, 2 bytes) and SYNC (0x080), to every drive.  A frame
-    on 0x000 of another length is the project's ESTOP (1 byte): not theirs (None), the codec's."""
-
-    node = None         # a broadcast, for the fault injector's drops
+    """The CiA 402 drives' shared identifiers: NMT (0x000, 2 bytes) and SYNC (0x080), to every drive (the
+    emulator hands it on, drive by drive, so that each reply is known as its drive's)."""
 
     def __init__(self, drives: list[Cia402Firmware]):
         self.drives = drives
 
-    def receive_frame(self, msg: can.Message, now: float) -> list[can.Message] | None:
-        if msg.arbitration_id == 0 and len(msg.data) != 2:
-            return None
-        out: list[can.Message] = []
-        for d in self.drives:
-            r = d.receive_frame(msg, now)
-            if r:
-                out += r
-        return out
+    @staticmethod
+    def theirs(msg: can.Message) -> bool:
+        """False for a frame on 0x000 of another length than NMT's: the project's ESTOP (1 byte), the codec's."""
+        return msg.arbitration_id != 0 or len(msg.data) == 2
 
 
 @dataclass
@@ -124,9 +117,9 @@ class Emulator:
         self.foreign = [fw for fw in self.joints if not isinstance(fw, JointFirmware)]
         self._foreign_ids = {i: fw for fw in self.foreign for i in fw.receive_ids()}
         drives = [fw for fw in self.foreign if isinstance(fw, Cia402Firmware)]
+        self._canopen = _CanopenBroadcast(drives) if drives else None
         if drives:
-            shared = _CanopenBroadcast(drives)
-            self._foreign_ids[0x000] = self._foreign_ids[0x080] = shared
+            self._foreign_ids[0x000] = self._foreign_ids[cp.SYNC_ID] = self._canopen
         if self.foreign:
             # What they would answer before the first SYNC: the joints as they are (not zeros, which
             # the host would take for an encoder jump on its next reading).
@@ -136,8 +129,10 @@ class Emulator:
         # Fault insertion (sim.faults): None until a fault is scheduled; each hook None while no
         # active fault needs it, so a robot without faults pays one None test per frame / substep.
         self.faults: FaultInjector | None = None
-        self._drop_in: Callable[[int | None], bool] | None = None
-        self._drop_out: Callable[[can.Message], bool] | None = None
+        # The drop hooks are told the module (its firmware object) a frame is for / from; None: a broadcast
+        # (in), nobody's (out: the injector's own floods).
+        self._drop_in: Callable[[Any], bool] | None = None
+        self._drop_out: Callable[[can.Message, Any], bool] | None = None
         self._sensor_hook: Callable[[list], list] | None = None
         self._brake_hook: Callable[[list], list] | None = None
         self._odometry_hook: Callable[[tuple], tuple] | None = None
@@ -206,14 +201,25 @@ class Emulator:
         if self.faults is not None:
             self.faults.set_phase(phase)
 
-    def reboot_node(self, node: int) -> None:
-        """The node's firmware as after a power glitch: booting, every state and counter reset."""
-        if node == self.base.node:
+    def reboot_module(self, key: int | str) -> None:
+        """A module's firmware as after a power glitch: booting, every state and counter reset (an ODrive
+        IDLE, a CiA 402 drive PRE-OPERATIONAL, an MIT module at rest).  `key`: the joint's index, or "base"."""
+        if key == "base":
             self.base = fw = self._base_firmware()
-        else:
-            i = self._mrr_index[self.codec.joint_nodes.index(node)]
-            self.joints[i] = fw = self._joint_firmware(i)
-        self._by_node[node] = fw
+            self._by_node[fw.node] = fw
+            return
+        old = self.joints[key]
+        self.joints[key] = fw = self._joint_firmware(key)
+        if isinstance(fw, JointFirmware):
+            self._by_node[fw.node] = fw
+            return
+        # Another protocol's: its identifiers (the same: its node's) routed to the new firmware.
+        self.foreign[self.foreign.index(old)] = fw
+        for i in fw.receive_ids():
+            self._foreign_ids[i] = fw
+        if self._canopen is not None and old in self._canopen.drives:
+            self._canopen.drives[self._canopen.drives.index(old)] = fw
+        fw.sense(self.plant.all_joint_sensors()[key])
 
     def send_raw(self, msg: can.Message) -> bool:
         """A frame onto the bus as it is (the fault injector's floods); False if the send failed."""
@@ -256,11 +262,12 @@ class Emulator:
         self.base.gripper_closed = bool(self.plant.gripper_closed)
         self.base.knob_turned = bool(self.plant.knob_turned)
         if (self.base.gripper_closed, self.base.knob_turned) != before:
-            self._send(self.base.status_frame())
+            self._send(self.base.status_frame(), self.base)
 
     # Frames ----------------------------------------------------------------------
-    def _send(self, msg: can.Message) -> None:
-        if self._drop_out is not None and self._drop_out(msg):
+    def _send(self, msg: can.Message, module: Any = None) -> None:
+        """A frame onto the bus; `module`: the firmware that sends it (for the fault injector's silences)."""
+        if self._drop_out is not None and self._drop_out(msg, module):
             return
         try:
             self.bus.send(msg)
@@ -277,14 +284,8 @@ class Emulator:
             return
         if self._foreign_ids:
             fw = self._foreign_ids.get(msg.arbitration_id)
-            if fw is not None and not msg.is_extended_id:
-                if self._drop_in is not None and self._drop_in(fw.node):
-                    return
-                replies = fw.receive_frame(msg, self.plant.time)
-                if replies is not None:      # None: not the protocol's after all (the ESTOP on 0x000)
-                    for reply in replies:
-                        self._send(reply)
-                    return
+            if fw is not None and not msg.is_extended_id and self._foreign_frame(fw, msg):
+                return
         if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._listen:
             self.stats.frames_in -= 1
             return
@@ -303,20 +304,48 @@ class Emulator:
         now = self.plant.time
         if d.role != "broadcast":
             # A node's own frame (the cycle's COMMANDs): to that node alone.
-            if self._drop_in is not None and self._drop_in(d.node):
-                return
             fw = self._by_node.get(d.node)
             if fw is not None:
+                if self._drop_in is not None and self._drop_in(fw):
+                    return
                 for reply in fw.receive(d, now):
-                    self._send(reply)
+                    self._send(reply, fw)
             return
         if self._drop_in is not None and self._drop_in(None):
             return
         for fw in self._by_node.values():
-            if self._drop_in is not None and self.faults.deaf(fw.node):
+            if self._drop_in is not None and self.faults.deaf(fw):
                 continue
             for reply in fw.receive(d, now):
-                self._send(reply)
+                self._send(reply, fw)
+
+    def _foreign_frame(self, fw: Any, msg: can.Message) -> bool:
+        """A frame on one of another protocol's identifiers, to its module (or to every CiA 402 drive: NMT,
+        SYNC); False if it is not theirs after all (the ESTOP on 0x000), for the codec."""
+        now = self.plant.time
+        drop = self._drop_in
+        if fw is not self._canopen:
+            if drop is not None and drop(fw):
+                return True
+            replies = fw.receive_frame(msg, now)
+            if replies is None:
+                return False
+            for reply in replies:
+                self._send(reply, fw)
+            return True
+        if not fw.theirs(msg):
+            return False
+        # The CANopen SYNC clocks the drives' cycle as the project's SYNC does its modules': a drive that
+        # hears no commands (commands_lost, off in a reboot) still hears it; the bus down loses it too.
+        sync = msg.arbitration_id == cp.SYNC_ID
+        if drop is not None and drop(None):
+            return True
+        for d in fw.drives:
+            if drop is not None and not sync and self.faults.deaf(d):
+                continue
+            for reply in d.receive_frame(msg, now):
+                self._send(reply, d)
+        return True
 
     def _on_sync(self, sync: Sync) -> None:
         self.stats.syncs += 1
@@ -337,24 +366,25 @@ class Emulator:
         odometry = self.plant.base_odometry()
         if self._odometry_hook is not None:
             odometry = self._odometry_hook(odometry)
-        for f in self.base.on_sync(counter, now, odometry, speeds):
-            self._send(f)
+        base = self.base
+        for f in base.on_sync(counter, now, odometry, speeds):
+            self._send(f, base)
         sensors_all = self.plant.all_joint_sensors()
         if self._sensor_hook is not None:
             sensors_all = self._sensor_hook(sensors_all)
         for fw, sensors in zip(self.joints, sensors_all):
             for f in fw.on_sync(counter, now, sensors):
-                self._send(f)
+                self._send(f, fw)
         self._heartbeats()
 
     def _heartbeats(self) -> None:
         now = self.now
         for fw in self._by_node.values():
             for f in fw.poll(now):
-                self._send(f)
+                self._send(f, fw)
         for fw in self.foreign:     # their cyclic messages on their own clocks (an ODrive's), if any
             for f in fw.poll(now):
-                self._send(f)
+                self._send(f, fw)
 
     # Running -----------------------------------------------------------------------
     def run_idle(self, duration: float, period: float = 0.002) -> EmulatorStats:
@@ -415,7 +445,7 @@ class Emulator:
                     now = self.plant.time
                     for fw in self.foreign:
                         for f in fw.poll(now):
-                            self._send(f)
+                            self._send(f, fw)
                 if self.stats.steps % 50 == 0:
                     if self.faults is not None:
                         self.faults.on_sync()     # faults end on time even while no SYNC gets through

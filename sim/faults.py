@@ -7,6 +7,13 @@ API's `POST /sim/faults`); the `FaultInjector` acts inside the emulator
 its modules report and on the brakes it applies, so the host sees only what a
 real misbehaving robot would show it on the bus.
 
+Targets: J1..J5 are the robot description's joints in order, whatever protocol each module speaks
+(the project's own, MIT, ODrive CAN Simple, CiA 402); the emulator tells the hooks which module a
+frame is for or from (the firmware object it routed the frame to, or whose reply it sends), never
+an identifier's layout.  What each kind means per protocol, and what a module cannot suffer (a
+heartbeat silence of an MIT module, which has none; a failed brake where there is no brake): refused
+when the fault is added, docs/faults.md.
+
 Cost: the emulator holds one hook per hot path (frames in, frames out,
 feedback sensors, odometry, brakes per substep), each None while no fault of
 that sort is active; the injector itself runs once per SYNC, and only once a
@@ -30,10 +37,15 @@ from typing import TYPE_CHECKING, Any, Literal
 import can
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from firmware_interface.cia402_firmware import Cia402Firmware
 from firmware_interface.frames import make_message
-from firmware_interface.protocol import NODE_SHIFT, arbitration_id
+from firmware_interface.mit_firmware import MitFirmware
+from firmware_interface.module_firmware import JointFirmware
+from firmware_interface.odrive_firmware import OdriveFirmware
+from firmware_interface.protocol import arbitration_id
 
 if TYPE_CHECKING:
+    from mrr_hil.robot.robot_description import RobotDescription
     from sim.emulator import Emulator
 
 JOINT_TARGETS = ("J1", "J2", "J3", "J4", "J5")
@@ -92,6 +104,39 @@ _ALL_PARAMS = ("frames", "counts", "bias_nm", "slip", "per_cycle")
 
 class FaultError(ValueError):
     """A fault that cannot be inserted; the message says which field and why."""
+
+
+# Which frames each protocol's module has for `silent` to stop (its firmware class says), by protocol.
+_FRAME_KINDS = {"mrr": JointFirmware.frame_kinds, "mit": MitFirmware.frame_kinds,
+                "odrive": OdriveFirmware.frame_kinds, "cia402": Cia402Firmware.frame_kinds}
+BASE = "base"       # the base's key; a joint's is its index in the robot description
+
+
+def target_key(target: str) -> int | str:
+    """A fault target's key in the injector: a joint's index (J1: 0), or the target itself (base, bus)."""
+    return JOINT_TARGETS.index(target) if target in JOINT_TARGETS else target
+
+
+def check_fits(spec: FaultSpec, robot: "RobotDescription", where: str = "fault") -> None:
+    """FaultError if `spec` aims at a joint `robot` has not, or at a module that cannot suffer it."""
+    if spec.target not in JOINT_TARGETS:
+        return
+    i, n = target_key(spec.target), len(robot.joints)
+
+    def misfit(loc: str, msg: str) -> FaultError:
+        return FaultError(f"{where}: invalid fault:\n  {loc}: {msg}")
+
+    if i >= n:
+        raise misfit("target", f"this robot has {n} joints (J1..J{n}) (got {spec.target!r})")
+    module = robot.joints[i].module
+    proto = module.protocol
+    kinds = _FRAME_KINDS[proto]
+    if spec.kind is FaultKind.SILENT and spec.frames not in (None, "all") and spec.frames not in kinds:
+        raise misfit("frames", f"{spec.target}'s module ({proto}) sends no {spec.frames} frames: silent can stop "
+                               f"{' or '.join(['all', *sorted(kinds)])} of its frames (got {spec.frames!r})")
+    if spec.kind is FaultKind.BRAKE_FAILS and getattr(module, "brake", "mrr") == "none":
+        raise misfit("target", f"{spec.target}'s module ({proto}) has no brake: brake_fails cannot hit it "
+                               f"(got {spec.target!r})")
 
 
 class FaultSpec(BaseModel):
@@ -193,14 +238,13 @@ class FaultInjector:
         self.emu = emulator
         codec = emulator.codec
         p = codec.protocol
-        self._joint_index = {node: i for i, node in enumerate(codec.joint_nodes)}
-        self._node_of_target = {name: node for name, node in zip(JOINT_TARGETS, codec.joint_nodes)}
-        self._node_of_target["base"] = codec.base_node
-        self._feedback_cmds = {"joint": {p.joint["FEEDBACK"].cmd},
-                               "base": {p.base["ODOMETRY"].cmd, p.base["SPEEDS"].cmd}}
-        self._heartbeat_cmds = {"joint": {p.joint["HEARTBEAT"].cmd}, "base": {p.base["HEARTBEAT"].cmd}}
-        self._feedback_id = arbitration_id(codec.joint_nodes[0], p.joint["FEEDBACK"].cmd)
-        self._feedback_len = p.joint["FEEDBACK"].length
+        # The flood's frames on the project's protocol: J1's node if it has one, else the base's.
+        if codec.joint_nodes:
+            self._flood_node, layout = codec.joint_nodes[0], p.joint["FEEDBACK"]
+        else:
+            self._flood_node, layout = codec.base_node, p.base["ODOMETRY"]
+        self._feedback_id = arbitration_id(self._flood_node, layout.cmd)
+        self._feedback_len = layout.length
         self._lock = threading.Lock()
         self._inbox: list[tuple[str, Any]] = []
         self._faults: dict[str, _Active] = {}
@@ -208,12 +252,14 @@ class FaultInjector:
         self._phase: str | None = None
         self._phase_seen: str | None = None
         self._period = 0.002
-        # Per-hook state, rebuilt when the active set changes.
-        self._silent_out: dict[int, frozenset[int] | None] = {}   # node -> cmds dropped (None: all)
-        self._deaf: set[int] = set()                                # nodes that receive nothing
+        # Per-hook state, rebuilt when the active set changes.  Modules are the emulator's firmware
+        # objects (rebuilt after a reboot, which replaces one), their keys a joint's index or BASE.
+        self._silent_out: dict[Any, frozenset[str] | None] = {}    # module -> frame kinds dropped (None: all)
+        self._deaf: set[Any] = set()                                # modules that receive nothing
+        self._key_of: dict[Any, int | str] = {}                     # module -> its key, for the counters
         self._bus_down = False
-        self._encoder: dict[int, float] = {}                        # joint index -> rad added
-        self._bias: dict[int, float] = {}                           # joint index -> N m added
+        self._encoder: dict[int, float] = {}                        # mrr joint index -> rad added
+        self._bias: dict[int, float] = {}                           # mrr joint index -> N m added
         self._brake_fail: dict[int, bool] = {}                      # joint index -> brake actually engaged
         self._slip = 0.0
         self._odo_extra = [0.0, 0.0, 0.0]
@@ -224,8 +270,10 @@ class FaultInjector:
 
     # Thread-safe API (the host's thread, the API's, the robot process' pipe) -------------------
     def add(self, spec: FaultSpec | dict) -> str:
-        """Schedule a fault (applied at the next SYNC); returns its id."""
+        """Schedule a fault (applied at the next SYNC); returns its id.  FaultError if it is invalid or
+        its target's module cannot suffer it."""
         spec = parse_fault(spec)
+        check_fits(spec, self.emu.robot)
         with self._lock:
             self._count += 1
             fid = f"f{self._count}"
@@ -305,23 +353,31 @@ class FaultInjector:
         elif s.seconds is not None:
             f.until_s = now + s.seconds
         if s.kind is FaultKind.BRAKE_FAILS:
-            i = self._joint_index[self._node_of_target[s.target]]
+            i = target_key(s.target)
             self._brake_fail[i] = bool(self.emu.plant.brake_engaged(i)) if hasattr(self.emu.plant, "brake_engaged") \
                 else True
         if s.kind is FaultKind.REBOOT:
             f.extra["rebooted"] = False
+            # Another protocol's module loses power at once: its boot state (no torque, its power-off brake
+            # on; an MIT module has no watchdog to stop it) until it boots afresh at the end.  The project's
+            # modules keep their model (driving until their watchdog trips), the fault table's latencies.
+            key = target_key(s.target)
+            if key != BASE and not isinstance(self.emu.joints[key], JointFirmware):
+                self.emu.reboot_module(key)
 
     def _end(self, f: _Active, now: float) -> None:
         f.state, f.ended_s = "ended", now
         if f.spec.kind is FaultKind.REBOOT:
             # Power back: the module boots as after a power glitch (state, counters, modes reset).
-            self.emu.reboot_node(self._node_of_target[f.spec.target])
+            self.emu.reboot_module(target_key(f.spec.target))
             f.extra["rebooted"] = True
 
     def _rebuild(self) -> None:
         """Recompute the hooks' tables from the active faults, and install or remove the hooks."""
-        silent: dict[int, frozenset[int] | None] = {}
-        deaf: set[int] = set()
+        emu = self.emu
+        silent: dict[Any, frozenset[str] | None] = {}
+        deaf: set[Any] = set()
+        key_of: dict[Any, int | str] = {}
         bus_down = False
         encoder: dict[int, float] = {}
         bias: dict[int, float] = {}
@@ -331,37 +387,41 @@ class FaultInjector:
             if f.state != "active":
                 continue
             s = f.spec
-            node = self._node_of_target.get(s.target)
+            key = target_key(s.target)
+            module = emu.base if key == BASE else emu.joints[key] if isinstance(key, int) else None
+            if module is not None:
+                key_of[module] = key
             if s.kind in (FaultKind.SILENT, FaultKind.REBOOT):
                 which = "all" if s.kind is FaultKind.REBOOT else (s.frames or "all")
-                kind = "base" if s.target == "base" else "joint"
-                cmds = None if which == "all" else frozenset(
-                    (self._feedback_cmds if which == "feedback" else self._heartbeat_cmds)[kind])
-                prev = silent.get(node, frozenset())
-                silent[node] = None if cmds is None or prev is None else prev | cmds
+                prev = silent.get(module, frozenset())
+                silent[module] = None if which == "all" or prev is None else prev | {which}
                 if s.kind is FaultKind.REBOOT:
-                    deaf.add(node)
+                    deaf.add(module)
             elif s.kind is FaultKind.COMMANDS_LOST:
-                deaf.add(node)
+                deaf.add(module)
             elif s.kind is FaultKind.BUS_DOWN:
                 bus_down = True
             elif s.kind is FaultKind.ENCODER_GLITCH:
-                i = self._joint_index[node]
-                res = 2 * math.pi / self.emu.robot.joints[i].encoder_counts
-                encoder[i] = encoder.get(i, 0.0) + s.counts * res
+                # `counts` of the joint's encoder (the robot description's resolution), whatever unit its
+                # module reports in (increments, motor turns, a 16-bit range): the module converts.
+                res = 2 * math.pi / emu.robot.joints[key].encoder_counts
+                encoder[key] = encoder.get(key, 0.0) + s.counts * res
             elif s.kind is FaultKind.TORQUE_BIAS:
-                i = self._joint_index[node]
-                bias[i] = bias.get(i, 0.0) + s.bias_nm
+                bias[key] = bias.get(key, 0.0) + s.bias_nm
             elif s.kind is FaultKind.BRAKE_FAILS:
-                brake_fail.add(self._joint_index[node])
+                brake_fail.add(key)
             elif s.kind is FaultKind.WHEEL_SLIP:
                 slip += s.slip
-        self._silent_out, self._deaf, self._bus_down = silent, deaf, bus_down
+        # The project's modules report the sensors the emulator hands them at a SYNC (the sensor hook);
+        # another protocol's where it reports them (an MIT reply, an ODrive's cyclic messages, a TPDO).
+        for i, fw in enumerate(emu.joints):
+            if not isinstance(fw, JointFirmware):
+                fw.report_offset = (encoder.pop(i, 0.0), bias.pop(i, 0.0)) if i in encoder or i in bias else None
+        self._silent_out, self._deaf, self._key_of, self._bus_down = silent, deaf, key_of, bus_down
         self._encoder, self._bias, self._slip = encoder, bias, slip
         self._brake_fail = {i: self._brake_fail.get(i, True) for i in brake_fail}
         if slip and not self._odo_hooked:
             self._odo_hooked = True      # once slipped, the odometry's drift stays: it has no absolute reference
-        emu = self.emu
         emu._drop_in = self._drop_in if (deaf or bus_down) else None
         emu._drop_out = self._drop_out if (silent or bus_down) else None
         emu._sensor_hook = self._sensors if (encoder or bias) else None
@@ -369,41 +429,42 @@ class FaultInjector:
         emu._odometry_hook = self._odometry if self._odo_hooked else None
 
     # Hooks (installed only while needed) -----------------------------------------------------
-    def _find(self, node: int | None, kinds: tuple[FaultKind, ...]) -> _Active | None:
+    def _find(self, module: Any, kinds: tuple[FaultKind, ...]) -> _Active | None:
+        key = None if module is None else self._key_of.get(module)
         for f in self._faults.values():
-            if f.state == "active" and f.spec.kind in kinds and (
-                    node is None or self._node_of_target.get(f.spec.target) == node):
+            if f.state == "active" and f.spec.kind in kinds and (key is None or target_key(f.spec.target) == key):
                 return f
         return None
 
-    def _drop_in(self, node: int | None) -> bool:
-        """A decoded frame (not the SYNC, which is the simulation's clock) for `node` (None: broadcast)."""
+    def _drop_in(self, module: Any) -> bool:
+        """A frame (not the SYNC, which is the simulation's clock) for `module`, the firmware the emulator
+        routes it to (None: a broadcast)."""
         if self._bus_down:
             self._find(None, (FaultKind.BUS_DOWN,)).dropped_in += 1
             return True
-        if node is None:
-            return False        # a broadcast still reaches the others; deaf nodes are skipped by the emulator
-        if node in self._deaf:
-            f = self._find(node, (FaultKind.COMMANDS_LOST, FaultKind.REBOOT))
+        if module is None:
+            return False        # a broadcast still reaches the others; deaf modules are skipped by the emulator
+        if module in self._deaf:
+            f = self._find(module, (FaultKind.COMMANDS_LOST, FaultKind.REBOOT))
             if f is not None:
                 f.dropped_in += 1
             return True
         return False
 
-    def deaf(self, node: int) -> bool:
-        return self._bus_down or node in self._deaf
+    def deaf(self, module: Any) -> bool:
+        return self._bus_down or module in self._deaf
 
-    def _drop_out(self, msg: can.Message) -> bool:
+    def _drop_out(self, msg: can.Message, module: Any) -> bool:
+        """A frame `module` sends (None: not a module's, the injector's own floods)."""
         if self._bus_down:
             self._find(None, (FaultKind.BUS_DOWN,)).dropped_out += 1
             return True
-        node = msg.arbitration_id >> NODE_SHIFT
-        if node not in self._silent_out:
+        if module not in self._silent_out:
             return False
-        cmds = self._silent_out[node]
-        if cmds is not None and (msg.arbitration_id & ((1 << NODE_SHIFT) - 1)) not in cmds:
+        kinds = self._silent_out[module]
+        if kinds is not None and module.frame_kind(msg) not in kinds:
             return False
-        f = self._find(node, (FaultKind.SILENT, FaultKind.REBOOT))
+        f = self._find(module, (FaultKind.SILENT, FaultKind.REBOOT))
         if f is not None:
             f.dropped_out += 1
         return True
@@ -438,7 +499,7 @@ class FaultInjector:
         if i % 3 == 0:      # an id of the DBC's, with the wrong length: malformed
             return make_message(self._feedback_id, bytes(max(1, self._feedback_len - 3)))
         if i % 3 == 1:      # a command id the DBC does not define, on a node of ours: unknown
-            return make_message(arbitration_id(self._node_of_target["J1"], UNKNOWN_CMD), bytes(8))
+            return make_message(arbitration_id(self._flood_node, UNKNOWN_CMD), bytes(8))
         return make_message(arbitration_id(FOREIGN_NODE, 1), bytes(8))     # a stranger's frame
 
     def _emit(self, msg: can.Message) -> int:

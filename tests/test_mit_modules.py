@@ -162,7 +162,7 @@ def test_the_host_catches_a_silent_mit_module_within_the_staleness_limit(virtual
         h.hold_all()
         h.cycles(20)
         # J3 goes silent (unplugged): it neither hears nor answers; its firmware would hold forever.
-        h.emulator._drop_in = lambda node: node == 0x23
+        h.emulator._drop_in = lambda module: module is h.emulator.joints[2]
         limit = h.loop.cfg.loop.stale_feedback_cycles
         for k in range(1, limit + 3):
             h.cycles(1)

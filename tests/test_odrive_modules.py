@@ -125,7 +125,7 @@ def test_an_axis_that_disarms_shows_as_a_fault_with_odrives_reason(virtual_chann
         h.hold_all()
         h.cycles(10)
         # J2's axis hears nothing more (its CAN wire cut): its watchdog disarms it; its cyclic messages go on.
-        h.emulator._drop_in = lambda node: node == 2
+        h.emulator._drop_in = lambda module: module is h.emulator.joints[1]
         for _ in range(60):
             h.cycles(1)
             if h.loop.snapshot().safe_stopped:

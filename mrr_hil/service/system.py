@@ -207,9 +207,10 @@ class System:
     def add_fault(self, spec: Any) -> dict[str, Any]:
         """Schedule a fault in the emulated robot; its listing entry.  NoSimulator with a real robot,
         sim.faults.FaultError if the spec is invalid."""
-        from sim.faults import parse_fault
+        from sim.faults import check_fits, parse_fault
         self._no_simulator()
         spec = parse_fault(spec)
+        check_fits(spec, self.robot)        # here too: the robot's own process would answer with a RuntimeError
         if spec.at_phase is not None:
             self._forward_phase = True
         if self.emulator is not None:
