@@ -38,11 +38,19 @@ def _until_safe_stop(h: Harness, max_cycles: int) -> int:
     raise AssertionError(f"no safe stop in {max_cycles} cycles")
 
 
-@pytest.fixture
-def mixed(virtual_channel):
-    h = _held("robot-mixed.toml", virtual_channel)
-    yield h
-    h.close()
+def _arm(robot_file: str):
+    """A fixture: the arm of `robot_file`, held (closed after the test)."""
+    @pytest.fixture
+    def arm(virtual_channel):
+        h = _held(robot_file, virtual_channel)
+        yield h
+        h.close()
+    return arm
+
+
+mixed = _arm("robot-mixed.toml")
+odrive = _arm("robot-odrive.toml")
+cia402 = _arm("robot-cia402.toml")
 
 
 def test_silent_mit_joint_on_a_mixed_arm_silences_that_module_alone(mixed):
@@ -101,61 +109,45 @@ def test_brake_fails_is_refused_for_a_module_without_a_brake(tmp_path):
     check_fits(parse_fault({"kind": "brake_fails", "target": "J3"}), r)
 
 
-def test_an_encoder_glitch_on_an_odrive_trips_the_hosts_plausibility_check(virtual_channel):
-    h = _held("robot-odrive.toml", virtual_channel)
-    try:
-        # 20000 counts of J4's 19-bit encoder (0.24 rad), in the axis' motor turns, for 30 ms: the axis
-        # reports on its own 10 ms clock, so a one-cycle glitch could fall between two reports.
-        h.system.add_fault({"kind": "encoder_glitch", "target": "J4", "counts": 20000, "seconds": 0.03})
-        _until_safe_stop(h, 10)
-        assert "J4 encoder implausible" in h.loop.snapshot().safe_stop_reason
-        assert h.emulator.joints[3].report_offset is not None
-        h.cycles(20)
-        assert h.emulator.joints[3].report_offset is None             # ended: the axis reports the truth
-    finally:
-        h.close()
+def test_an_encoder_glitch_on_an_odrive_trips_the_hosts_plausibility_check(odrive):
+    h = odrive
+    # 20000 counts of J4's 19-bit encoder (0.24 rad), in the axis' motor turns, for 30 ms: the axis
+    # reports on its own 10 ms clock, so a one-cycle glitch could fall between two reports.
+    h.system.add_fault({"kind": "encoder_glitch", "target": "J4", "counts": 20000, "seconds": 0.03})
+    _until_safe_stop(h, 10)
+    assert "J4 encoder implausible" in h.loop.snapshot().safe_stop_reason
+    assert h.emulator.joints[3].report_offset is not None
+    h.cycles(20)
+    assert h.emulator.joints[3].report_offset is None             # ended: the axis reports the truth
 
 
-def test_an_odrive_heartbeat_silence_is_its_heartbeat_alone(virtual_channel):
-    h = _held("robot-odrive.toml", virtual_channel)
-    try:
-        h.system.add_fault({"kind": "silent", "target": "J3", "frames": "heartbeat"})
-        k = _until_safe_stop(h, 300)
-        assert "J3 heartbeat lost" in h.loop.snapshot().safe_stop_reason
-        assert k > 200                                 # the encoder estimates went on: no staleness first
-    finally:
-        h.close()
+def test_an_odrive_heartbeat_silence_is_its_heartbeat_alone(odrive):
+    h = odrive
+    h.system.add_fault({"kind": "silent", "target": "J3", "frames": "heartbeat"})
+    k = _until_safe_stop(h, 300)
+    assert "J3 heartbeat lost" in h.loop.snapshot().safe_stop_reason
+    assert k > 200                                 # the encoder estimates went on: no staleness first
 
 
-def test_a_rebooted_odrive_comes_back_idle(virtual_channel):
-    h = _held("robot-odrive.toml", virtual_channel)
-    try:
-        emu = h.emulator
-        old = emu.joints[1]
-        assert old.state is AxisState.CLOSED_LOOP_CONTROL
-        h.system.add_fault({"kind": "reboot", "target": "J2", "cycles": 20})
-        h.cycles(2)
-        off = emu.joints[1]
-        assert off is not old and off.state is AxisState.IDLE          # no power: no torque, brake on
-        _until_safe_stop(h, 20)
-        assert "J2" in h.loop.snapshot().safe_stop_reason
-        h.cycles(25)
-        fw = emu.joints[1]
-        assert h.system.list_faults()[0]["rebooted"] and fw is not off
-        assert fw.state is AxisState.IDLE and fw.error is AxisError.NONE
-        # Its identifiers are routed to the new axis.
-        assert emu._foreign_ids[(2 << 5) | 0x07] is fw
-        emu.handle(make_message((2 << 5) | 0x07, struct.pack("<I", AxisState.CLOSED_LOOP_CONTROL)))
-        assert fw.frames_in == 1 and fw.state is AxisState.CLOSED_LOOP_CONTROL
-    finally:
-        h.close()
-
-
-@pytest.fixture
-def cia402(virtual_channel):
-    h = _held("robot-cia402.toml", virtual_channel)
-    yield h
-    h.close()
+def test_a_rebooted_odrive_comes_back_idle(odrive):
+    h = odrive
+    emu = h.emulator
+    old = emu.joints[1]
+    assert old.state is AxisState.CLOSED_LOOP_CONTROL
+    h.system.add_fault({"kind": "reboot", "target": "J2", "cycles": 20})
+    h.cycles(2)
+    off = emu.joints[1]
+    assert off is not old and off.state is AxisState.IDLE          # no power: no torque, brake on
+    _until_safe_stop(h, 20)
+    assert "J2" in h.loop.snapshot().safe_stop_reason
+    h.cycles(25)
+    fw = emu.joints[1]
+    assert h.system.list_faults()[0]["rebooted"] and fw is not off
+    assert fw.state is AxisState.IDLE and fw.error is AxisError.NONE
+    # Its identifiers are routed to the new axis.
+    assert emu._foreign_ids[(2 << 5) | 0x07] is fw
+    emu.handle(make_message((2 << 5) | 0x07, struct.pack("<I", AxisState.CLOSED_LOOP_CONTROL)))
+    assert fw.frames_in == 1 and fw.state is AxisState.CLOSED_LOOP_CONTROL
 
 
 def test_commands_lost_on_a_drive_trips_its_rpdo_deadline_and_the_host_sees_its_fault(cia402):
