@@ -144,6 +144,7 @@ class RobotChannels:
         # every MIT module's on it), and the names of frames no one joint owns (CANopen's SYNC).
         self._readers: dict[int, list[tuple[int, FrameReader]]] = {}
         self._shared_names: dict[int, str] = {}
+        self._heads: dict[tuple[int, int, str], bytes] = {}      # /can/frames message starts, as _routes
         for i, r in readers:
             for aid in r.ids:
                 self._readers.setdefault(aid, []).append((i, r))
@@ -260,7 +261,10 @@ class RobotChannels:
                 self._mode_cmd[i] = r.mode_command
             if r.mode_ack is not None:
                 self._mode_ack[i] = r.mode_ack
-            return f'{{"id":{aid},"name":"{self.names[i]}.{r.kind}","dlc":'.encode()
+            head = self._heads.get((aid, i, r.kind))
+            if head is None:
+                head = self._heads[aid, i, r.kind] = f'{{"id":{aid},"name":"{self.names[i]}.{r.kind}","dlc":'.encode()
+            return head
         self.undecodable += 1       # a shared identifier's frame that none of its modules claims
         return f'{{"id":{aid},"name":"id{aid}","dlc":'.encode()
 
