@@ -58,7 +58,12 @@ def test_passive_against_all_active_at_20_mm_hinge_error():
            for s in ("passive", "all-active")}
     for s, o in out.items():
         assert o["success"], (s, o["message"])
-        assert o["true_door_angle_deg"] == pytest.approx(90.0, abs=2.0), s
+        # The pull's door angle comes from the hinge refitted to its own knob points (issue 12 item 5):
+        # the door stops within a degree of 90 true (89.5 and 89.7; the believed hinge alone: 91.4),
+        # the refit having moved the hinge back across the leaf (-11 mm of the 20; at 0 mm it moves +7).
+        assert o["true_door_angle_deg"] == pytest.approx(90.0, abs=1.0), s
+        refit = o["plan"]["hinge_refit"]
+        assert refit["active"] and refit["shift_x_m"] < -0.005 and refit["rms_m"] < 0.005, (s, refit)
     passive, active = (out[s]["grasp_force_n"]["radial_peak"] for s in ("passive", "all-active"))
     assert passive < 3.5
     assert active / passive >= 20.0

@@ -15,6 +15,7 @@ import numpy as np
 from mrr_hil.door.base_trajectory import BaseTrajectory, TrackingController
 from mrr_hil.robot.kinematics import ArmKinematics
 from mrr_hil.door.planning import OpeningGeometry, j5_position
+from mrr_hil.door.hinge_refit import HingeRefit
 from mrr_hil.robot.angles import wrap_angle
 
 
@@ -124,8 +125,12 @@ class Pull:
     def __init__(self, trajectory: BaseTrajectory, tracker: TrackingController, door: DoorTracker,
                  kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
                  every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
-                 tolerance: float = math.radians(0.5), settle_s: float = 0.3, stop_accel: float = 0.08):
+                 tolerance: float = math.radians(0.5), settle_s: float = 0.3, stop_accel: float = 0.08,
+                 refit: "HingeRefit | None" = None):
+        """refit: the door angle from a hinge refined to the pull's own knob points (hinge_refit.py)
+        once it has them, else from the believed hinge (`door`)."""
         self.trajectory, self.tracker, self.door, self.kin = trajectory, tracker, door, kin
+        self.refit = refit
         # The base slows as the door nears the target so that it arrives at rest: no more than
         # stop_accel (m/s^2) to stop in the knob's remaining travel. Stopped short, a swinging
         # leaf would be braked by the arm (base, arm and door locked together), pushing the knob.
@@ -146,7 +151,13 @@ class Pull:
             self.tracker.reset()
         tau = t - self._t0
         p, yaw = tool_pose(self.kin, loop.q, pose)
-        self.door_angle = self.door.angle(p)
+        refit = self.refit
+        if refit is not None:
+            if self._k == 0:
+                refit.start(p, self.door.angle(p))
+            elif self._k % self.every == 0:
+                refit.add(p)
+        self.door_angle = refit.angle(p) if refit is not None and refit.active else self.door.angle(p)
         if self.samples is not None and self._k % self.every == 0:
             self.samples.add(p, yaw, t)
         self._k += 1
@@ -170,8 +181,8 @@ class Pull:
             loop.command_base(0.0, 0.0)
             return self.door_angle
         if math.isfinite(self.target):
-            remaining = max(0.0, self.target - self.door_angle) * float(np.hypot(p[0] - self.door.hinge[0],
-                                                                                 p[1] - self.door.hinge[1]))
+            hinge = refit.center if refit is not None and refit.active else self.door.hinge
+            remaining = max(0.0, self.target - self.door_angle) * float(np.hypot(p[0] - hinge[0], p[1] - hinge[1]))
             cap = math.sqrt(2.0 * self.stop_accel * remaining)
             if abs(v) > cap:
                 v, w = math.copysign(cap, v), w * cap / abs(v)

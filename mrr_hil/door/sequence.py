@@ -40,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from firmware_interface.types import GripperAction
 from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
 from mrr_hil.door.estimation import DoorEstimate, fit_door
+from mrr_hil.door.hinge_refit import HingeRefit
 from mrr_hil.control.friction_identification import (FrictionIdentification, FrictionIdentificationError,
                                                      FrictionSweepConfig, identify_friction)
 from mrr_hil.control.holding import hold_where_they_are
@@ -482,17 +483,18 @@ class OpenDoor:
                           "q_plan": plan.q.tolist(), "hinge_t": hinge.tolist()}
         door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
 
-        def follower(traj, target_angle: float, overtime_s: float) -> Pull:
+        def follower(traj, target_angle: float, overtime_s: float, refit: HingeRefit | None = None) -> Pull:
             all_active = None
             if self.req.strategy == "all-active":
                 all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
             return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
-                        samples=self.samples, all_active=all_active, overtime_s=overtime_s)
+                        samples=self.samples, all_active=all_active, overtime_s=overtime_s, refit=refit)
 
         # The alignment never ends by the door angle: the door is meant to stay where it is. Both
         # end when the base is done (or a generous overtime: a simulator may run behind real time).
+        # The pull's door angle comes from the hinge refined to its own knob points (hinge_refit.py).
         align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S)
-        return align, follower(pull_traj, target, PULL_OVERTIME_S)
+        return align, follower(pull_traj, target, PULL_OVERTIME_S, HingeRefit(hinge, est.radius, self.door.sign))
 
     async def _all_active(self) -> None:
         if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
@@ -523,7 +525,11 @@ class OpenDoor:
             if not math.isnan(pull.door_angle):
                 self.door_angle = pull.door_angle
                 self._report((math.degrees(pull.door_angle) - start) / max(1e-6, target - start))
-        self.door_angle = await self._follow(fut, report, "pull the door open")
+        try:
+            self.door_angle = await self._follow(fut, report, "pull the door open")
+        finally:
+            if pull.refit is not None:
+                self.plan_info["hinge_refit"] = pull.refit.info()
 
     async def _hold(self) -> None:
         self._enter("hold")
