@@ -145,6 +145,9 @@ class RobotChannels:
         self._readers: dict[int, list[tuple[int, FrameReader]]] = {}
         self._shared_names: dict[int, str] = {}
         self._heads: dict[tuple[int, int, str], bytes] = {}      # /can/frames message starts, as _routes
+        self._reading_fields = (("position", self._q), ("velocity", self._qd), ("torque", self._tau),
+                                ("torque_command", self._tau_cmd), ("mode_command", self._mode_cmd),
+                                ("mode_ack", self._mode_ack))
         for i, r in readers:
             for aid in r.ids:
                 self._readers.setdefault(aid, []).append((i, r))
@@ -249,18 +252,10 @@ class RobotChannels:
                 return f'{{"id":{aid},"name":"{self.names[i]}.?","dlc":'.encode()
             if r is None:
                 continue            # another module's frame on a shared identifier
-            if r.position is not None:
-                self._q[i] = r.position
-            if r.velocity is not None:
-                self._qd[i] = r.velocity
-            if r.torque is not None:
-                self._tau[i] = r.torque
-            if r.torque_command is not None:
-                self._tau_cmd[i] = r.torque_command
-            if r.mode_command is not None:
-                self._mode_cmd[i] = r.mode_command
-            if r.mode_ack is not None:
-                self._mode_ack[i] = r.mode_ack
+            for field, signal in self._reading_fields:
+                v = getattr(r, field)
+                if v is not None:
+                    signal[i] = v
             head = self._heads.get((aid, i, r.kind))
             if head is None:
                 head = self._heads[aid, i, r.kind] = f'{{"id":{aid},"name":"{self.names[i]}.{r.kind}","dlc":'.encode()
