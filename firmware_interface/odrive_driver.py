@@ -125,6 +125,7 @@ class OdriveJoint(JointDriver):
         self._pending: Mode | None = None
         self._heartbeats = 0
         self._ack_after: int | None = None   # a heartbeat numbered above this one acknowledges
+        self._ask_again = False              # a second heartbeat since the request contradicts it: lost
         self._estop = False
         self._torque = 0.0                   # joint N m, the latest Torque_Estimate x gear
         self._last_torque = 0.0              # joint N m, the last torque commanded
@@ -153,6 +154,14 @@ class OdriveJoint(JointDriver):
             return []                        # disarmed: nothing to command; the cyclic messages keep coming
         p = self._pending
         if p is not None:
+            if self._ask_again:
+                # The request did not reach the axis (a frame lost: a receiver's queue full, a bus error
+                # the controller gave up on): asked again (Set_Axis_State is idempotent).
+                self._ask_again = False
+                self._ack_after = self._heartbeats
+                extra = self.counters.extra
+                extra["mode_requests_repeated"] = extra.get("mode_requests_repeated", 0) + 1
+                return self._request_frames(p)
             if p is Mode.POST_ACTIVE and self.feedback is not None:
                 # Arming to hold: where it is, until the acknowledgement brings the loop's hold torque.
                 return [op.set_input_pos(self.node, self._q_turns(self.feedback.position), 0.0, 0.0)]
@@ -185,6 +194,13 @@ class OdriveJoint(JointDriver):
         return [op.set_input_torque(n, self._last_torque / self.gear),
                 op.set_controller_mode(n, ControlMode.TORQUE_CONTROL)]
 
+    def _request_frames(self, mode: Mode) -> list[can.Message]:
+        """What asks an axis for `mode` that its heartbeat's state acknowledges: arming (its controller's
+        mode and input first) or disarming."""
+        if mode in ENABLED:
+            return self._controller_frames(mode) + [op.set_axis_state(self.node, AxisState.CLOSED_LOOP_CONTROL)]
+        return [op.set_axis_state(self.node, AxisState.IDLE)]
+
     def mode_frames(self, mode: Mode) -> list[can.Message]:
         now = self.owner.clock()
         if self._faulted():
@@ -196,23 +212,19 @@ class OdriveJoint(JointDriver):
             self._renew(now)
             return []
         armed = self.axis_state is AxisState.CLOSED_LOOP_CONTROL
-        if mode in ENABLED:
-            frames = self._controller_frames(mode)
-            if armed and self._pending is None and self._mode in ENABLED:
-                # A controller-mode change of an armed axis: effective on reception, not in any heartbeat.
-                self._mode = mode
-                self._ack(mode, mode, ModeResult.OK, now)
-                self._renew(now)
-                return frames
-            self._pending, self._ack_after = mode, self._heartbeats
-            return frames + [op.set_axis_state(self.node, AxisState.CLOSED_LOOP_CONTROL)]
-        if not armed and self._pending is None:
+        if mode in ENABLED and armed and self._pending is None and self._mode in ENABLED:
+            # A controller-mode change of an armed axis: effective on reception, not in any heartbeat.
+            self._mode = mode
+            self._ack(mode, mode, ModeResult.OK, now)
+            self._renew(now)
+            return self._controller_frames(mode)
+        if mode not in ENABLED and not armed and self._pending is None:
             self._mode = mode
             self._ack(mode, mode, ModeResult.OK, now)
             self._renew(now)
             return []
-        self._pending, self._ack_after = mode, self._heartbeats
-        return [op.set_axis_state(self.node, AxisState.IDLE)]
+        self._pending, self._ack_after, self._ask_again = mode, self._heartbeats, False
+        return self._request_frames(mode)
 
     def clear_fault_frames(self, mask: Fault) -> list[can.Message]:
         # ODrive's Clear_Errors clears every error at once (there is no mask); the axis stays IDLE.
@@ -284,6 +296,9 @@ class OdriveJoint(JointDriver):
                 self._mode = p
                 self._ack(p, p, ModeResult.OK, stamp)
                 self._hold_k = 0
+            elif self._heartbeats > self._ack_after + 1:
+                # (the first may have left the axis before the request reached it)
+                self._ask_again = True
         elif p is None and self._mode in ENABLED and not armed:
             self._mode = Mode.DISABLED       # it disarmed by itself: the loop sees the drop-out
         self._renew(stamp)

@@ -118,6 +118,33 @@ def test_odrive_arm_modes_are_acknowledged_by_heartbeats_and_the_axis_holds(virt
         h.close()
 
 
+def test_a_lost_request_is_asked_again_once_the_heartbeats_contradict_it(virtual_channel):
+    # (In real time a full receive queue loses frames: seen over the Unix-datagram bus on a loaded machine.)
+    h = Harness("robot-odrive.toml", virtual_channel)
+    try:
+        h.cycles(15)
+        axes, drivers = h.emulator.joints, h.system.owner.joints
+        fut = h.loop.switch_modes({j: HostMode.POST_ACTIVE for j in range(5)})
+        h.emulator._drop_in = lambda module: module is axes[1]       # J2 hears none of this cycle's frames
+        h.cycles(1)
+        h.emulator._drop_in = None
+        acked: dict[int, int] = {}
+        for k in range(1, 41):
+            h.cycles(1)
+            modes = h.loop.snapshot().modes
+            acked.update({j: k for j, m in enumerate(modes) if m is HostMode.POST_ACTIVE and j not in acked})
+            if fut.done():
+                break
+        assert fut.done(), acked
+        assert fut.result()[1] is HostMode.POST_ACTIVE
+        # The others at their first heartbeat (20 ms: 10 cycles); J2 asked again after its second said IDLE.
+        assert max(acked[j] for j in (0, 2, 3, 4)) <= 11 < acked[1]
+        assert [d.counters.extra.get("mode_requests_repeated", 0) for d in drivers] == [0, 1, 0, 0, 0]
+        assert axes[1].state is AxisState.CLOSED_LOOP_CONTROL and axes[1].control_mode is ControlMode.POSITION_CONTROL
+    finally:
+        h.close()
+
+
 def test_an_axis_that_disarms_shows_as_a_fault_with_odrives_reason(virtual_channel):
     h = Harness("robot-odrive.toml", virtual_channel)
     try:
