@@ -165,6 +165,10 @@ class JointModule(_Client):
         self.last_ack: ModeAck | None = None
         self._token = 0
         self._last_seq: int | None = None
+        # The SET_MODE not yet answered (neither its MODE_ACK nor a heartbeat in its mode), and the heartbeats
+        # heard since: a second one in another mode says the request was lost, and it is sent again.
+        self._asked: tuple[Mode, int] | None = None
+        self._heartbeats_since_ask = 0
 
     def _on(self, kind: str, p: Any) -> None:
         if kind == "FEEDBACK":
@@ -178,8 +182,12 @@ class JointModule(_Client):
             self.status = p
             self.heartbeat_time = p.stamp
             self._check_version(p.protocol_version)
+            if self._asked is not None:
+                self._on_heartbeat_while_asked(p.mode)
         elif kind == "MODE_ACK":
             self.last_ack = p
+            if self._asked is not None and p.token == self._asked[1]:
+                self._asked = None
             if self.status is not None:
                 # The ack is the module's word on its mode; don't wait for the next heartbeat. A new
                 # status, not a mutated one: the old one may already be in a loop snapshot.
@@ -207,8 +215,23 @@ class JointModule(_Client):
 
     def send_mode(self, mode: Mode) -> int:
         token = self.next_token()
+        self._asked, self._heartbeats_since_ask = (mode, token), 0
         self.owner.send(self.owner.codec.set_mode(self.node, mode, token))
         return token
+
+    def _on_heartbeat_while_asked(self, mode: Mode) -> None:
+        asked, token = self._asked
+        if mode == asked:
+            self._asked = None          # in it: its MODE_ACK was lost, or is on its way
+            return
+        self._heartbeats_since_ask += 1
+        if self._heartbeats_since_ask >= 2:
+            # (the first may have left the module before the request reached it.) Lost on the way (a
+            # receiver's queue full): the same request again; a module already in the mode only acks it.
+            self._heartbeats_since_ask = 0
+            extra = self.counters.extra
+            extra["mode_requests_repeated"] = extra.get("mode_requests_repeated", 0) + 1
+            self.owner.send(self.owner.codec.set_mode(self.node, asked, token))
 
     async def set_mode(self, mode: Mode, timeout: float = 0.5) -> ModeAck:
         """Ask for a mode and wait for the module's acknowledgment."""

@@ -84,6 +84,25 @@ def test_mode_change_is_acknowledged_with_the_real_mode(rig):
     assert rig.host.joints[0].mode is Mode.BRAKED
 
 
+def test_a_lost_set_mode_is_sent_again_after_two_heartbeats_in_the_old_mode(rig):
+    # (In real time a full receive queue loses frames: seen over the Unix-datagram bus on a loaded machine.)
+    j1, fw1 = rig.host.joints[0], rig.emu.joints[0]
+    rig.cycle(n=5)
+    rig.emu._drop_in = lambda module: module is fw1
+    token = j1.send_mode(Mode.BRAKED)
+    rig.pump()
+    rig.emu._drop_in = None
+    heartbeats = []
+    for _ in range(120):        # heartbeats every 100 ms: 50 cycles
+        rig.cycle()
+        heartbeats.append(j1.status)
+        if j1.last_ack is not None:
+            break
+    assert j1.last_ack.token == token and j1.last_ack.result is ModeResult.OK and j1.mode is Mode.BRAKED
+    assert len(set(map(id, heartbeats))) >= 2 and j1.counters.extra["mode_requests_repeated"] == 1
+    assert all("mode_requests_repeated" not in j.counters.extra for j in rig.host.joints[1:])
+
+
 def test_torque_command_moves_the_joint_only_in_its_mode(rig):
     rig.set_mode(1, Mode.ACTIVE)
     rig.cycle([rig.codec.command(2, JointCommand(Mode.ACTIVE, 1.0))], n=50)
