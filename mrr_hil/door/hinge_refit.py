@@ -41,7 +41,10 @@ class HingeRefit:
         self.min_arc, self.refit_every, self.iterations = min_arc, max(1, refit_every), max(1, iterations)
         self.active = False          # the fitted centre is in use (its points span min_arc)
         self.rms = math.nan          # m, the fit's residual
-        self._points: list[tuple[float, float]] = []
+        # The points in a growing array (x column, y column): the refit runs on the control loop's thread,
+        # and building an array from a list of 1,500 points each time cost it ~1 ms.
+        self._xy = np.empty((2, 1024))
+        self._n = 0
         self._start: np.ndarray | None = None
         self._start_angle = 0.0
 
@@ -49,15 +52,22 @@ class HingeRefit:
         """The pull's first knob point and its door angle (the believed hinge's)."""
         self._start = np.array(p[:2], float)
         self._start_angle = float(angle)
-        self._points = [(float(p[0]), float(p[1]))]
+        self._n = 0
+        self._append(p)
 
     def add(self, p: np.ndarray) -> None:
         """A knob point of the pull; every refit_every-th refits."""
         if self._start is None:
             raise RuntimeError("hinge refit: add() before start()")
-        self._points.append((float(p[0]), float(p[1])))
-        if len(self._points) % self.refit_every == 0:
+        self._append(p)
+        if self._n % self.refit_every == 0:
             self._refit()
+
+    def _append(self, p: np.ndarray) -> None:
+        if self._n == self._xy.shape[1]:
+            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)], axis=1)
+        self._xy[0, self._n], self._xy[1, self._n] = p[0], p[1]
+        self._n += 1
 
     def angle(self, p: np.ndarray) -> float:
         """The door angle of knob point p: the pull's first angle plus the bearing swept about the
@@ -66,27 +76,37 @@ class HingeRefit:
         return self._start_angle + self.sign * wrap_angle(
             math.atan2(p[1] - c[1], p[0] - c[0]) - math.atan2(s[1] - c[1], s[0] - c[0]))
 
-    def info(self) -> dict[str, float | bool]:
+    def info(self) -> dict[str, float | bool | None]:
         """For the task's result: where the refit put the hinge, relative to the believed one."""
         d = self.center - self.believed
         return {"active": self.active, "shift_x_m": float(d[0]), "shift_y_m": float(d[1]),
-                "rms_m": None if math.isnan(self.rms) else self.rms, "points": len(self._points)}
+                "rms_m": None if math.isnan(self.rms) else self.rms, "points": self._n}
 
     def _refit(self) -> None:
-        pts = np.array(self._points)
-        c = self.center.copy()
+        """Gauss-Newton on sum (|p - c| - r)^2 over c, its 2 x 2 normal equations written out (a few
+        vector operations on the points: ~0.1 ms for a whole pull's, on the loop's thread)."""
+        x, y = self._xy[0, :self._n], self._xy[1, :self._n]
+        cx, cy = float(self.center[0]), float(self.center[1])
         for _ in range(self.iterations):
-            d = pts - c
-            n = np.hypot(d[:, 0], d[:, 1])
-            if not np.all(n > 0):
+            dx, dy = x - cx, y - cy
+            n = np.sqrt(dx * dx + dy * dy)
+            if not n.all():
                 return
-            # residual |p - c| - r, its Jacobian in c is -(p - c) / |p - c|
-            step, *_ = np.linalg.lstsq(-d / n[:, None], -(n - self.radius), rcond=None)
-            c = c + step
-        d = pts - c
-        n = np.hypot(d[:, 0], d[:, 1])
-        bearings = np.arctan2(d[:, 1], d[:, 0])
-        if not np.all(np.isfinite(c)) or abs(wrap_angle(float(bearings[-1] - bearings[0]))) < self.min_arc:
+            ux, uy, e = dx / n, dy / n, n - self.radius
+            # J = -u per point: J^T J = sum u u^T, J^T e = -sum u e; the step solves J^T J s = -J^T e
+            a, b, d = float(ux @ ux), float(ux @ uy), float(uy @ uy)
+            gx, gy = float(ux @ e), float(uy @ e)
+            det = a * d - b * b
+            if not det > 1e-12 * (a + d) ** 2:
+                return                      # the points do not pin the centre down (yet)
+            cx += (d * gx - b * gy) / det
+            cy += (a * gy - b * gx) / det
+        if not (math.isfinite(cx) and math.isfinite(cy)):
             return
-        self.center, self.active = c, True
-        self.rms = float(np.sqrt(np.mean((n - self.radius) ** 2)))
+        first = math.atan2(y[0] - cy, x[0] - cx)
+        last = math.atan2(y[-1] - cy, x[-1] - cx)
+        if abs(wrap_angle(last - first)) < self.min_arc:
+            return
+        self.center, self.active = np.array([cx, cy]), True
+        dx, dy = x - cx, y - cy
+        self.rms = float(np.sqrt(np.mean((np.sqrt(dx * dx + dy * dy) - self.radius) ** 2)))
