@@ -27,6 +27,10 @@ The kernel's per-socket datagram queue is short (`net.unix.max_dgram_qlen`,
 10 by default), so the receive side keeps draining: a reader that falls more
 than that many frames behind loses the excess (`rx_overflows` on the sender's
 side counts them), which is how a slow SocketCAN reader loses frames too.
+A received frame's `timestamp` is when it was sent: the kernel stamps each
+datagram as it is queued (SO_TIMESTAMPNS), as SocketCAN stamps a frame on
+arrival, so a reader that wakes late still knows when each frame came (the
+emulated robot replays a stall in the order and at the times frames arrived).
 `send(msg, timeout)` waits up to `timeout` (default `send_timeout`, 1 ms) for
 a full peer before giving the frame up for that peer; a peer that timed out is
 not waited for again until it takes a frame (a stalled member cannot stall
@@ -64,6 +68,12 @@ CANFD_MTU = 72
 _HEADER = struct.Struct("=IBBBB")     # can_id, len, __pad/flags, __res0, len8_dlc/__res1
 _CLASSIC = struct.Struct("=IBBBB8s")  # the header and the data, which "8s" pads with zero bytes as ljust does
 _RCVBUF = 1 << 20
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)     # Linux's value; Python 3.11 does not name it
+_CMSG_SPACE = 64        # room for one cmsghdr and its struct timespec
+# A control message: cmsghdr (size_t cmsg_len, int cmsg_level, int cmsg_type), then struct timespec
+_CMSGHDR_LEN = struct.calcsize("=Qii")
+_TIMESPEC = struct.Struct("=qq")        # tv_sec, tv_nsec
+_TIMESTAMP_CMSG_LEN = _CMSGHDR_LEN + _TIMESPEC.size
 _VERDICTS_KEPT = 4096
 
 
@@ -138,6 +148,59 @@ def unpack_frame(buf: bytes, channel: str | None = None, timestamp: float | None
     return m
 
 
+class _IOVec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+
+class _MsgHdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
+                ("msg_iov", ctypes.POINTER(_IOVec)), ("msg_iovlen", ctypes.c_size_t),
+                ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                ("msg_flags", ctypes.c_int)]
+
+
+class _Receiver:
+    """One socket's recvmsg(2) through libc: the datagram and its kernel timestamp, the GIL kept.
+
+    The message header, its one iovec and the control buffer are built once; the kernel rewrites
+    msg_controllen on every call, so it is set again before each one."""
+
+    def __init__(self, io: "_NoGilIO", fileno: int):
+        self._recvmsg = io.recvmsg
+        self._fileno = fileno
+        self.data = ctypes.create_string_buffer(CANFD_MTU + 1)
+        self.control = ctypes.create_string_buffer(_CMSG_SPACE)
+        self._iov = _IOVec(ctypes.cast(self.data, ctypes.c_void_p), CANFD_MTU + 1)
+        self._hdr = _MsgHdr(None, 0, ctypes.pointer(self._iov), 1,
+                            ctypes.cast(self.control, ctypes.c_void_p), _CMSG_SPACE, 0)
+        self._hdr_ref = ctypes.byref(self._hdr)
+
+    def recv(self) -> tuple[bytes, float | None] | None:
+        """(datagram, send time on time.time()'s clock or None), None if nothing is queued."""
+        hdr = self._hdr
+        hdr.msg_controllen = _CMSG_SPACE
+        n = self._recvmsg(self._fileno, self._hdr_ref, _MSG_DONTWAIT)
+        if n < 0:
+            e = ctypes.get_errno()
+            if e in _WOULD_BLOCK:       # an empty queue is no exception: every drain ends in one
+                return None
+            raise OSError(e, os.strerror(e))
+        # SO_TIMESTAMPNS is the one option asking for control messages: one there is the timestamp.
+        if hdr.msg_controllen >= _TIMESTAMP_CMSG_LEN:
+            sec, nsec = _TIMESPEC.unpack_from(self.control, _CMSGHDR_LEN)
+            return self.data.raw[:n], sec + nsec * 1e-9
+        return self.data.raw[:n], None
+
+
+def _timestamp_of(ancillary: list) -> float | None:
+    """The SO_TIMESTAMPNS time in socket.recvmsg()'s ancillary data, if there is one."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec + nsec * 1e-9
+    return None
+
+
 class _NoGilIO:
     """Non-blocking send/recv through libc with the GIL kept (ctypes.PyDLL).
 
@@ -158,10 +221,10 @@ class _NoGilIO:
         libc = ctypes.PyDLL(None, use_errno=True)
         self.send = libc.send       # send(fd: int, data: bytes, sizes[len(data)], flags: int)
         self.send.restype = ctypes.c_ssize_t
-        self.recv = libc.recv       # recv(fd: int, buffer: ctypes array, sizes[its length], flags: int)
-        self.recv.restype = ctypes.c_ssize_t
-        # The size arguments of the lengths the bus passes: a frame, an FD frame, the receive buffer.
-        self.sizes = {n: ctypes.c_size_t(n) for n in (CAN_MTU, CANFD_MTU, CANFD_MTU + 1)}
+        self.recvmsg = libc.recvmsg     # recvmsg(fd: int, byref(struct msghdr), flags: int)
+        self.recvmsg.restype = ctypes.c_ssize_t
+        # The size arguments of the lengths the bus sends: a frame, an FD frame.
+        self.sizes = {n: ctypes.c_size_t(n) for n in (CAN_MTU, CANFD_MTU)}
 
 
 try:
@@ -244,8 +307,11 @@ class UnixDatagramBus(can.BusABC):
         _prune_root(self.directory.parent, keep=self.directory)
         self._sock.setblocking(False)
         self._fileno = self._sock.fileno()
-        self._rxbuf = ctypes.create_string_buffer(CANFD_MTU + 1)
-        self._rxsize = _IO.sizes[CANFD_MTU + 1] if _IO is not None else None
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:
+            pass        # no kernel timestamps here: a frame is stamped when it is read
+        self._receiver = _Receiver(_IO, self._fileno) if _IO is not None else None
         self._peers: dict[str, socket.socket] = {}     # name -> connected socket
         self._dir_mtime = -1
         self._next_scan = 0.0
@@ -408,28 +474,23 @@ class UnixDatagramBus(can.BusABC):
                 if not filtered or self._accepts(msg):
                     return msg, True
                 continue
-            buf = None      # stays None when nothing is queued
+            got = None      # stays None when nothing is queued
             try:
-                if _IO is not None:
-                    n = _IO.recv(self._fileno, self._rxbuf, self._rxsize, _MSG_DONTWAIT)
-                    if n >= 0:
-                        buf = self._rxbuf.raw[:n]
-                    else:
-                        e = ctypes.get_errno()
-                        if e not in _WOULD_BLOCK:   # an empty queue is no exception: every drain ends in one
-                            raise OSError(e, os.strerror(e))
+                if self._receiver is not None:
+                    got = self._receiver.recv()
                 else:
-                    buf = self._sock.recv(CANFD_MTU + 1)
+                    buf, ancillary, _flags, _addr = self._sock.recvmsg(CANFD_MTU + 1, _CMSG_SPACE)
+                    got = buf, _timestamp_of(ancillary)
             except BlockingIOError:
                 pass
             except OSError as exc:
                 raise CanOperationError(f"receive failed: {exc}", exc.errno) from exc
-            if buf is None:
+            if got is None:
                 if not self._wait_readable(deadline):
                     return None, True
                 continue
             try:
-                msg = unpack_frame(buf, self.channel)
+                msg = unpack_frame(got[0], self.channel, got[1])
             except ValueError:
                 self.bad_frames += 1
                 continue

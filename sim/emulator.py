@@ -429,32 +429,45 @@ class Emulator:
             return None
 
     def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
-        recv = self._recv
+        recv, plant = self._recv, self.plant
         while not self._stop.is_set():
-            # Answer everything that has arrived, then catch the plant up with the wall clock.
+            # Answer everything that has arrived, each frame at the plant time it arrived (its timestamp:
+            # the kernel's, on vcan and on the unixdgram bus), then catch the plant up with the wall clock.
+            # Without the first, frames queued while this process was not running (a stall of tens of ms
+            # on a loaded machine) were all answered with the state from before the stall, and the next
+            # answer jumped by the whole stall: the host rightly saw an implausible encoder.
             while (msg := recv(0.0)) is not None:
+                target = sim0 + (time.perf_counter() - wall0)
+                age = time.time() - msg.timestamp
+                if 0.0 < age < target - plant.time:
+                    while target - age - plant.time >= chunk:
+                        self._advance_chunk(chunk, target - plant.time)
                 self.handle(msg)
             target = sim0 + (time.perf_counter() - wall0)
-            behind = target - self.plant.time
+            behind = target - plant.time
             if behind >= chunk:
-                self.advance(chunk)
-                self.stats.max_lag_s = max(self.stats.max_lag_s, behind - chunk)
-                if self.foreign:
-                    # Their cyclic messages (an ODrive's encoder estimates) on their own clocks, every
-                    # chunk: not only after the host's SYNC, which is not their protocol.
-                    now = self.plant.time
-                    for fw in self.foreign:
-                        for f in fw.poll(now):
-                            self._send(f, fw)
-                if self.stats.steps % 50 == 0:
-                    if self.faults is not None:
-                        self.faults.on_sync()     # faults end on time even while no SYNC gets through
-                    self._heartbeats()
+                self._advance_chunk(chunk, behind)
             else:
                 # Sleep until the next chunk is due, waking for frames.
                 msg = recv(max(0.0, chunk - behind))
                 if msg is not None:
                     self.handle(msg)
+
+    def _advance_chunk(self, chunk: float, behind: float) -> None:
+        """One chunk of plant time in real time, `behind` s after the wall clock had it due."""
+        self.advance(chunk)
+        self.stats.max_lag_s = max(self.stats.max_lag_s, behind - chunk)
+        if self.foreign:
+            # Their cyclic messages (an ODrive's encoder estimates) on their own clocks, every
+            # chunk: not only after the host's SYNC, which is not their protocol.
+            now = self.plant.time
+            for fw in self.foreign:
+                for f in fw.poll(now):
+                    self._send(f, fw)
+        if self.stats.steps % 50 == 0:
+            if self.faults is not None:
+                self.faults.on_sync()     # faults end on time even while no SYNC gets through
+            self._heartbeats()
 
     def attach(self) -> bool:
         """Lockstep on a bus that can hand frames to a handler (firmware_interface.inprocess_bus):

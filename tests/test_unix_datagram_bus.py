@@ -162,6 +162,32 @@ def test_bad_datagrams_are_counted_and_skipped(channel):
         a.shutdown()
 
 
+@pytest.mark.parametrize("libc", [True, False], ids=["libc", "socket-module"])
+def test_a_frame_is_stamped_when_it_was_sent_not_when_it_was_read(channel, monkeypatch, libc):
+    """As SocketCAN stamps a frame on arrival: a reader that wakes 80 ms late still learns when each frame
+    came (the emulated robot replays a stall by these stamps), through libc or the socket module alike."""
+    if not libc:
+        monkeypatch.setattr("firmware_interface.unix_datagram_bus._IO", None)
+    a, b = _bus(channel, fd=True), _bus(channel, fd=True)
+    try:
+        _wait_members(a, 1)
+        sent = []
+        for i, fd in ((0x10, False), (0x11, True)):
+            sent.append(time.time())
+            a.send(_msg(i, bytes(12) if fd else b"\x05", is_fd=fd))
+            time.sleep(0.040)
+        time.sleep(0.040)
+        read_at = time.time()
+        got = [b.recv(1.0), b.recv(1.0)]
+        assert [m.arbitration_id for m in got] == [0x10, 0x11]
+        for m, t in zip(got, sent):
+            assert t - 0.001 <= m.timestamp <= t + 0.010, (m.timestamp - t, read_at - t)
+        assert got[1].timestamp - got[0].timestamp == pytest.approx(0.040, abs=0.010)
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_fd_frames_need_an_fd_bus_and_the_kernel_layout(channel):
     a = _bus(channel)
     try:
