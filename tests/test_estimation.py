@@ -195,3 +195,51 @@ def test_unchecked_fit_still_validates_input_but_not_usefulness():
     assert est.arc < np.radians(2.0)
     with pytest.raises(ValueError, match="NaN"):
         fit_door(np.full((5, 3), np.nan), check=False)
+
+
+def _compliant_grasp_arc(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The estimation's arc as the task samples it: a 16 deg swing whose speed ramps up over its first
+    20th of time and down over its last, then the base standing until it has settled; the tool's yaw
+    lags the leaf by the grasp's twist, which follows the door's speed with a delay (the passive
+    joints' load: ~4 mrad at cruise, given back while the door stops, as measured in the simulator).
+    Returns the samples, the yaw and the mask of the samples at cruise."""
+    moving, ramp, standing = 600, 30, 150
+    k = np.arange(moving)
+    speed = np.r_[np.minimum(1.0, np.minimum(k + 1, moving - k) / ramp), np.zeros(standing)]
+    turn = np.radians(16.0) * np.cumsum(speed) / np.sum(speed)
+    t = -np.pi / 2 - turn
+    xy = HINGE + R * np.column_stack([np.cos(t), np.sin(t)]) + rng.normal(0.0, 2e-4, (len(t), 2))
+    pts = np.column_stack([xy, np.full(len(t), H)])
+    twist = np.zeros(len(t))
+    for i in range(1, len(t)):       # first order, 8 samples
+        twist[i] = twist[i - 1] + (4e-3 * speed[i] - twist[i - 1]) / 8.0
+    yaw = t - t[0] + 0.3 + twist + rng.normal(0.0, 1e-4, len(t))
+    return pts, yaw, speed >= 1.0
+
+
+def test_the_fit_on_the_steady_samples_is_not_fooled_by_the_grasps_twist():
+    rng = np.random.default_rng(3)
+    fooled = fit_door(*_compliant_grasp_arc(rng)[:2])
+    pts, yaw, steady = _compliant_grasp_arc(np.random.default_rng(3))
+    est = fit_door(pts, yaw, fit_mask=steady)
+    assert fooled.radius < R - 2e-3             # the twist read as door rotation with no travel: short
+    assert abs(est.radius - R) < 2 * est.radius_std and abs(est.radius - R) < 5e-4
+    assert est.n_points == int(steady.sum())
+    # the door's angle, its arc and the closed bearing are still those of every sample
+    assert est.arc == pytest.approx(np.ptp(yaw - yaw[0]))
+    assert est.door_angle == pytest.approx(yaw[-1] - yaw[0])
+    everything = fit_door(pts, yaw)
+    assert est.closed_bearing == pytest.approx(
+        np.arctan2(pts[0, 1] - est.hinge_xy[1], pts[0, 0] - est.hinge_xy[0]))
+    assert everything.n_points == 750
+
+
+@pytest.mark.parametrize("mask, message", [
+    (np.ones(10, bool), "400 booleans"),
+    (np.ones(400, int), "400 booleans"),
+    (np.r_[np.ones(2, bool), np.zeros(398, bool)], "at least 3"),
+])
+def test_a_bad_fit_mask_is_refused(mask, message):
+    pts, yaw = arc(16.0, n=400)
+    with pytest.raises(ValueError, match=message):
+        fit_door(pts, yaw, fit_mask=mask)

@@ -289,7 +289,7 @@ def _side(xy: np.ndarray, centre: np.ndarray) -> str:
 
 
 def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
-             method: str | None = None, check: bool = True) -> DoorEstimate:
+             method: str | None = None, check: bool = True, fit_mask: np.ndarray | None = None) -> DoorEstimate:
     """Estimate the door from end-effector positions (and optionally tool yaw).
 
     points: (N, 3) grasp point positions in O (m), N >= 3.
@@ -300,6 +300,15 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
 
     check: refuse fits too poor to plan with (see below); False only to
         study the estimators themselves (benchmarks): the input checks stay.
+    fit_mask: optional (N,) booleans, the samples the circle is fitted to (at
+        least 3); the closed bearing, the door angle, the arc and the knob
+        height still come from all of them.  The task fits the samples taken
+        while the base backed at its cruise speed: while it speeds up or
+        slows down, the passive joints' friction load on the grasp changes,
+        and the grasp's compliance turns the gripper against the leaf by a few
+        mrad (4 mrad as the door starts, -3 as it stops, measured in the
+        simulator), which the pose fit reads as door rotation with no travel:
+        a radius up to 5 mm short, several sigma off.
 
     Raises ValueError on bad shapes, NaN/inf, fewer than 3 points, collinear
     points and, with check: an arc shorter than MIN_ARC, samples whose
@@ -314,15 +323,27 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
         raise ValueError(f"unknown method {method!r}; use one of {METHODS}")
     if method == "pose" and yaw_u is None:
         raise ValueError("method 'pose' needs the tool yaw")
-    xy = pts[:, :2]
+    fit = _validate_mask(fit_mask, pts.shape[0])
+    xy = pts[fit, :2]
     _check_not_collinear(xy)
     if method == "kasa":
         centre, radius, cov, res = _kasa_checked(xy, check)
     elif method == "geometric":
         centre, radius, cov, res = _geometric(xy)
     else:
-        centre, radius, cov, res = _pose(xy, yaw_u)
-    return _make_estimate(pts, yaw_u, method, centre, radius, cov, res, check)
+        centre, radius, cov, res = _pose(xy, yaw_u[fit])
+    return _make_estimate(pts, yaw_u, method, centre, radius, cov, res, xy, check)
+
+
+def _validate_mask(mask: np.ndarray | None, n: int) -> np.ndarray | slice:
+    if mask is None:
+        return slice(None)
+    m = np.asarray(mask)
+    if m.shape != (n,) or m.dtype != bool:
+        raise ValueError(f"fit_mask must be {n} booleans, got {m.dtype} of shape {m.shape}")
+    if int(m.sum()) < 3:
+        raise ValueError(f"fit_mask selects {int(m.sum())} of {n} samples: a circle needs at least 3")
+    return m
 
 
 def _check_curvature(xy: np.ndarray, circle_res: np.ndarray) -> None:
@@ -352,7 +373,8 @@ def _check_useful(xy: np.ndarray, method: str, res: np.ndarray, arc: float, radi
 
 
 def _make_estimate(pts: np.ndarray, yaw_u: np.ndarray | None, method: str, centre: np.ndarray,
-                   radius: float, cov: np.ndarray, res: np.ndarray, check: bool = True) -> DoorEstimate:
+                   radius: float, cov: np.ndarray, res: np.ndarray, xy_fit: np.ndarray,
+                   check: bool = True) -> DoorEstimate:
     xy = pts[:, :2]
     if method == "pose":
         # Rotation is measured directly; it is more accurate than bearings.
@@ -363,7 +385,7 @@ def _make_estimate(pts: np.ndarray, yaw_u: np.ndarray | None, method: str, centr
     arc = float(np.ptp(turn))
     radius_std = float(np.sqrt(max(cov[2, 2], 0.0)))
     if check:
-        _check_useful(xy, method, res, arc, radius, radius_std)
+        _check_useful(xy_fit, method, res, arc, radius, radius_std)
     z = pts[:, 2]
     bearing0 = float(np.arctan2(xy[0, 1] - centre[1], xy[0, 0] - centre[0]))
     return DoorEstimate(
@@ -380,7 +402,7 @@ def _make_estimate(pts: np.ndarray, yaw_u: np.ndarray | None, method: str, centr
         door_angle=float(turn[-1]),
         closed_bearing=bearing0,
         side=_side(xy, centre),
-        n_points=int(pts.shape[0]),
+        n_points=int(xy_fit.shape[0]),
     )
 
 

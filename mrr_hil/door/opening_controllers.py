@@ -41,17 +41,23 @@ class Samples:
     points: list = field(default_factory=list)
     yaws: list = field(default_factory=list)
     times: list = field(default_factory=list)
+    steady: list = field(default_factory=list)     # taken while the base moved at a constant command
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def add(self, p: np.ndarray, yaw: float, t: float) -> None:
+    def add(self, p: np.ndarray, yaw: float, t: float, steady: bool = True) -> None:
         with self.lock:
             self.points.append(p)
             self.yaws.append(yaw)
             self.times.append(t)
+            self.steady.append(steady)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         with self.lock:
             return np.array(self.points), np.unwrap(np.array(self.yaws))
+
+    def steady_mask(self) -> np.ndarray:
+        with self.lock:
+            return np.array(self.steady, bool)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -61,7 +67,8 @@ class DriveStraight:
     """Drive the base `distance` m along its heading (negative: backward), then stop.
 
     With `samples`, record the tool pose every `every` cycles meanwhile (the
-    estimation phase: the passive arm lets the door follow the base).
+    estimation phase: the passive arm lets the door follow the base), each
+    marked steady while the base's command is at the cruise speed.
     """
 
     def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
@@ -82,7 +89,8 @@ class DriveStraight:
         if self._start is None:
             self._start, self._t0 = pose, t
         if self.samples is not None and self._k % self.every == 0:
-            self.samples.add(*tool_pose(self.kin, loop.q, pose), t)
+            # the command in force since the last cycle: steady at the cruise speed, not ramping to or from it
+            self.samples.add(*tool_pose(self.kin, loop.q, pose), t, steady=abs(self._v) >= self.speed * (1 - 1e-9))
         self._k += 1
         heading = np.array([math.cos(self._start[2]), math.sin(self._start[2])])
         travelled = float(heading @ (pose[:2] - self._start[:2]))

@@ -66,6 +66,7 @@ HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by t
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
 ESTIMATION_SPEED = 0.05         # m/s
+ESTIMATION_METHOD = "geometric"  # see _estimate
 #: m/s^2 while the door follows: below what the hinge's own friction decelerates the knob at, so
 #: stopping never has the arm brake the swinging leaf (that pushes the knob along the arm's rod).
 ESTIMATION_ACCEL = 0.08
@@ -403,7 +404,10 @@ class OpenDoor:
         await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
         points, yaws = samples.arrays()
         try:
-            est = fit_door(points, yaws)
+            # The circle through the knob's positions where the base backed at its cruise speed. Not the
+            # pose fit, which takes the tool's yaw for the leaf's: the grasp twists with the passive
+            # joints' load (a few mrad, changing as the door starts and stops), its positions do not.
+            est = fit_door(points, yaws, method=ESTIMATION_METHOD, fit_mask=samples.steady_mask())
         except ValueError as exc:
             raise SequenceError("estimate", f"the door could not be estimated: {exc}") from exc
         if self.req.side != est.side:
