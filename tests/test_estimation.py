@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrr_hil.door.estimation import METHODS, cramer_rao_radius_std, fit_door
+from mrr_hil.door.estimation import METHODS, OdometryTrack, cramer_rao_radius_std, fit_door
 
 R = 0.80
 HINGE = np.array([0.95, 0.80])   # hinge in O: a left door, knob straight ahead
@@ -243,3 +243,56 @@ def test_a_bad_fit_mask_is_refused(mask, message):
     pts, yaw = arc(16.0, n=400)
     with pytest.raises(ValueError, match=message):
         fit_door(pts, yaw, fit_mask=mask)
+
+
+def _backing_arc(rng: np.random.Generator, spec: dict) -> tuple[np.ndarray, np.ndarray, "OdometryTrack"]:
+    """The task's estimation drive: the base backs 0.2 m in 4 s along -x while the knob swings 16 deg
+    on the door's circle, sampled with each odometry frame (every 10 periods of 2 ms); the points are
+    the (exact) arm vectors put on the odometry's pose, which drifts as `spec` says."""
+    period, every, n = 0.002, 10, 200
+    steps = n * every
+    travel = np.linspace(0.0, 0.2, steps)
+    v_noise = rng.normal(0.0, spec["speed_noise_std"], steps) * period       # held over each period
+    w_noise = rng.normal(0.0, spec["yaw_rate_noise_std"], steps) * period
+    scale = 1.0 + rng.normal(0.0, spec["speed_scale_std"])
+    x_odo = -(travel * scale + np.cumsum(v_noise))
+    yaw_odo = np.cumsum(w_noise)
+    k = np.arange(0, steps, every)
+    theta = -np.pi / 2 - np.radians(16.0) * travel[k] / 0.2
+    knob = HINGE + R * np.column_stack([np.cos(theta), np.sin(theta)])
+    arm = knob - np.column_stack([-travel[k], np.zeros(n)])          # from the true base (yaw 0)
+    c, s = np.cos(yaw_odo[k]), np.sin(yaw_odo[k])
+    xy = np.column_stack([x_odo[k] + c * arm[:, 0] - s * arm[:, 1], s * arm[:, 0] + c * arm[:, 1]])
+    poses = np.column_stack([x_odo[k], np.zeros(n), yaw_odo[k]])
+    track = OdometryTrack(poses, k * period, period, **spec)
+    return np.column_stack([xy, np.full(n, H)]), theta - theta[0], track
+
+
+ODOMETRY_SPEC = dict(speed_scale_std=0.01, yaw_rate_scale_std=0.02, speed_noise_std=0.002, yaw_rate_noise_std=0.004)
+
+
+def test_the_odometrys_errors_are_in_the_geometric_fits_sigma():
+    """The robot.toml odometry's errors bend the whole arc, leaving the residuals clean: the fit's own
+    sigma covers them in a minority of runs; with the odometry's accuracy propagated, as a sigma should."""
+    rng = np.random.default_rng(11)
+    own, with_odometry = [], []
+    for _ in range(300):
+        pts, yaw, track = _backing_arc(rng, ODOMETRY_SPEC)
+        a = fit_door(pts, yaw, method="geometric", check=False)
+        b = fit_door(pts, yaw, method="geometric", check=False, odometry=track)
+        assert a.radius == b.radius                   # the estimate is the same: only its sigma differs
+        own.append(abs(a.radius - R) / a.radius_std)
+        with_odometry.append(abs(b.radius - R) / b.radius_std)
+    own, with_odometry = np.array(own), np.array(with_odometry)
+    assert np.mean(own <= 2) < 0.6
+    assert 0.90 <= np.mean(with_odometry <= 2) and 0.98 <= np.mean(with_odometry <= 3)
+    assert np.mean(with_odometry <= 1) < 0.9       # and not by a sigma too wide to mean anything
+
+
+def test_an_exact_odometry_adds_nothing_and_a_mismatched_track_is_refused():
+    pts, yaw, track = _backing_arc(np.random.default_rng(2), {k: 0.0 for k in ODOMETRY_SPEC})
+    a = fit_door(pts, yaw, method="geometric", check=False)
+    b = fit_door(pts, yaw, method="geometric", check=False, odometry=track)
+    assert b.radius_std == pytest.approx(a.radius_std, rel=1e-9)
+    with pytest.raises(ValueError, match="poses"):
+        fit_door(pts, yaw, method="geometric", odometry=track.subset(slice(0, 10)))

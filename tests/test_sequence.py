@@ -24,6 +24,8 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
     assert out["final_door_angle_deg"] == pytest.approx(out["true_door_angle_deg"], abs=2.0)
     est, truth = out["estimate"], out["truth"]
     assert est["radius_m"] == pytest.approx(truth["radius_m"], abs=0.015)
+    # and knows its error: the default scenario's odometry (1 % speed scale error, noise) is in its sigma
+    assert abs(est["radius_m"] - truth["radius_m"]) <= 2 * est["radius_std_m"]
     assert est["base_x_m"] == pytest.approx(truth["base_x_m"], abs=0.015)
     assert est["base_y_m"] == pytest.approx(truth["base_y_m"], abs=0.015)
     assert est["knob_height_m"] == pytest.approx(truth["knob_height_m"], abs=0.01)

@@ -123,6 +123,63 @@ def _check_not_collinear(xy: np.ndarray) -> None:
 
 
 # ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OdometryTrack:
+    """The base's odometry pose at each sample, and what the host knows of the odometry's accuracy
+    (1 sigma; mrr_hil.robot.robot_description.OdometrySpec's terms): the knob points are the arm's
+    kinematics put on that pose, so the odometry's errors move them together, sample after sample."""
+
+    poses: np.ndarray            # (N, 3) x, y, yaw in O (m, rad)
+    times: np.ndarray            # (N,) s
+    period: float                # the control period the speed noise is held over (s)
+    speed_scale_std: float = 0.0
+    yaw_rate_scale_std: float = 0.0
+    speed_noise_std: float = 0.0
+    yaw_rate_noise_std: float = 0.0
+
+    def subset(self, mask: np.ndarray | slice) -> "OdometryTrack":
+        return OdometryTrack(self.poses[mask], self.times[mask], self.period, self.speed_scale_std,
+                             self.yaw_rate_scale_std, self.speed_noise_std, self.yaw_rate_noise_std)
+
+
+def _odometry_covariance(xy: np.ndarray, centre: np.ndarray, J: np.ndarray, track: OdometryTrack) -> np.ndarray:
+    """Covariance of (cx, cy, r) from the odometry's errors over the fitted samples (3 x 3).
+
+    Least squares' own covariance sees only what the residuals show.  A circle through a short arc
+    gets its radius from the arc's sagitta (7 mm over the task's 16 deg at 0.8 m), and the
+    odometry's errors bend the whole arc smoothly, leaving no residual: a 1 % speed scale error
+    stretched the default scenario's chord and lengthened its radius by 13 mm at a fitted sigma of
+    0.3 mm.  Each error moves sample i by a known direction times a random amount; with n_i the
+    radial unit vector there, the residuals move by delta r_i = n_i . delta p_i, and the fit by
+    -(J^T J)^-1 J^T delta r.  Errors relative to the first fitted sample (a common offset moves the
+    hinge with the points, not the radius):
+      speed noise: a random walk along the heading, variance speed_noise^2 period per second;
+      yaw-rate noise: a random walk of the heading, turning each point about the base;
+      speed scale: the displacement since the first sample, scaled;
+      yaw-rate scale: the heading change since it, scaled.
+    (The lateral drift of a base driven on a wrong heading is second order here and left out.)"""
+    d = xy - centre
+    n = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    b, psi, tau = track.poses[:, :2], track.poses[:, 2], track.times - track.times[0]
+    heading = np.column_stack([np.cos(psi), np.sin(psi)])
+    lever = xy - b
+    turn = np.column_stack([-lever[:, 1], lever[:, 0]])        # d(point)/d(heading)
+    along = np.einsum("ij,ij->i", n, heading)
+    about = np.einsum("ij,ij->i", n, turn)
+    walk = np.minimum.outer(tau, tau)
+    C = (track.speed_noise_std ** 2 * track.period) * walk * np.outer(along, along)
+    C += (track.yaw_rate_noise_std ** 2 * track.period) * walk * np.outer(about, about)
+    stretch = np.einsum("ij,ij->i", n, b - b[0])
+    C += track.speed_scale_std ** 2 * np.outer(stretch, stretch)
+    swing = about * (psi - psi[0])
+    C += track.yaw_rate_scale_std ** 2 * np.outer(swing, swing)
+    try:
+        G = np.linalg.solve(J.T @ J, J.T)
+    except np.linalg.LinAlgError:
+        return np.full((3, 3), np.inf)
+    return G @ C @ G.T
+
+
 # the three fits: each returns (hinge centre (2,), radius, covariance of
 # (cx, cy, r) (3,3), residuals (N,))
 # ----------------------------------------------------------------------------
@@ -289,7 +346,8 @@ def _side(xy: np.ndarray, centre: np.ndarray) -> str:
 
 
 def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
-             method: str | None = None, check: bool = True, fit_mask: np.ndarray | None = None) -> DoorEstimate:
+             method: str | None = None, check: bool = True, fit_mask: np.ndarray | None = None,
+             odometry: OdometryTrack | None = None) -> DoorEstimate:
     """Estimate the door from end-effector positions (and optionally tool yaw).
 
     points: (N, 3) grasp point positions in O (m), N >= 3.
@@ -309,6 +367,10 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
         mrad (4 mrad as the door starts, -3 as it stops, measured in the
         simulator), which the pose fit reads as door rotation with no travel:
         a radius up to 5 mm short, several sigma off.
+    odometry: optional, the odometry pose of each sample and the odometry's
+        accuracy: the geometric fit's covariance then includes what the
+        odometry's errors do to the fit (_odometry_covariance), which its
+        residuals cannot show.
 
     Raises ValueError on bad shapes, NaN/inf, fewer than 3 points, collinear
     points and, with check: an arc shorter than MIN_ARC, samples whose
@@ -330,6 +392,11 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
         centre, radius, cov, res = _kasa_checked(xy, check)
     elif method == "geometric":
         centre, radius, cov, res = _geometric(xy)
+        if odometry is not None:
+            if odometry.poses.shape != (pts.shape[0], 3) or odometry.times.shape != (pts.shape[0],):
+                raise ValueError(f"odometry: {pts.shape[0]} poses (N, 3) and times (N,) expected, got "
+                                 f"{odometry.poses.shape} and {odometry.times.shape}")
+            cov = cov + _odometry_covariance(xy, centre, _geometric_jacobian(xy, centre), odometry.subset(fit))
     else:
         centre, radius, cov, res = _pose(xy, yaw_u[fit])
     return _make_estimate(pts, yaw_u, method, centre, radius, cov, res, xy, check)

@@ -34,6 +34,9 @@ def tool_pose(kin: ArmKinematics, q: np.ndarray, pose: np.ndarray) -> tuple[np.n
     return p, yaw
 
 
+_NO_POSE = np.full(3, np.nan)
+
+
 @dataclass
 class Samples:
     """Tool samples collected on the loop thread, read by the sequence (thread-safe)."""
@@ -42,14 +45,16 @@ class Samples:
     yaws: list = field(default_factory=list)
     times: list = field(default_factory=list)
     steady: list = field(default_factory=list)     # taken while the base moved at a constant command
+    poses: list = field(default_factory=list)      # the odometry pose each was put on (NaNs: not given)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def add(self, p: np.ndarray, yaw: float, t: float, steady: bool = True) -> None:
+    def add(self, p: np.ndarray, yaw: float, t: float, steady: bool = True, pose: np.ndarray | None = None) -> None:
         with self.lock:
             self.points.append(p)
             self.yaws.append(yaw)
             self.times.append(t)
             self.steady.append(steady)
+            self.poses.append(_NO_POSE if pose is None else pose)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         with self.lock:
@@ -59,6 +64,11 @@ class Samples:
         with self.lock:
             return np.array(self.steady, bool)
 
+    def odometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """(poses (N, 3), times (N,)) of the samples."""
+        with self.lock:
+            return np.array(self.poses, float).reshape(-1, 3), np.array(self.times, float)
+
     def __len__(self) -> int:
         return len(self.points)
 
@@ -66,20 +76,24 @@ class Samples:
 class DriveStraight:
     """Drive the base `distance` m along its heading (negative: backward), then stop.
 
-    With `samples`, record the tool pose every `every` cycles meanwhile (the
-    estimation phase: the passive arm lets the door follow the base), each
-    marked steady while the base's command is at the cruise speed.
+    With `samples`, record the tool pose meanwhile (the estimation phase: the
+    passive arm lets the door follow the base) on each cycle that brought a new
+    odometry frame, each marked steady while the base's command is at the
+    cruise speed.  Only then: the base reports every few SYNCs (the robot's
+    base divider), and the encoders of a cycle in between paired with the
+    last odometry put the knob up to a few mm behind the base's travel, a
+    sawtooth the circle fit reads as curvature (at 250 Hz the radius came out
+    116 mm long).
     """
 
     def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
-                 samples: Samples | None = None, every: int = 2, tolerance: float = 0.002,
-                 timeout_s: float = 30.0):
+                 samples: Samples | None = None, tolerance: float = 0.002, timeout_s: float = 30.0):
         self.distance, self.speed, self.accel = distance, abs(speed), accel
-        self.kin, self.samples, self.every = kin, samples, max(1, every)
+        self.kin, self.samples = kin, samples
+        self._sampled: object = None        # the odometry frame the last sample was taken with
         self.tolerance, self.timeout_s = tolerance, timeout_s
         self._start: np.ndarray | None = None
         self._t0 = 0.0
-        self._k = 0
         self._v = 0.0
 
     def update(self, loop, t: float):
@@ -88,10 +102,11 @@ class DriveStraight:
             raise RuntimeError("no base odometry yet")
         if self._start is None:
             self._start, self._t0 = pose, t
-        if self.samples is not None and self._k % self.every == 0:
+        if self.samples is not None and loop.base is not self._sampled:
+            self._sampled = loop.base
             # the command in force since the last cycle: steady at the cruise speed, not ramping to or from it
-            self.samples.add(*tool_pose(self.kin, loop.q, pose), t, steady=abs(self._v) >= self.speed * (1 - 1e-9))
-        self._k += 1
+            self.samples.add(*tool_pose(self.kin, loop.q, pose), t, steady=abs(self._v) >= self.speed * (1 - 1e-9),
+                             pose=pose)
         heading = np.array([math.cos(self._start[2]), math.sin(self._start[2])])
         travelled = float(heading @ (pose[:2] - self._start[:2]))
         remaining = self.distance - travelled

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_interface.types import GripperAction
 from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
-from mrr_hil.door.estimation import DoorEstimate, fit_door
+from mrr_hil.door.estimation import DoorEstimate, OdometryTrack, fit_door
 from mrr_hil.door.hinge_refit import HingeRefit
 from mrr_hil.control.friction_identification import (FrictionIdentification, FrictionIdentificationError,
                                                      FrictionSweepConfig, identify_friction)
@@ -407,7 +407,12 @@ class OpenDoor:
             # The circle through the knob's positions where the base backed at its cruise speed. Not the
             # pose fit, which takes the tool's yaw for the leaf's: the grasp twists with the passive
             # joints' load (a few mrad, changing as the door starts and stops), its positions do not.
-            est = fit_door(points, yaws, method=ESTIMATION_METHOD, fit_mask=samples.steady_mask())
+            poses, times = samples.odometry()
+            odo = self.robot.base.odometry
+            track = OdometryTrack(poses, times, self.loop.period, speed_scale_std=odo.speed_scale_std,
+                                  yaw_rate_scale_std=odo.yaw_rate_scale_std, speed_noise_std=odo.speed_noise_std,
+                                  yaw_rate_noise_std=odo.yaw_rate_noise_std)
+            est = fit_door(points, yaws, method=ESTIMATION_METHOD, fit_mask=samples.steady_mask(), odometry=track)
         except ValueError as exc:
             raise SequenceError("estimate", f"the door could not be estimated: {exc}") from exc
         if self.req.side != est.side:

@@ -71,6 +71,16 @@ class JointSpec(_Strict):
         return 2.0 * np.pi / self.encoder_counts
 
 
+class OdometrySpec(_Strict):
+    """What the host knows of its odometry's accuracy (1 sigma), in the simulator's terms (sim.scenario's
+    OdometryConfig draws the errors): a calibration of the track speeds good to a fraction, and white
+    noise on the measured speeds held over each control period.  The door estimate propagates it."""
+    speed_scale_std: float = Field(0.01, ge=0, le=0.2)
+    yaw_rate_scale_std: float = Field(0.02, ge=0, le=0.3)
+    speed_noise_std: float = Field(0.002, ge=0, le=0.1)        # m/s, per control period
+    yaw_rate_noise_std: float = Field(0.004, ge=0, le=0.2)     # rad/s, per control period
+
+
 class BaseSpec(_Strict):
     deck_height: float = Field(gt=0, le=2)
     length: float = Field(gt=0, le=3)
@@ -81,6 +91,7 @@ class BaseSpec(_Strict):
     max_accel: float = Field(gt=0, le=20)
     max_yaw_accel: float = Field(gt=0, le=50)
     track_gauge: float = Field(gt=0, le=3)
+    odometry: OdometrySpec = OdometrySpec()
 
 
 class GripperSpec(_Strict):
