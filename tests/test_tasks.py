@@ -236,3 +236,36 @@ def test_a_shutdown_keeps_a_cancel_under_way(store):
         await m.shutdown(timeout=5)
         return m.get(t.id)
     assert run(main())["status"] == "cancelled"
+
+
+class _SlowRecorder:
+    """A task recorder whose files take a while to close (recorder.stop() on a thread)."""
+    can_path = telemetry_path = None
+    error = None
+
+    def note(self, text, level):
+        pass
+
+    def progress(self, fields):
+        pass
+
+    def stop(self):
+        import time
+        time.sleep(0.5)
+
+
+def test_a_task_that_has_ended_is_not_cancelled_again_while_its_records_close(store):
+    """GET says cancelled while the recorder still closes its files: a second cancel is refused (409 in
+    the API), as for any finished task, not accepted for a task that has already ended."""
+    async def main():
+        m = TaskManager(store, recorder_factory=lambda task: _SlowRecorder())
+        t, _ = m.submit(Opening, {}, forever)
+        await asyncio.sleep(0.05)
+        m.cancel(t.id)
+        while m.get(t.id)["status"] != "cancelled":
+            await asyncio.sleep(0.01)
+        assert m.active is not None            # the records still closing
+        with pytest.raises(TaskFinished):
+            m.cancel(t.id)
+        await m.wait_idle(5)
+    run(main())

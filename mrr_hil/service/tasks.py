@@ -236,7 +236,9 @@ class TaskManager:
 
     def cancel(self, task_id: str, reason: str = "cancelled by the operator") -> dict[str, Any]:
         run = self._running
-        if run is not None and run.task.id == task_id:
+        # (a task that has ended but not yet let go of the runner, its clean-up still awaited, is finished:
+        # GET /tasks/{id} already says so, and a second cancel must not be accepted for it)
+        if run is not None and run.task.id == task_id and not run.task.status.terminal:
             if not run.cancel_sent:
                 run.task.message = reason
                 self._cancel(run, reason)
