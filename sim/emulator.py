@@ -431,17 +431,11 @@ class Emulator:
     def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
         recv, plant = self._recv, self.plant
         while not self._stop.is_set():
-            # Answer everything that has arrived, each frame at the plant time it arrived (its timestamp:
-            # the kernel's, on vcan and on the unixdgram bus), then catch the plant up with the wall clock.
-            # Without the first, frames queued while this process was not running (a stall of tens of ms
-            # on a loaded machine) were all answered with the state from before the stall, and the next
-            # answer jumped by the whole stall: the host rightly saw an implausible encoder.
+            # Answer everything that has arrived, then catch the plant up with the wall clock.  (Bringing the
+            # plant to each queued frame's arrival time first, by its timestamp, was tried: after a stall of
+            # this process it delayed the answers to the queued SYNCs by the whole catch-up, and the host's
+            # staleness limit tripped where answers at once had kept it fed: 1/3 real-time openings, not 3/3.)
             while (msg := recv(0.0)) is not None:
-                target = sim0 + (time.perf_counter() - wall0)
-                age = time.time() - msg.timestamp
-                if 0.0 < age < target - plant.time:
-                    while target - age - plant.time >= chunk:
-                        self._advance_chunk(chunk, target - plant.time)
                 self.handle(msg)
             target = sim0 + (time.perf_counter() - wall0)
             behind = target - plant.time

@@ -271,15 +271,18 @@ def _backing_arc(rng: np.random.Generator, spec: dict) -> tuple[np.ndarray, np.n
 ODOMETRY_SPEC = dict(speed_scale_std=0.01, yaw_rate_scale_std=0.02, speed_noise_std=0.002, yaw_rate_noise_std=0.004)
 
 
-def test_the_odometrys_errors_are_in_the_geometric_fits_sigma():
-    """The robot.toml odometry's errors bend the whole arc, leaving the residuals clean: the fit's own
-    sigma covers them in a minority of runs; with the odometry's accuracy propagated, as a sigma should."""
+@pytest.mark.parametrize("method", ["geometric", "pose"])
+def test_the_odometrys_errors_are_in_the_fits_sigma(method):
+    """The robot.toml odometry's errors bend the whole arc (and, for the pose fit, scale the travel it
+    reads the radius from), leaving the residuals clean: the fit's own sigma covers them in a minority
+    of runs; with the odometry's accuracy propagated, as a sigma should (geometric: the errors' spread
+    22 mm against a sigma of 24; pose: 6.9 mm against 7.3)."""
     rng = np.random.default_rng(11)
     own, with_odometry = [], []
     for _ in range(300):
         pts, yaw, track = _backing_arc(rng, ODOMETRY_SPEC)
-        a = fit_door(pts, yaw, method="geometric", check=False)
-        b = fit_door(pts, yaw, method="geometric", check=False, odometry=track)
+        a = fit_door(pts, yaw, method=method, check=False)
+        b = fit_door(pts, yaw, method=method, check=False, odometry=track)
         assert a.radius == b.radius                   # the estimate is the same: only its sigma differs
         own.append(abs(a.radius - R) / a.radius_std)
         with_odometry.append(abs(b.radius - R) / b.radius_std)
@@ -289,10 +292,11 @@ def test_the_odometrys_errors_are_in_the_geometric_fits_sigma():
     assert np.mean(with_odometry <= 1) < 0.9       # and not by a sigma too wide to mean anything
 
 
-def test_an_exact_odometry_adds_nothing_and_a_mismatched_track_is_refused():
+@pytest.mark.parametrize("method", ["geometric", "pose"])
+def test_an_exact_odometry_adds_nothing_and_a_mismatched_track_is_refused(method):
     pts, yaw, track = _backing_arc(np.random.default_rng(2), {k: 0.0 for k in ODOMETRY_SPEC})
-    a = fit_door(pts, yaw, method="geometric", check=False)
-    b = fit_door(pts, yaw, method="geometric", check=False, odometry=track)
+    a = fit_door(pts, yaw, method=method, check=False)
+    b = fit_door(pts, yaw, method=method, check=False, odometry=track)
     assert b.radius_std == pytest.approx(a.radius_std, rel=1e-9)
     with pytest.raises(ValueError, match="poses"):
         fit_door(pts, yaw, method="geometric", odometry=track.subset(slice(0, 10)))

@@ -1,5 +1,4 @@
 """The emulated robot on the bus: firmware in front of the MuJoCo plant."""
-import threading
 import time
 
 import can
@@ -8,7 +7,7 @@ import pytest
 
 from firmware_interface.bus import BusOwner
 from firmware_interface.codec import Codec
-from firmware_interface.types import BaseCommand, Fault, JointCommand, Mode, ModuleState
+from firmware_interface.types import Fault, JointCommand, Mode, ModuleState
 from mrr_hil.robot.robot_description import load_robot
 from sim.emulator import Clock, Emulator
 from sim.plant import Plant
@@ -140,36 +139,3 @@ def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
     assert [(f["spec"]["kind"], f["state"]) for f in out["faults"]] == [("frame_flood", "scheduled")]
     assert out["rx_errors"] == 0
 
-
-def test_realtime_frames_take_effect_when_they_arrived_not_when_a_stalled_robot_reads_them(virtual_channel):
-    """A robot process that is not scheduled for a while (a loaded machine) reads the frames queued
-    meanwhile late: it first brings the plant to each frame's arrival time (its timestamp: the kernel's
-    on vcan and unixdgram, the sender's on python-can's virtual bus), so a command acts when it came,
-    as on a module that never stalled, not all at once when the robot woke up."""
-    plant, codec, emu, host, buses = _rig(virtual_channel, Clock.REALTIME)
-    stalled, stall_at = threading.Event(), []
-
-    def stall_once(p) -> None:            # on the emulator's thread, after the SYNC below: 80 ms away
-        if not stall_at:
-            stall_at.append(p.time)
-            stalled.set()
-            time.sleep(0.080)
-
-    emu.probes.append(stall_once)
-    try:
-        emu.start()
-        time.sleep(0.05)
-        host.bus.send(codec.sync(0, PERIOD))
-        assert stalled.wait(2.0)
-        time.sleep(0.030)
-        host.bus.send(codec.base_command(BaseCommand(speed=0.0, yaw_rate=0.0)))
-        time.sleep(0.150)
-        emu.stop()
-        # Plant time when the base module took the command: 30 ms into the stall (the test thread's
-        # sleep may oversleep a little), not the 0 ms at which the robot's thread stood still.
-        took = emu.base._last_command - stall_at[0]
-        assert 0.025 < took < 0.060, took
-        assert emu.stats.max_lag_s > 0.05      # the stall did happen, and was caught up
-    finally:
-        for b in buses:
-            b.shutdown()

@@ -276,8 +276,10 @@ def _geometric(xy: np.ndarray, start: tuple[np.ndarray, float] | None = None
     return centre, radius, _geometric_covariance(xy, centre, radius, residuals), residuals
 
 
-def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Linear fit p_i = c + R(psi_i) v with psi_i = yaw_i - yaw_0 known."""
+def _pose(xy: np.ndarray, yaw: np.ndarray, odometry: "OdometryTrack | None" = None
+          ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Linear fit p_i = c + R(psi_i) v with psi_i = yaw_i - yaw_0 known; with `odometry`, its covariance
+    includes the odometry's errors (_pose_odometry_covariance)."""
     psi = yaw - yaw[0]
     cos, sin = np.cos(psi), np.sin(psi)
     n = len(xy)
@@ -292,6 +294,8 @@ def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     # Noise per coordinate from 2N equations and 4 unknowns, times the samples' correlation time.
     sigma2 = _noise_variance(res2.reshape(-1), 4, _correlation_time(res2))
     cov4 = _covariance(A, sigma2)
+    if odometry is not None:
+        cov4 = cov4 + _pose_odometry_covariance(xy, psi, v, A, odometry)
     # Delta method for r = |v|: dr/dv = v/|v|.
     G = np.zeros((3, 4))
     G[0, 0] = G[1, 1] = 1.0
@@ -299,6 +303,35 @@ def _pose(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     cov = G @ cov4 @ G.T
     radial = np.hypot(*(xy - centre).T) - radius
     return centre, radius, cov, radial
+
+
+def _pose_odometry_covariance(xy: np.ndarray, psi: np.ndarray, v: np.ndarray, A: np.ndarray,
+                              track: "OdometryTrack") -> np.ndarray:
+    """Covariance of the pose fit's (cx, cy, vx, vy) from the odometry's errors (4 x 4).
+
+    As _odometry_covariance for the circle, to first order: the fit is theta = S p with S = (A^T A)^-1
+    A^T; an odometry error moves each point by dp_i and, a yaw error, also the measured tool yaw psi_i
+    (the base's yaw is part of it), which moves the model by R'(psi_i) v dpsi_i; so theta moves by
+    S (dp - R' v dpsi).  The speed scale matters most here: the fit reads the radius as the knob's
+    travel (odometry) over its rotation (the encoders), so a 1 % scale is a 1 % radius."""
+    n = len(xy)
+    b, yaw_b, tau = track.poses[:, :2], track.poses[:, 2], track.times - track.times[0]
+    S = np.linalg.solve(A.T @ A, A.T).reshape(4, n, 2)          # S[:, i, :]: sample i's two columns
+    heading = np.column_stack([np.cos(yaw_b), np.sin(yaw_b)])
+    lever = xy - b
+    cos, sin = np.cos(psi), np.sin(psi)
+    dmodel = np.column_stack([-sin * v[0] - cos * v[1], cos * v[0] - sin * v[1]])   # R'(psi_i) v
+    turn = np.column_stack([-lever[:, 1], lever[:, 0]]) - dmodel     # a yaw error: the point turns, the model too
+    w_along = np.einsum("kij,ij->ik", S, heading)                     # (n, 4): theta per unit error at sample i
+    w_turn = np.einsum("kij,ij->ik", S, turn)
+    walk = np.minimum.outer(tau, tau)
+    C = (track.speed_noise_std ** 2 * track.period) * (w_along.T @ walk @ w_along)
+    C += (track.yaw_rate_noise_std ** 2 * track.period) * (w_turn.T @ walk @ w_turn)
+    stretch = np.einsum("kij,ij->k", S, b - b[0])
+    C += track.speed_scale_std ** 2 * np.outer(stretch, stretch)
+    swing = w_turn.T @ (yaw_b - yaw_b[0])
+    C += track.yaw_rate_scale_std ** 2 * np.outer(swing, swing)
+    return C
 
 
 def _correlation_time(residuals: np.ndarray) -> float:
@@ -368,9 +401,9 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
         simulator), which the pose fit reads as door rotation with no travel:
         a radius up to 5 mm short, several sigma off.
     odometry: optional, the odometry pose of each sample and the odometry's
-        accuracy: the geometric fit's covariance then includes what the
-        odometry's errors do to the fit (_odometry_covariance), which its
-        residuals cannot show.
+        accuracy: the geometric and pose fits' covariance then includes what
+        the odometry's errors do to the fit (_odometry_covariance,
+        _pose_odometry_covariance), which their residuals cannot show.
 
     Raises ValueError on bad shapes, NaN/inf, fewer than 3 points, collinear
     points and, with check: an arc shorter than MIN_ARC, samples whose
@@ -386,6 +419,9 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
     if method == "pose" and yaw_u is None:
         raise ValueError("method 'pose' needs the tool yaw")
     fit = _validate_mask(fit_mask, pts.shape[0])
+    if odometry is not None and (odometry.poses.shape != (pts.shape[0], 3) or odometry.times.shape != (pts.shape[0],)):
+        raise ValueError(f"odometry: {pts.shape[0]} poses (N, 3) and times (N,) expected, got "
+                         f"{odometry.poses.shape} and {odometry.times.shape}")
     xy = pts[fit, :2]
     _check_not_collinear(xy)
     if method == "kasa":
@@ -393,12 +429,9 @@ def fit_door(points: np.ndarray, yaw: np.ndarray | None = None,
     elif method == "geometric":
         centre, radius, cov, res = _geometric(xy)
         if odometry is not None:
-            if odometry.poses.shape != (pts.shape[0], 3) or odometry.times.shape != (pts.shape[0],):
-                raise ValueError(f"odometry: {pts.shape[0]} poses (N, 3) and times (N,) expected, got "
-                                 f"{odometry.poses.shape} and {odometry.times.shape}")
             cov = cov + _odometry_covariance(xy, centre, _geometric_jacobian(xy, centre), odometry.subset(fit))
     else:
-        centre, radius, cov, res = _pose(xy, yaw_u[fit])
+        centre, radius, cov, res = _pose(xy, yaw_u[fit], None if odometry is None else odometry.subset(fit))
     return _make_estimate(pts, yaw_u, method, centre, radius, cov, res, xy, check)
 
 

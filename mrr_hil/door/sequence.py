@@ -66,7 +66,7 @@ HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by t
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
 ESTIMATION_SPEED = 0.05         # m/s
-ESTIMATION_METHOD = "geometric"  # see _estimate
+ESTIMATION_METHOD = "pose"       # see _estimate
 #: m/s^2 while the door follows: below what the hinge's own friction decelerates the knob at, so
 #: stopping never has the arm brake the swinging leaf (that pushes the knob along the arm's rod).
 ESTIMATION_ACCEL = 0.08
@@ -404,9 +404,10 @@ class OpenDoor:
         await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
         points, yaws = samples.arrays()
         try:
-            # The circle through the knob's positions where the base backed at its cruise speed. Not the
-            # pose fit, which takes the tool's yaw for the leaf's: the grasp twists with the passive
-            # joints' load (a few mrad, changing as the door starts and stops), its positions do not.
+            # The pose fit (the knob's travel over the tool's rotation), on the samples where the base backed
+            # at its cruise speed: the grasp twists the tool against the leaf as the door starts and stops.
+            # Not the circle through the positions alone: over this short arc its radius is the arc's
+            # sagitta, which the odometry's errors bend (3x the pose fit's spread with robot.toml's odometry).
             poses, times = samples.odometry()
             odo = self.robot.base.odometry
             track = OdometryTrack(poses, times, self.loop.period, speed_scale_std=odo.speed_scale_std,
