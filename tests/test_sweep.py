@@ -208,3 +208,28 @@ def test_ray_gives_the_same_rows_as_the_local_engine(local_sweep, tmp_path):
     for a, b in zip(local, remote):
         assert a == b, {k: (a[k], b[k]) for k in a if a[k] != b[k]}
 
+
+
+@pytest.mark.slow
+def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tmp_path):
+    """The seeds' robots have their friction drawn 0.7-1.3x the model's: with identify_friction each task
+    sweeps J1, J4, J5 first, and its row says how well that fit the plant's truth."""
+    import argparse
+
+    from mrr_hil.sweep import command
+    from mrr_hil.sweep.row import run_seed
+    p = argparse.ArgumentParser()
+    command.add_arguments(p)
+    assert space_from_dict(command.space_data(p.parse_args([]))).identify_friction is False
+    f = tmp_path / "s.toml"
+    f.write_text("identify_friction = true\n")
+    space = space_from_dict(command.space_data(p.parse_args([str(f), "--target-angle", "10"])))
+    assert space.identify_friction and space.request(0).identify_friction
+    assert space.identity() != SweepSpace(target_angle_deg=10.0).identity()   # one file, one kind of task
+    row = run_seed(space, 70)          # seed 70: J1's f_s and J5's f_c 0.70-0.71x the model's
+    assert row["identify_friction"] is True and row["failed_phase"] != "identify-friction", row["message"]
+    assert 0.0 < row["friction_fit_rms_nm"] < 0.01
+    assert 0.0 < row["friction_param_error"] < 0.25
+    plain = run_seed(SweepSpace(target_angle_deg=10.0), 70)
+    assert plain["identify_friction"] is False and plain["friction_fit_rms_nm"] is None
+    assert plain["friction_param_error"] is None

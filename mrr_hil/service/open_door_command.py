@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mrr_hil.door.sequence import OpenDoorRequest, Progress, SequenceError, open_door
+from mrr_hil.service.friction_task import beside_truth, sim_truth
 
 PROBE_EVERY = 10     # figure rows: the plant every 10th SYNC (50 Hz at 500 Hz); forces: every SYNC
 
@@ -136,6 +137,11 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
         out.update(success=False, final_door_angle_deg=None, message=str(exc), failed_phase=exc.phase)
         est = None
     finally:
+        # An identification made first stays in force when a later phase fails: report it either way.
+        _, friction = system.loop.friction_in_force()
+        if friction.get("source") == "identified":
+            out["friction"] = dict(friction)
+            out["friction_truth"] = beside_truth(out["friction"], sim_truth(system))
         truth = system.plant.truth
         true_angle = math.degrees(truth.door_angle)
         sim_time = system.plant.time

@@ -12,7 +12,8 @@ from typing import Any
 _KEYS = {"first_seed": "first_seed", "count": "count", "side": "side", "radius": "radius_m",
          "knob_height": "knob_height_m", "friction_scale": "friction_scale", "start_error_xy": "start_error_xy_m",
          "hinge_error_mm": "hinge_error_mm", "strategy": "strategy", "planner": "planner",
-         "target_angle": "target_angle_deg", "angle_tolerance": "angle_tolerance_deg"}
+         "target_angle": "target_angle_deg", "angle_tolerance": "angle_tolerance_deg",
+         "identify_friction": "identify_friction"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--strategy", choices=["passive", "all-active"], help="default passive")
     t.add_argument("--planner", choices=["arc", "shortest", "ellipse"], help="default arc")
     t.add_argument("--target-angle", type=float, metavar="DEG", help="door angle to open to (default 90)")
+    t.add_argument("--identify-friction", action="store_true", default=None,
+                   help="each task first identifies J1, J4 and J5's friction and compensates that (as open-door "
+                        "--identify-friction; ~30 s of robot time more a door)")
     t.add_argument("--angle-tolerance", type=float, metavar="DEG", help="success: true angle within this of "
                    "the target (default 2)")
     r = p.add_argument_group("where it runs, where the results go")

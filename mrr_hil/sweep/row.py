@@ -27,6 +27,8 @@ FRICTION = ("b_m", "f_c", "f_s")
 FORCE_PHASES = {"grasp": None, "estimate": "estimate", "set_j2": "set-j2", "align": "align", "pull": "pull",
                 "hold": "hold"}
 FORCE_FIGURES = ("radial_peak", "radial_rms", "vertical_peak", "tangential_peak")
+#: The identified friction parameters the row's error covers (eq. 2's names as the identification gives them).
+FRICTION_CHECKED = ("viscous", "f_c", "f_s")
 #: The task failed outside the sequence's own checks (a bug, not a door): its phase in the row.
 EXCEPTION_PHASE = "exception"
 
@@ -67,6 +69,12 @@ def _columns() -> list[Column]:
                                   "outside the task's checks; null if the task succeeded"),
         Column("failure_reason", s, "why it failed, as the task said it; null if the task succeeded"),
         Column("message", s, "the task's last message"),
+        Column("identify_friction", b, "the task identified J1, J4 and J5's friction first and compensated that"),
+        Column("friction_fit_rms_nm", f, "identify_friction: the largest RMS residual of the three joints' eq. 2 "
+                                         "fits (N m); null otherwise"),
+        Column("friction_param_error", f, "identify_friction: the largest |identified / true - 1| over the three "
+                                          "joints' B, f_c, f_s (f_tau, the Stribeck velocity, left out: docs/"
+                                          "control.md); null otherwise"),
     ]
     for prefix, phase in FORCE_PHASES.items():
         where = "the whole grasp (the gripper closing on the knob to the end)" if phase is None else \
@@ -129,7 +137,7 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
                knob_height_m=scenario.door.knob_height_m, start_dx_m=scenario.start_error.dx_m,
                start_dy_m=scenario.start_error.dy_m, start_dyaw_rad=scenario.start_error.dyaw_rad,
                hinge_error_mm=request.hinge_error_mm, strategy=request.strategy, planner=request.planner,
-               target_angle_deg=request.target_angle_deg)
+               target_angle_deg=request.target_angle_deg, identify_friction=request.identify_friction)
     for i, j in enumerate(JOINTS):
         jp = scenario.joints[i]
         for p in FRICTION:
@@ -164,6 +172,12 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
         # the pull did not get the door there.
         row["failed_phase"] = out.get("failed_phase") or "pull"
         row["failure_reason"] = _reason(out["message"])
+    if out.get("friction"):
+        row["friction_fit_rms_nm"] = max(out["friction"]["rms_nm"].values())
+        truth = out.get("friction_truth") or {}
+        errors = [abs(v["error"]) for joint in truth.values() for k, v in joint.items()
+                  if k in FRICTION_CHECKED and v["error"] is not None]
+        row["friction_param_error"] = max(errors) if errors else None
     by_phase = out.get("grasp_force_by_phase_n", {})
     for prefix, phase in FORCE_PHASES.items():
         figures = out["grasp_force_n"] if phase is None else by_phase.get(phase)

@@ -21,6 +21,7 @@ the knob heights against the arm's reach)::
     strategy = "passive"
     planner = "arc"
     target_angle_deg = 90.0
+    identify_friction = true
 
     [base]              # optional: a whole scenario (sim/scenario.py) the doors start from
     door.hinge_friction = 2.0
@@ -72,6 +73,10 @@ class SweepSpace(BaseModel):
     strategy: Literal["passive", "all-active"] = "passive"
     planner: Literal["arc", "shortest", "ellipse"] = "arc"
     target_angle_deg: float = Field(90.0, ge=10.0, le=120.0, description="door angle to open to (deg)")
+    identify_friction: bool = Field(False, description="each task first identifies J1, J4 and J5's friction "
+                                                       "(eq. 2) and compensates that, as open-door "
+                                                       "--identify-friction: the seeds' robots have their "
+                                                       "friction drawn off the model's")
     angle_tolerance_deg: float = Field(2.0, gt=0.0, le=30.0,
                                        description="a run succeeds when the true door angle is within this of "
                                                    "the target (deg)")
@@ -131,7 +136,7 @@ class SweepSpace(BaseModel):
         """Seed's task, as `mrr-hil open-door` would be asked for it."""
         side = self.side or self.base.door.side
         return OpenDoorRequest(side=side, target_angle_deg=self.target_angle_deg, strategy=self.strategy,
-                               planner=self.planner,
+                               planner=self.planner, identify_friction=self.identify_friction,
                                hinge_error_mm=self.hinge_error(seed) if hinge_error_mm is None else hinge_error_mm)
 
     def identity(self) -> dict[str, Any]:
