@@ -187,6 +187,47 @@ def test_identify_friction_command_recovers_the_plants_friction(tmp_path, capsys
 
 
 @pytest.mark.slow
+def test_a_speed_the_joint_cannot_hold_steady_is_left_out_and_reported():
+    # J4 at 1.3 x the model's friction (the sweeps' worst robots) sticks and slips at 0.03 rad/s: that
+    # stroke is left out, the other five speeds still determine eq. 2.
+    from mrr_hil.service.identify_friction_command import identify_once
+    out = identify_once(scaled_scenario(1.3, joints=("J4",)), FrictionSweepConfig(joints=("J4",)))
+    assert out["success"], out["message"]
+    fit = out["joints"]["J4"]
+    assert sorted(fit["unsteady_rad_s"]) == [-0.03, 0.03] and fit["n_points"] == 10
+    for k, tol in TOLERANCE.items():
+        assert abs(out["truth"]["J4"][k]["error"]) < tol, (k, out["truth"]["J4"][k])
+
+
+def test_a_sweep_that_holds_too_few_speeds_is_refused():
+    sweep = ConstantVelocitySweep(3, 0.0, FrictionSweepConfig(joints=("J4",)))
+    n = len(sweep.strokes)
+    sweep._count[:] = 50
+    for i, s in enumerate(sweep.strokes):       # the three lowest speeds never steady, one way each
+        if s.speed in (0.03, 0.07, 0.12) and s.direction > 0:
+            sweep._count[i] = 3
+    with pytest.raises(FrictionIdentificationError, match="leaving 3 speeds held both ways"):
+        sweep._result()
+    sweep._count[:] = 50
+    sweep._count[0] = 0
+    assert len(sweep._result().velocities) == n - 1
+
+
+@pytest.mark.slow
+def test_a_sweep_that_fails_in_the_loop_is_reported_once_and_nothing_is_left_unretrieved(caplog):
+    import gc
+    from mrr_hil.service.identify_friction_command import identify_once
+    # A tracking limit no sweep can keep: the sweep's controller raises in the loop's cycle.
+    cfg = FrictionSweepConfig(joints=("J5",), max_tracking_error_rad=1e-6)
+    with caplog.at_level("ERROR", logger="asyncio"):
+        out = identify_once(load_scenario(), cfg)
+        gc.collect()
+    assert not out["success"] and "J5 sweep" in out["message"] and "behind its sweep reference" in out["message"]
+    assert out["modes_after"] == ["POST_ACTIVE"] * 5
+    assert not [r for r in caplog.records if "never retrieved" in r.getMessage()]
+
+
+@pytest.mark.slow
 def test_a_failed_identification_leaves_the_joints_holding_and_the_model_in_force():
     from mrr_hil.service.identify_friction_command import identify_once
     # The plant's friction is 0.7 x the model's; a check that allows only 0.9..1.1 x refuses the fit.

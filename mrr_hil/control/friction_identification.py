@@ -39,6 +39,8 @@ class SweepResult:
     velocities: np.ndarray   # steady mean velocity per segment
     torques: np.ndarray      # mean friction torque (command minus nominal gravity) per segment
     samples: np.ndarray      # samples averaged per segment
+    #: Stroke velocities (rad/s, signed) left out: the joint never held them steady (stick-slip).
+    unsteady: tuple[float, ...] = ()
 
     def fit(self, gear_ratio: float | None = None) -> FrictionFit:
         return fit_friction(self.velocities, self.torques, gear_ratio)
@@ -165,6 +167,10 @@ async def friction_sweep(hw, robot: RobotDescription, joint: int, speeds: Sequen
 JOINT_NAMES = ("J1", "J2", "J3", "J4", "J5")
 PASSIVE_JOINT_NAMES = ("J1", "J4", "J5")      # the joints the opening makes passive (eq. 32 needs their friction)
 PARAMS = ("viscous", "f_c", "f_s", "f_tau")
+#: Eq. 2 has 4 parameters and is odd in the velocity: each speed held both ways gives one value of it.
+MIN_SPEEDS = 4
+#: A stroke's steady window must hold this many samples within 25 % of its speed to count.
+MIN_STEADY_SAMPLES = 10
 
 
 class FrictionSweepConfig(BaseModel):
@@ -213,7 +219,7 @@ class FrictionSweepConfig(BaseModel):
     def _speeds(cls, v):
         if any(not (0.005 <= x <= 2.0) for x in v):
             raise ValueError(f"every speed must be within 0.005..2 rad/s: {list(v)}")
-        if len(set(v)) < 4:
+        if len(set(v)) < MIN_SPEEDS:
             raise ValueError(f"at least 4 distinct speeds are needed to fit eq. 2's 4 parameters: {list(v)}")
         return v
 
@@ -325,13 +331,22 @@ class ConstantVelocitySweep:
         return None
 
     def _result(self) -> "SweepResult":
-        few = [f"{s.direction * s.speed:+.3f} rad/s" for s, c in zip(self.strokes, self._count) if c < 10]
-        if few:
+        # A joint whose friction falls with speed (the Stribeck term) can stick and slip at the lowest
+        # speeds instead of holding them (seen at 1.3x the model's f_c and f_s on J4 at 0.03 rad/s): such
+        # strokes are left out and reported, as long as eq. 2 keeps enough speeds either way to be fitted;
+        # check_fit then refuses a fit the remaining speeds do not determine.
+        kept = self._count >= MIN_STEADY_SAMPLES
+        few = [s.direction * s.speed for s, ok in zip(self.strokes, kept) if not ok]
+        both = ({s.speed for s, ok in zip(self.strokes, kept) if ok and s.direction > 0}
+                & {s.speed for s, ok in zip(self.strokes, kept) if ok and s.direction < 0})
+        if len(both) < MIN_SPEEDS:
             raise FrictionIdentificationError(
-                f"J{self.joint + 1}: the velocity never held steady at {', '.join(few)} (fewer than 10 samples "
-                f"within 25 % of the speed); lengthen window_s or lower the speeds")
-        c = self._count.astype(float)
-        return SweepResult(self.joint, self._sum_v / c, self._sum_tau / c, self._count.copy())
+                f"J{self.joint + 1}: the velocity never held steady at {', '.join(f'{v:+.3f}' for v in few)} rad/s "
+                f"(fewer than {MIN_STEADY_SAMPLES} samples within 25 % of the speed), leaving {len(both)} speeds "
+                f"held both ways, fewer than the {MIN_SPEEDS} eq. 2 needs; lengthen window_s or change the speeds")
+        c = self._count[kept].astype(float)
+        return SweepResult(self.joint, self._sum_v[kept] / c, self._sum_tau[kept] / c, self._count[kept].copy(),
+                           unsteady=tuple(few))
 
 
 @dataclass(frozen=True)
@@ -346,7 +361,8 @@ class JointIdentification:
         return {"viscous": f.viscous, "b_m": f.b_m, "f_c": f.f_c, "f_s": f.f_s, "f_tau": f.f_tau,
                 "std": dict(f.std), "rms_nm": f.rms, "n_points": f.n,
                 "before": dict(zip(PARAMS, self.model)),
-                "points": [[float(v), float(t)] for v, t in zip(self.sweep.velocities, self.sweep.torques)]}
+                "points": [[float(v), float(t)] for v, t in zip(self.sweep.velocities, self.sweep.torques)],
+                "unsteady_rad_s": list(self.sweep.unsteady)}
 
 
 @dataclass(frozen=True)
@@ -418,7 +434,7 @@ def check_fit(fit: FrictionFit, sweep: SweepResult, model: FrictionParams, joint
             f"{lo:g}..{hi:g} x): a blocked joint, a wrong torque, or a model far off; not put in force")
 
 
-async def await_loop(fut: concurrent.futures.Future, what: str):
+async def await_loop(fut: concurrent.futures.Future | asyncio.Future, what: str):
     """A loop request's result; its failure as a FrictionIdentificationError naming `what`."""
     try:
         return await asyncio.wrap_future(fut)
@@ -493,7 +509,8 @@ async def identify_friction(loop, cfg: FrictionSweepConfig | None = None,
                     tick.cancel()
                 report(name, (n * per_joint + 2.0 + sweep.elapsed) / total,
                        f"{name}: sweeping ({sweep.elapsed:.1f} of {sweep.duration:.1f} s)")
-            result: SweepResult = await await_loop(fut, f"{name} sweep")
+            # `done` itself: a second wrapper of `fut` would leave this one's exception never retrieved
+            result: SweepResult = await await_loop(done, f"{name} sweep")
             await await_loop(loop.move_joints({j: q0}), f"{name} back to {q0:+.3f} rad")
             await await_loop(loop.wait_until(_reached(j, q0), 10.0, f"{name} back at its angle"), f"{name} back")
             await await_loop(loop.switch_modes({j: HostMode.POST_ACTIVE}), f"{name} hold")
