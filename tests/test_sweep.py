@@ -171,6 +171,7 @@ def test_summary_and_figures_from_the_rows(local_sweep, tmp_path):
     radius = next(e for e in s.errors if e.label == "radius")
     assert radius.n == 4 and 0 < radius.percentiles[50] <= radius.max < 20.0
     assert "**0/4 opened" in s.markdown() and "| plan: ValueError" in s.markdown()
+    assert s.identification == [] and "friction fit" not in s.markdown()     # none was identified
     figs = write_figures(pq.read_table(out), tmp_path / "figs")
     assert [f.name for f in figs] == ["success_map.png", "forces.png", "estimate_errors.png"]
     assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000 for f in figs)
@@ -230,6 +231,14 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
     assert row["identify_friction"] is True and row["failed_phase"] != "identify-friction", row["message"]
     assert 0.0 < row["friction_fit_rms_nm"] < 0.01
     assert 0.0 < row["friction_param_error"] < 0.25
+    import pyarrow as pa
+
+    from mrr_hil.sweep.row import SCHEMA
+    summary = summarize(pa.Table.from_pylist([row], schema=SCHEMA))
+    assert [s.label for s in summary.identification] == ["friction fit RMS residual, worst joint",
+                                                        "identified B, f_c, f_s off the plant's, worst"]
+    assert summary.identification[1].max == pytest.approx(100 * row["friction_param_error"])
+    assert "| identified B, f_c, f_s off the plant's, worst (%) | 1 |" in summary.markdown()
     plain = run_seed(SweepSpace(target_angle_deg=10.0), 70)
     assert plain["identify_friction"] is False and plain["friction_fit_rms_nm"] is None
     assert plain["friction_param_error"] is None

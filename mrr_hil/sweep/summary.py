@@ -29,6 +29,10 @@ ERRORS = (("radius_error_m", "radius", 1e3, "mm"),
           ("base_y_error_m", "base y1", 1e3, "mm"),
           ("knob_height_error_m", "knob height", 1e3, "mm"))
 
+#: The friction identified first (sweeps with identify_friction): how well eq. 2 fitted and matched the truth.
+IDENTIFICATION = (("friction_fit_rms_nm", "friction fit RMS residual, worst joint", 1e3, "mN m"),
+                  ("friction_param_error", "identified B, f_c, f_s off the plant's, worst", 100.0, "%"))
+
 
 @dataclass
 class Stat:
@@ -48,6 +52,7 @@ class Summary:
     succeeded: int
     forces: list[Stat]
     errors: list[Stat]
+    identification: list[Stat]
     within_2_sigma: float | None
     within_3_sigma: float | None
     failures: dict[str, list[int]]
@@ -66,6 +71,7 @@ class Summary:
                     **{f"p{p}": v for p, v in s.percentiles.items()}, "max": s.max}
         return {"n": self.n, "succeeded": self.succeeded, "success_rate": self.rate,
                 "forces": [stat(s) for s in self.forces], "estimate_errors": [stat(s) for s in self.errors],
+                "identification": [stat(s) for s in self.identification],
                 "radius_error_within_2_sigma": self.within_2_sigma,
                 "radius_error_within_3_sigma": self.within_3_sigma,
                 "failures": {c: seeds for c, seeds in self.failures.items()}, "exceptions": self.exceptions,
@@ -81,6 +87,8 @@ class Summary:
                 lines.append(f"| {s.label} ({s.unit}) | {s.n} | " + " | ".join(s.cells()) + " |")
             for s in self.errors:
                 lines.append(f"| abs. {s.label} estimate error ({s.unit}) | {s.n} | " + " | ".join(s.cells()) + " |")
+            for s in self.identification:
+                lines.append(f"| {s.label} ({s.unit}) | {s.n} | " + " | ".join(s.cells()) + " |")
             lines.append("")
         if self.within_2_sigma is not None:
             lines += [f"Radius error within 2 reported sigma: {100 * self.within_2_sigma:.0f} % of runs, within 3: "
@@ -113,6 +121,8 @@ def summarize(table: pa.Table) -> Summary:
     rows = table.to_pylist()
     forces = [s for s in (_stat(rows, *f) for f in FORCES) if s is not None]
     errors = [s for s in (_stat(rows, *e) for e in ERRORS) if s is not None]
+    identification = [s for s in (_stat(rows, *e) for e in IDENTIFICATION if e[0] in table.column_names)
+                      if s is not None]
     sig = [r["radius_error_sigmas"] for r in rows if r["radius_error_sigmas"] is not None]
     failures: dict[str, list[int]] = defaultdict(list)
     for r in rows:
@@ -120,6 +130,7 @@ def summarize(table: pa.Table) -> Summary:
         if c is not None:
             failures[c].append(r["seed"])
     return Summary(n=len(rows), succeeded=sum(bool(r["success"]) for r in rows), forces=forces, errors=errors,
+                   identification=identification,
                    within_2_sigma=float(np.mean(np.array(sig) <= 2.0)) if sig else None,
                    within_3_sigma=float(np.mean(np.array(sig) <= 3.0)) if sig else None,
                    failures=dict(failures),
