@@ -229,6 +229,11 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
     assert space.identity() != SweepSpace(target_angle_deg=10.0).identity()   # one file, one kind of task
     row = run_seed(space, 70)          # seed 70: J1's f_s and J5's f_c 0.70-0.71x the model's
     assert row["identify_friction"] is True and row["failed_phase"] != "identify-friction", row["message"]
+    # every phase that held the knob has its columns: the whole grasp's peak is one of theirs
+    from mrr_hil.sweep.row import FORCE_PHASES
+    by_phase = [row[f"{p}_radial_peak_n"] for p, phase in FORCE_PHASES.items() if phase is not None]
+    assert row["closing_radial_peak_n"] is not None
+    assert row["grasp_radial_peak_n"] == max(x for x in by_phase if x is not None)
     assert 0.0 < row["friction_fit_rms_nm"] < 0.01
     assert 0.0 < row["friction_param_error"] < 0.25
     import pyarrow as pa
@@ -239,6 +244,8 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
                                                         "identified B, f_c, f_s off the plant's, worst"]
     assert summary.identification[1].max == pytest.approx(100 * row["friction_param_error"])
     assert "| identified B, f_c, f_s off the plant's, worst (%) | 1 |" in summary.markdown()
+    peak_phase = next(ph for p, ph in FORCE_PHASES.items() if ph and row[f"{p}_radial_peak_n"] == row["grasp_radial_peak_n"])
+    assert summary.peak_phases == {peak_phase: 1} and f"Whole-grasp radial peak in: {peak_phase} 1 runs." in summary.markdown()
     plain = run_seed(SweepSpace(target_angle_deg=10.0), 70)
     assert plain["identify_friction"] is False and plain["friction_fit_rms_nm"] is None
     assert plain["friction_param_error"] is None

@@ -24,8 +24,9 @@ JOINTS = ("j1", "j2", "j3", "j4", "j5")
 FRICTION = ("b_m", "f_c", "f_s")
 #: Force figures from run_once's results, peaks and RMS over every SYNC: column prefix -> the task's phase
 #: (None: the whole grasp, from the gripper closing on the knob to the end of the task).
-FORCE_PHASES = {"grasp": None, "estimate": "estimate", "set_j2": "set-j2", "align": "align", "pull": "pull",
-                "hold": "hold"}
+#: Every phase that holds the knob has its columns, so that the whole grasp's peak is always one phase's.
+FORCE_PHASES = {"grasp": None, "closing": "grasp", "estimate": "estimate", "set_j2": "set-j2", "plan": "plan",
+                "align": "align", "pull": "pull", "hold": "hold"}
 FORCE_FIGURES = ("radial_peak", "radial_rms", "vertical_peak", "tangential_peak")
 #: The identified friction parameters the row's error covers (eq. 2's names as the identification gives them).
 FRICTION_CHECKED = ("viscous", "f_c", "f_s")
@@ -77,8 +78,9 @@ def _columns() -> list[Column]:
                                           "control.md); null otherwise"),
     ]
     for prefix, phase in FORCE_PHASES.items():
-        where = "the whole grasp (the gripper closing on the knob to the end)" if phase is None else \
-            f"the `{phase}` phase"
+        where = ("the whole grasp (the gripper closing on the knob to the end)" if phase is None else
+                 "the `grasp` phase (the fingers closing on the knob, the knob turning)" if phase == "grasp" else
+                 f"the `{phase}` phase")
         for fig in FORCE_FIGURES:
             comp, stat = fig.split("_")
             what = "largest magnitude" if stat == "peak" else "RMS"

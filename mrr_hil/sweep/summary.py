@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from mrr_hil.sweep.row import EXCEPTION_PHASE, cause
+from mrr_hil.sweep.row import EXCEPTION_PHASE, FORCE_PHASES, cause
 
 PERCENTILES = (50, 90, 99)
 #: (column, label, scale to the unit shown, unit): the figures the summary gives percentiles of.
@@ -53,6 +53,8 @@ class Summary:
     forces: list[Stat]
     errors: list[Stat]
     identification: list[Stat]
+    #: phase -> runs whose whole-grasp radial peak was in it (the phases' own columns)
+    peak_phases: dict[str, int]
     within_2_sigma: float | None
     within_3_sigma: float | None
     failures: dict[str, list[int]]
@@ -72,6 +74,7 @@ class Summary:
         return {"n": self.n, "succeeded": self.succeeded, "success_rate": self.rate,
                 "forces": [stat(s) for s in self.forces], "estimate_errors": [stat(s) for s in self.errors],
                 "identification": [stat(s) for s in self.identification],
+                "whole_grasp_peak_phase": dict(self.peak_phases),
                 "radius_error_within_2_sigma": self.within_2_sigma,
                 "radius_error_within_3_sigma": self.within_3_sigma,
                 "failures": {c: seeds for c, seeds in self.failures.items()}, "exceptions": self.exceptions,
@@ -90,6 +93,9 @@ class Summary:
             for s in self.identification:
                 lines.append(f"| {s.label} ({s.unit}) | {s.n} | " + " | ".join(s.cells()) + " |")
             lines.append("")
+        if self.peak_phases:
+            lines += ["Whole-grasp radial peak in: " + ", ".join(
+                f"{p} {n}" for p, n in sorted(self.peak_phases.items(), key=lambda kv: -kv[1])) + " runs.", ""]
         if self.within_2_sigma is not None:
             lines += [f"Radius error within 2 reported sigma: {100 * self.within_2_sigma:.0f} % of runs, within 3: "
                       f"{100 * self.within_3_sigma:.0f} %.", ""]
@@ -123,6 +129,11 @@ def summarize(table: pa.Table) -> Summary:
     errors = [s for s in (_stat(rows, *e) for e in ERRORS) if s is not None]
     identification = [s for s in (_stat(rows, *e) for e in IDENTIFICATION if e[0] in table.column_names)
                       if s is not None]
+    peak_phases: dict[str, int] = defaultdict(int)
+    for r in rows:
+        phase = _peak_phase(r)
+        if phase is not None:
+            peak_phases[phase] += 1
     sig = [r["radius_error_sigmas"] for r in rows if r["radius_error_sigmas"] is not None]
     failures: dict[str, list[int]] = defaultdict(list)
     for r in rows:
@@ -130,13 +141,25 @@ def summarize(table: pa.Table) -> Summary:
         if c is not None:
             failures[c].append(r["seed"])
     return Summary(n=len(rows), succeeded=sum(bool(r["success"]) for r in rows), forces=forces, errors=errors,
-                   identification=identification,
+                   identification=identification, peak_phases=dict(peak_phases),
                    within_2_sigma=float(np.mean(np.array(sig) <= 2.0)) if sig else None,
                    within_3_sigma=float(np.mean(np.array(sig) <= 3.0)) if sig else None,
                    failures=dict(failures),
                    exceptions=sum(r["failed_phase"] == EXCEPTION_PHASE for r in rows),
                    sim_time_s=float(sum(r["sim_time_s"] or 0.0 for r in rows)),
                    wall_time_s=float(sum(r["wall_time_s"] or 0.0 for r in rows)))
+
+
+def _peak_phase(row: dict) -> str | None:
+    """The phase whose radial peak is the row's whole-grasp peak (None: no grasp, or a file from before the
+    phases had columns of their own)."""
+    whole = row.get("grasp_radial_peak_n")
+    if whole is None:
+        return None
+    for prefix, phase in FORCE_PHASES.items():
+        if phase is not None and row.get(f"{prefix}_radial_peak_n") == whole:
+            return phase
+    return None
 
 
 def write_figures(table: pa.Table, out_dir: Path) -> list[Path]:
