@@ -212,7 +212,7 @@ def test_ray_gives_the_same_rows_as_the_local_engine(local_sweep, tmp_path):
 
 
 @pytest.mark.slow
-def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tmp_path):
+def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tmp_path, local_sweep):
     """The seeds' robots have their friction drawn 0.7-1.3x the model's: with identify_friction each task
     sweeps J1, J4, J5 first, and its row says how well that fit the plant's truth."""
     import argparse
@@ -246,6 +246,6 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
     assert "| identified B, f_c, f_s off the plant's, worst (%) | 1 |" in summary.markdown()
     peak_phase = next(ph for p, ph in FORCE_PHASES.items() if ph and row[f"{p}_radial_peak_n"] == row["grasp_radial_peak_n"])
     assert summary.peak_phases == {peak_phase: 1} and f"Whole-grasp radial peak in: {peak_phase} 1 runs." in summary.markdown()
-    plain = run_seed(SweepSpace(target_angle_deg=10.0), 70)
+    plain = _rows(local_sweep[0])[0]           # the model's friction: no identification, nothing to report
     assert plain["identify_friction"] is False and plain["friction_fit_rms_nm"] is None
     assert plain["friction_param_error"] is None
