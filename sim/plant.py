@@ -100,8 +100,10 @@ class Plant:
         self._base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, S.BASE_BODY)
 
         self._eq_dims = equality_rows(m)
-        seeds = np.random.SeedSequence(scenario.seed).spawn(3)
-        self._rng_torque, self._rng_odo, self._rng_vision = (np.random.default_rng(s) for s in seeds)
+        # spawn(n)'s first children do not depend on n: a stream added last leaves the others as they were
+        seeds = np.random.SeedSequence(scenario.seed).spawn(4)
+        self._rng_torque, self._rng_odo, self._rng_vision, self._rng_vision_normal = (
+            np.random.default_rng(s) for s in seeds)
         self._odo_stream = NormalStream(self._rng_odo)
         sc = scenario.sensors
         brake_eq = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, e) for e in S.BRAKE_EQ])
@@ -514,6 +516,17 @@ class Plant:
         if std > 0:
             p = p + self._rng_vision.normal(0.0, std, 3)
         return p
+
+    def observe_door_normal(self) -> float:
+        """The 'vision system' seeing the door's plane: the yaw in O (current base pose) of the direction
+        into the door (the closed leaf's normal, away from the robot), with scenario noise (rad)."""
+        n = self.truth.door_normal()                  # toward the robot, G
+        _, _, yaw = self.truth.base_pose_in_G()
+        into = math.atan2(-float(n[1]), -float(n[0])) - yaw
+        std = self.scenario.sensors.vision_normal_noise_std_rad
+        if std > 0:
+            into += float(self._rng_vision_normal.normal(0.0, std))
+        return math.atan2(math.sin(into), math.cos(into))
 
     # -- export -----------------------------------------------------------------------------
     def mjcf(self) -> str:

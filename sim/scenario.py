@@ -123,6 +123,8 @@ class SensorsConfig(_Strict):
     limit_switch_margin_rad: float = Field(0.02, ge=0.0, le=0.2, description="limit switches trip this far inside the range")
     home_window_rad: float = Field(0.005, ge=0.0005, le=0.05, description="home switch closed for |q| < this")
     vision_noise_std_m: float = Field(0.003, ge=0.0, le=0.05, description="knob observation noise per axis (m)")
+    vision_normal_noise_std_rad: float = Field(0.01, ge=0.0, le=0.2,
+                                               description="door plane observation noise: its normal's yaw (rad)")
 
 
 class OdometryConfig(_Strict):

@@ -128,6 +128,42 @@ def test_a_knob_outside_the_workable_area_is_refused(virtual_channel):
         system.stop()
 
 
+@pytest.mark.slow
+def test_the_gripper_approaches_along_the_doors_normal_and_turns_the_knob_level(virtual_channel):
+    # The base starts 5 deg off square: a gripper along the base's heading met the knob 5 deg yawed
+    # against its axis, and turning the knob tilted it ~3.5 deg (J2, J3 then re-posed on the held knob).
+    from mrr_hil.door.opening_controllers import base_pose, tool_pose
+    from mrr_hil.door.sequence import LEVEL_TOLERANCE
+    from mrr_hil.robot.kinematics import ArmKinematics
+    from sim.scenario import scenario_from_dict
+    d = load_scenario().model_dump()
+    d["start_error"] = {"dx_m": 0.0, "dy_m": 0.0, "dyaw_rad": math.radians(5.0)}
+    system = System(SystemSettings(sim=SimMode.LOCKSTEP, bus=BusConfig(channel=virtual_channel)),
+                    scenario=scenario_from_dict(d, "yawed 5 deg"))
+    seen = {}
+    kin = ArmKinematics(system.robot)
+
+    def progress(p) -> None:
+        loop, truth = system.loop, system.plant.truth
+        if p.phase == "estimate" and "yaw" not in seen:          # the knob grasped and turned, the door closed
+            _, yaw_o = tool_pose(kin, loop.q, base_pose(loop))
+            n = truth.door_normal()
+            into_g = math.atan2(-n[1], -n[0])
+            seen["yaw"] = math.remainder(yaw_o + truth.base_pose_in_G()[2] - into_g, math.tau)
+        if p.phase == "set-j2" and "pitch" not in seen:
+            q = loop.snapshot().q
+            seen["pitch"] = q[1] + q[2] + q[3]
+
+    system.start()
+    try:
+        with pytest.raises(SequenceError, match="plan"):       # 10 deg: the estimation's arc is already more
+            asyncio.run(open_door(system, OpenDoorRequest(target_angle_deg=10.0), progress))
+    finally:
+        system.stop()
+    assert abs(seen["yaw"]) < math.radians(2.0), math.degrees(seen["yaw"])
+    assert abs(seen["pitch"]) < LEVEL_TOLERANCE / 2, seen["pitch"]
+
+
 def test_request_validation():
     with pytest.raises(ValueError):
         OpenDoorRequest(side="up")

@@ -10,7 +10,7 @@ import pytest
 from mrr_hil.robot.robot_description import load_robot
 from sim.joint_physics import eq2_friction
 from sim.plant import Plant
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import Scenario, load_scenario, scenario_from_dict
 
 PERIOD = 0.002
 QUIET = {"sensors": {"torque_noise_std_nm": 0.0, "vision_noise_std_m": 0.0}}
@@ -333,6 +333,19 @@ def test_observe_knob_and_ground_truth(robot):
     hinge = p.truth.hinge_in_O_at_start
     assert math.hypot(*(truth - hinge)[:2]) == pytest.approx(p.truth.radius, abs=1e-9)
     assert truth[2] == pytest.approx(p.truth.knob_height, abs=1e-9)
+
+
+def test_observe_door_normal_sees_the_leafs_plane_from_a_yawed_base(robot):
+    d = load_scenario().model_dump()
+    d["start_error"] = {"dx_m": 0.0, "dy_m": 0.0, "dyaw_rad": 0.08}
+    p = Plant(robot, scenario_from_dict(d))
+    obs = np.array([p.observe_door_normal() for _ in range(400)])
+    n = p.truth.door_normal()
+    truth = math.atan2(-n[1], -n[0]) - p.truth.base_pose_in_G()[2]
+    assert abs(truth + 0.08) < 0.01        # the nominal start faces the door: the error is the start's yaw
+    std = p.scenario.sensors.vision_normal_noise_std_rad
+    assert abs(obs.mean() - truth) < 4 * std / math.sqrt(len(obs))
+    assert 0.85 * std < obs.std() < 1.15 * std
 
 
 def test_step_must_be_whole_substeps_and_mjcf_loads(robot):

@@ -97,6 +97,11 @@ class OpenDoorRequest(BaseModel):
     knob_position: tuple[float, float, float] | None = Field(
         None, description="the knob's grasp point in the robot frame O (m), from a vision system; "
                           "default: the simulator's vision")
+    door_yaw_deg: float | None = Field(
+        None, ge=-45.0, le=45.0,
+        description="the direction into the door (the closed leaf's normal, away from the robot) in the robot "
+                    "frame O, deg, from a vision system: the gripper approaches the knob along it; default: the "
+                    "simulator's vision, without one the robot's heading (0)")
     timeout_scale: float = Field(1.0, ge=0.2, le=20.0, description="multiplies every phase timeout")
     identify_friction: bool = Field(
         False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
@@ -341,31 +346,42 @@ class OpenDoor:
             raise SequenceError("approach", "no knob position given and no simulator vision to ask")
         return np.asarray(plant.observe_knob(), float)
 
+    def _door_yaw_in_O(self) -> float:
+        if self.req.door_yaw_deg is not None:
+            return math.radians(self.req.door_yaw_deg)
+        plant = getattr(self.system, "plant", None)
+        return 0.0 if plant is None else float(plant.observe_door_normal())
+
     async def _approach(self) -> None:
         self._enter("approach")
         knob = self._knob_in_O()
+        # The gripper approaches along the door's normal, not the base's heading: a gripper yawed against
+        # the knob's axis tilts as it turns the knob (the start heading's error of up to 5 deg left it
+        # 1-4 deg off level in a third of the random doors, and J2, J3 then had to be re-posed on the
+        # held knob, 3-7 N through the grasp).
+        target_yaw = self._door_yaw_in_O()
+        along = np.array([math.cos(target_yaw), math.sin(target_yaw)])
         lg = self.robot.gripper.length
         try:
             q_open, d15 = self.kin.opening_configuration(float(knob[2]))
         except ValueError as exc:
             raise SequenceError("approach", f"the knob is not in the workable area: {exc}") from exc
-        j5 = knob[:2] - np.array([lg, 0.0])           # the gripper approaches along the base's heading
+        j5 = knob[:2] - lg * along
         if abs(j5[1]) >= d15:
             raise SequenceError("approach", f"the knob is {j5[1]:+.3f} m to the side: outside the workable area")
         forward = float(j5[0] - math.sqrt(d15 * d15 - j5[1] ** 2))
         if abs(forward) > MAX_APPROACH:
             raise SequenceError("approach", f"the base would have to move {forward:+.3f} m to reach the knob "
                                             f"(more than {MAX_APPROACH} m): outside the workable area")
-        self._report(0.1, f"base {forward:+.3f} m")
+        self._report(0.1, f"base {forward:+.3f} m, the gripper at {math.degrees(target_yaw):+.1f} deg")
         if abs(forward) > 0.002:
             await self._await(self.loop.run_controller(DriveStraight(forward, 0.1, self.robot.base.max_accel)),
                               "drive to the knob")
         # The knob seen from where the base now is (odometry: it moved along its heading).
         knob_now = knob.copy()
         knob_now[0] -= forward
-        target_yaw = 0.0      # the gripper along the base's heading, as it approached
         try:
-            pre = knob_now - np.array([PRE_GRASP_BACKOFF, 0.0, 0.0])
+            pre = knob_now - PRE_GRASP_BACKOFF * np.array([along[0], along[1], 0.0])
             q_pre = self.kin.inverse(pre, yaw=target_yaw, level=True, q0=q_open)
             q_grasp = self.kin.inverse(knob_now, yaw=target_yaw, level=True, q0=q_pre)
         except IKError as exc:
