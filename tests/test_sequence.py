@@ -168,6 +168,16 @@ def test_the_gripper_approaches_along_the_doors_normal_and_turns_the_knob_level(
     assert abs(seen["pitch"]) < LEVEL_TOLERANCE / 2, seen["pitch"]
 
 
+@pytest.mark.slow
+def test_an_arm_that_static_friction_stops_a_few_mm_short_still_reaches_the_knob():
+    # The sweep's seed 90: the last 7.5 mrad of J5's move to the knob stay in its static friction and the
+    # arm comes to rest 3.1 mm from the grasp pose (the old 3 mm tolerance: "not reached within 20 s").
+    from mrr_hil.sweep.space import SweepSpace
+    space = SweepSpace(target_angle_deg=10.0)
+    out = run_once(space.scenario(90), space.request(90))
+    assert out["failed_phase"] == "plan", out["message"]          # 10 deg: past the grasp and the estimate
+
+
 def test_request_validation():
     with pytest.raises(ValueError):
         OpenDoorRequest(side="up")

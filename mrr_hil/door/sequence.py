@@ -58,6 +58,9 @@ HELD_JOINTS = (1, 2)            # J2, J3 (post-active, step 4)
 GRASP_MODES = {**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.PASSIVE for j in PASSIVE_JOINTS}}
 
 PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
+REACH_SETTLED_TOL = 0.006       # m: the knob reached, once the arm is at rest this near (the fingers centre it)
+SETTLED_SPEED = 0.005           # rad/s, every joint slower than this for SETTLED_S: the arm has come to rest
+SETTLED_S = 0.25
 HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
 HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
 LEVEL_TOLERANCE = 0.035         # rad: |q2 + q3 + q4| within this (2 deg), the gripper is level and J5 upright
@@ -250,12 +253,22 @@ class OpenDoor:
             raise SequenceError(self.phase, f"{what}: {exc}") from exc
         return await self._await(fut, what)
 
-    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float = 0.003, timeout_s: float = 20.0):
-        """Move ACTIVE joints to `goals` and wait until the TCP is within `tol` m of where they put it."""
+    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float = 0.003, timeout_s: float = 20.0,
+                        settled_tol: float | None = None) -> float:
+        """Move ACTIVE joints to `goals` and wait until the TCP is within `tol` m of where they put it, or,
+        with `settled_tol`, until the arm has come to rest (SETTLED_SPEED for SETTLED_S) within that:
+        a joint's static friction can stop a last few milliradians short.  Returns the TCP's error (m)."""
         await self._await(self.loop.move_joints(goals, None), what)
         target = self.kin.tcp_position(np.array([goals[j] for j in sorted(goals)]))
-        await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - target)) < tol and
-                         float(np.max(np.abs(lp.qd))) < 0.05, timeout_s, what)
+        settled = _still(SETTLED_SPEED, max(1, round(SETTLED_S / self.loop.period)))
+
+        def there(lp) -> bool:
+            err = float(np.linalg.norm(self.kin.tcp_position(lp.q) - target))
+            at_rest = settled(lp)
+            return (err < tol and float(np.max(np.abs(lp.qd))) < 0.05) or (
+                settled_tol is not None and at_rest and err < settled_tol)
+        await self._wait(there, timeout_s, what)
+        return float(np.linalg.norm(self.kin.tcp_position(self.loop.snapshot().q) - target))
 
     # ------------------------------------------------------------------ the task
     async def run(self) -> OpenDoorResult:
@@ -392,7 +405,10 @@ class OpenDoor:
         await self._wait(lambda lp: float(np.linalg.norm(self.kin.tcp_position(lp.q) - p_pre)) < 0.01 and
                          float(np.max(np.abs(lp.qd))) < 0.05, 20.0, "reach the pre-grasp pose")
         self._report(0.8, "arm to the knob")
-        await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob")
+        # The fingers centre the knob across their span as they close (the plant grasps within 20 mm):
+        # an arm that stiction stops a few mm short is close enough.
+        err = await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob", settled_tol=REACH_SETTLED_TOL)
+        self.phases[-1].detail = f"the gripper at {math.degrees(target_yaw):+.1f} deg, {1000 * err:.1f} mm from the knob"
 
     async def _grasp(self) -> None:
         self._enter("grasp")
