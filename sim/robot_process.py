@@ -10,6 +10,7 @@ frames, as it would with the real robot.
     proc = RobotProcess(bus_config, robot, scenario, watchdog_s=0.05, base_divider=10,
                         realtime_priority=40).start()       # returns once the nodes are up
     proc.observe_knob()      # ground truth for the host's "vision", from the child's plant
+    proc.observe_door_normal()   # the door plane's normal, as the same vision sees it
     proc.truth()             # the door's true angle and the emulator's figures
     proc.stop()
 
@@ -156,6 +157,8 @@ class _Requests:
             raise ValueError(f"unknown request {name!r}")
         if kind == "observe_knob":
             return [float(x) for x in plant.observe_knob()]
+        if kind == "observe_door_normal":
+            return float(plant.observe_door_normal())
         if kind == "truth":
             t = plant.truth
             return {"door_angle_rad": float(t.door_angle), "sim_time_s": float(plant.time),
@@ -374,6 +377,9 @@ class RobotProcess:
     def observe_knob(self) -> list[float]:
         return self.request("observe_knob")
 
+    def observe_door_normal(self) -> float:
+        return self.request("observe_door_normal")
+
     def truth(self) -> dict[str, Any]:
         return self.request("truth")
 
@@ -419,6 +425,9 @@ class RemotePlant:
     def observe_knob(self):
         import numpy as np
         return np.asarray(self._proc.observe_knob(), float)
+
+    def observe_door_normal(self) -> float:
+        return float(self._proc.observe_door_normal())
 
     def truth(self) -> dict[str, Any]:
         return self._proc.truth()

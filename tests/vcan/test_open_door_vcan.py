@@ -14,6 +14,7 @@ so that the discrete-time check (k_r dt / armature < 1) holds at the longer
 period.
 """
 import asyncio
+import math
 import sys
 import time
 
@@ -36,7 +37,9 @@ RATE_HZ = 250.0            # with CONTROL's J1 gain (conftest)
 def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
     shared_sim_manager.stop()          # a fresh robot, at its start pose, alone on the bus
     # What a vision system would report: the knob in the robot's frame (the sim's default scenario).
-    knob = Plant(load_robot(), load_scenario()).truth.knob_in_O()
+    seen = Plant(load_robot(), load_scenario())
+    knob = seen.truth.knob_in_O()
+    door_yaw_deg = math.degrees(seen.observe_door_normal())     # and the door's plane, with its noise
     sim = SimProcess(vcan_channel, clock="lockstep").start()
     system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, control=CONTROL,
                                    bus=BusConfig(interface="socketcan", channel=vcan_channel),
@@ -55,6 +58,7 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
         system.start()
         result = asyncio.run(open_door(system, OpenDoorRequest(
             target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob),
+            door_yaw_deg=door_yaw_deg,
             max_yaw_rate=load_robot().base.max_yaw_rate, planner="shortest"), progress))
         assert result.success, result.message
         assert result.final_door_angle_deg == pytest.approx(TARGET_DEG, abs=2.0)
