@@ -249,3 +249,56 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
     plain = _rows(local_sweep[0])[0]           # the model's friction: no identification, nothing to report
     assert plain["identify_friction"] is False and plain["friction_fit_rms_nm"] is None
     assert plain["friction_param_error"] is None
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="Linux /proc")
+def test_a_killed_sweep_takes_its_workers_with_it(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", "mrr_hil", "sweep", "--count", "6", "--out",
+                             str(tmp_path / "k.parquet"), "--no-figures", *SHORT], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers := [k for k in _children(proc.pid)
+                              if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]) < 2:
+            assert time.monotonic() < deadline and proc.poll() is None, "the sweep's workers never started"
+            time.sleep(0.1)
+        time.sleep(1.0)                        # inside their first openings
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 10
+        while alive := [w for w in workers if Path(f"/proc/{w}").exists() and
+                        Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]:
+            assert time.monotonic() < deadline, f"workers {alive} outlived their sweep"
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_sigterm_ends_a_sweep_as_ctrl_c_does_and_the_handler_before_is_put_back():
+    import signal
+    import time
+
+    from mrr_hil.sweep.command import _terminate_as_interrupt
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with _terminate_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)      # the handler runs at the next bytecode
+            time.sleep(1.0)
+    assert signal.getsignal(signal.SIGTERM) is before

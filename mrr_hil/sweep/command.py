@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import signal
 import sys
+import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 #: Command-line option -> sweep-file key; options given on the command line win over the file.
 _KEYS = {"first_seed": "first_seed", "count": "count", "side": "side", "radius": "radius_m",
@@ -85,6 +88,23 @@ def space_data(args: argparse.Namespace) -> dict[str, Any]:
     return data
 
 
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (a scheduler's stop, `kill`) ends a sweep as Ctrl-C does: the finished rows merged, a resume
+    runs the rest.  The handler before is put back after (a caller's, pytest's)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+    before = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def main(args: argparse.Namespace) -> int:
     from mrr_hil.sweep.driver import run_sweep
     from mrr_hil.sweep.engines import EngineUnavailable, make_engine
@@ -110,7 +130,8 @@ def main(args: argparse.Namespace) -> int:
     except EngineUnavailable as exc:
         return refuse(str(exc))
     try:
-        run = run_sweep(space, args.out, engine, progress=not args.no_progress)
+        with _terminate_as_interrupt():
+            run = run_sweep(space, args.out, engine, progress=not args.no_progress)
     except SweepError as exc:
         return refuse(str(exc))
     except KeyboardInterrupt:

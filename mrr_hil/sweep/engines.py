@@ -35,6 +35,21 @@ class Engine(Protocol):
     def close(self) -> None: ...
 
 
+def _die_with_the_sweep() -> None:
+    """A pool worker's initializer: SIGKILL when the sweep that started it dies (Linux's PR_SET_PDEATHSIG).
+    Without it a sweep killed by a signal left its workers running their openings on to the end, for
+    nobody (found with three killed sweeps' workers still busy an hour later)."""
+    import ctypes
+    import signal
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):                     # not Linux: the pool's own shutdown only
+        return
+    if os.getppid() == 1:                                 # the sweep died before the call took effect
+        os._exit(1)
+
+
 @contextlib.contextmanager
 def _worker_environment() -> Iterator[None]:
     """WORKER_ENV in os.environ while worker processes start (they inherit it; keys already set win)."""
@@ -65,7 +80,8 @@ class LocalEngine:
         # spawn, not fork: the parent has threads (the progress bar's, pyarrow's) and a fork copies
         # their locks mid-use; a fresh interpreter per worker is also what a Ray worker is.
         ctx = multiprocessing.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(seeds)), mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(seeds)), mp_context=ctx,
+                                   initializer=_die_with_the_sweep)
         try:
             # The pool starts its processes as work is submitted: they inherit the environment then.
             with _worker_environment():
