@@ -14,7 +14,6 @@ projection of nominal + u_p onto [adapt_lo, adapt_hi] x nominal.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -194,12 +193,15 @@ class ActiveAdaptiveLaw:
         r = [0.0] * n
         saturated = [False] * n
         rows = []                                                # D of eq. 37, one row per joint
+        # numpy's exp (the vector formula's bits on every CPU: with AVX-512 libm's exp differs in the last
+        # digit); f_tau >= 0 (validated): no overflow
+        rhos = np.exp(np.array([consts[j][7] * qdl[j] * qdl[j] for j in range(n)])).tolist()
         for j in range(n):
             lam, neg_kr, tmax, g_inv, visc, f_c, f_s, neg_ftau, neg_fs = consts[j]
             v = qdl[j]
             sj = s[j]
             rj = r[j] = edot[j] + lam * e[j]                     # eq. 36
-            rho = math.exp(neg_ftau * v * v)                  # f_tau >= 0 (validated): no overflow
+            rho = rhos[j]
             rs = rho * sj
             d = (v, sj, rs, neg_fs * v * v * rs)
             rows.append(d)

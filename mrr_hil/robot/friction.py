@@ -14,7 +14,6 @@ a joint at rest produces no chattering feed-forward: with 19-bit encoders at
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,7 +118,8 @@ class PassiveFloats:
     """`passive_torque` and `passive_trend_torque` for fixed parameters, joint by joint on plain floats:
     for five joints several times cheaper than numpy's per-call dispatch on 5-vectors, and the same
     bits (the same operations in the same order; tests/test_friction.py checks it).  The tanh of the
-    smooth sign stays in numpy (numpy's SIMD tanh and math.tanh differ in the last digit)."""
+    smooth sign and the Stribeck term's exp stay in numpy (numpy's SIMD tanh and exp and libm's differ in
+    the last digit: tanh everywhere, exp with AVX-512)."""
 
     def __init__(self, p: FrictionParams, kappa_c: float, kappa_s: float, kappa_b: float, v_eps: float,
                  deadband: float, n: int):
@@ -134,8 +134,12 @@ class PassiveFloats:
     def torque(self, qd: np.ndarray) -> list[float]:
         """passive_torque(qd, p, kappa_c, kappa_s, kappa_b, v_eps, deadband)."""
         s = smooth_sign(qd, self.v_eps, self.deadband).tolist()
-        return [(kc_fc + f_m * math.exp(neg_ftau * (v * v))) * sj + kb_b * v      # f_tau >= 0: no overflow
-                for (kc_fc, f_m, neg_ftau, kb_b), v, sj in zip(self._c, qd.tolist(), s)]
+        qdl = qd.tolist()
+        # numpy's exp, not math.exp: with AVX-512 numpy's SIMD exp differs from libm's in the last digit
+        # for ~5 % of arguments, and these floats must be the vector formula's bits on every CPU
+        rho = np.exp(np.array([neg_ftau * (v * v) for (_, _, neg_ftau, _), v in zip(self._c, qdl)])).tolist()
+        return [(kc_fc + f_m * r) * sj + kb_b * v      # f_tau >= 0: no overflow
+                for (kc_fc, f_m, _, kb_b), v, sj, r in zip(self._c, qdl, s, rho)]
 
     def trend(self, qd: np.ndarray, external: list[float], gain: float) -> list[float]:
         """passive_trend_torque(qd, external, p, kappa_c, kappa_s, v_eps, gain)."""
