@@ -191,7 +191,9 @@ def verdict(r: dict, max_rss_growth_mb: float) -> list[str]:
     if r.get("error"):
         bad.append(r["error"])
     if r["succeeded"] != r["n"]:
-        bad.append(f"{r['n'] - r['succeeded']} of {r['n']} openings did not succeed")
+        why = "; ".join(f"{i + 1}: {o['outcome']}: {o.get('message')}" for i, o in enumerate(r["openings"])
+                        if o["outcome"] != "succeeded")
+        bad.append(f"{r['n'] - r['succeeded']} of {r['n']} openings did not succeed ({why})")
     f = r.get("flat")
     if f:
         if f["open_files_growth"] > 0:

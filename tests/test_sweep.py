@@ -136,7 +136,7 @@ def test_a_second_call_with_the_same_output_skips_the_seeds_already_done(local_s
     assert not out.with_name(out.name + ".parts").exists()
     for r in rows:
         # Refused at the plan (the door is already past 10 deg), and said so, with the estimate kept.
-        assert r["failed_phase"] == "plan" and not r["success"] and "start_angle" in r["failure_reason"]
+        assert r["failed_phase"] == "plan" and not r["success"] and "already at" in r["failure_reason"]
         assert r["true_door_angle_deg"] > 10.0 and r["est_radius_m"] == pytest.approx(r["radius_m"], abs=0.02)
         assert r["est_radius_std_m"] > 0 and r["sim_time_s"] > 5.0 and r["pull_radial_peak_n"] is None
     # Four different doors.
@@ -167,10 +167,10 @@ def test_summary_and_figures_from_the_rows(local_sweep, tmp_path):
     s = summarize(pq.read_table(out))
     assert (s.n, s.succeeded) == (4, 0) and s.exceptions == 0
     [(cause, seeds)] = s.failures.items()          # one cause, numbers taken out so the four group
-    assert cause.startswith("plan: ValueError: need") and seeds == [0, 1, 2, 3]
+    assert cause.startswith("plan: the door is already at # deg after the estimation") and seeds == [0, 1, 2, 3]
     radius = next(e for e in s.errors if e.label == "radius")
     assert radius.n == 4 and 0 < radius.percentiles[50] <= radius.max < 20.0
-    assert "**0/4 opened" in s.markdown() and "| plan: ValueError" in s.markdown()
+    assert "**0/4 opened" in s.markdown() and "| plan: the door is already at" in s.markdown()
     assert s.identification == [] and "friction fit" not in s.markdown()     # none was identified
     figs = write_figures(pq.read_table(out), tmp_path / "figs")
     assert [f.name for f in figs] == ["success_map.png", "forces.png", "estimate_errors.png"]

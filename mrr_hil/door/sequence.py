@@ -510,6 +510,10 @@ class OpenDoor:
         phi0 = abs(float(DoorTracker(hinge, est.closed_bearing, self.door.sign).angle(
             tool_pose(self.kin, self.loop.q, pose)[0])))
         target = math.radians(self.req.target_angle_deg)
+        if phi0 >= target:
+            raise SequenceError("plan", f"the door is already at {math.degrees(phi0):.1f} deg after the estimation, "
+                                        f"not short of the {self.req.target_angle_deg:g} deg asked for: ask for "
+                                        f"more than the estimation's arc")
         try:
             plan = plan_opening(g, start_g, float(pose[2]), target, planner=self.req.planner, start_angle=phi0)
             check_plan(plan, self.robot)
