@@ -54,6 +54,9 @@ def test_no_faults_without_a_simulator(virtual_channel):
         system.stop()
 
 
+# A real-time robot process: run alone on the machine (beside the vcan guest its fault's 0.2 s saw no
+# SYNC at all, in CI and here under load).
+@pytest.mark.realtime
 def test_a_fault_reaches_the_robot_in_its_own_process(virtual_channel):
     system = System(SystemSettings(sim=SimMode.REALTIME, bus=BusConfig(channel=virtual_channel),
                                    robot_transport="unix"))
