@@ -4,8 +4,9 @@ Phases (each with a timeout in loop time, i.e. simulated time in lockstep):
   prepare   every module alive and fault-free; joints enabled, holding
   identify-friction  (only with `identify_friction`) J1, J4, J5 swept one at a time, the knob not
             yet grasped, eq. 2 fitted and put in force (mrr_hil.control.friction_identification)
-  approach  locate the knob (vision), drive the base so the opening
-            configuration reaches it, move the arm in active mode (IK)
+  approach  locate the knob and the door's plane (vision), drive the base so the opening
+            configuration reaches it, move the arm in active mode (IK), the gripper along
+            the door's normal
   grasp     the arm passive, close the gripper on the knob (the fingers centre it), then J2, J3
             held and J1, J4, J5 passive; turn the knob (unlatches the door)
   estimate  the base backs a short way, gently, the door follows; tool poses from the encoders
