@@ -310,8 +310,8 @@ class BaseDrive(_Client):
     def command_frame(self, c: BaseCommand) -> can.Message:
         return self.owner.codec.base_command(c)
 
-    def gripper(self, action: GripperAction, angle: float = 0.0) -> None:
-        self.owner.send(self.owner.codec.gripper(action, angle))
+    def gripper(self, action: GripperAction, angle: float = 0.0, speed: float = 0.0) -> None:
+        self.owner.send(self.owner.codec.gripper(action, angle, speed))
 
     def clear_faults(self, mask: Fault = Fault(0xFFFF)) -> None:
         self.owner.send(self.owner.codec.clear_faults(self.node, mask))

@@ -130,8 +130,9 @@ class Codec:
         return self._frame(self.base_node, layout,
                            layout.encode_fields(speed=c.speed, yaw_rate=c.yaw_rate, enable=int(c.enable)))
 
-    def gripper(self, action: GripperAction, angle: float = 0.0) -> can.Message:
-        return self._msg(self.base_node, self._base["GRIPPER"], {"action": int(action), "angle": angle})
+    def gripper(self, action: GripperAction, angle: float = 0.0, speed: float = 0.0) -> can.Message:
+        return self._msg(self.base_node, self._base["GRIPPER"], {"action": int(action), "angle": angle,
+                                                                  "speed": speed})
 
     def sync(self, counter: int, period: float) -> can.Message:
         # One SYNC a cycle, and its bytes depend on the counter's low byte and the period alone: each
@@ -288,7 +289,7 @@ class Codec:
             if kind == "SPEEDS":
                 return BaseSpeeds(v["left_track"], v["right_track"], v["speed"], v["yaw_rate"], stamp)
             if kind == "GRIPPER":
-                return GripperCommand(GripperAction(int(v["action"])), v["angle"])
+                return GripperCommand(GripperAction(int(v["action"])), v["angle"], v["speed"])
         # Kinds shared by joints and the base.
         if kind == "CLEAR_FAULTS":
             return ClearFaults(Fault(int(v["mask"])))

@@ -220,6 +220,7 @@ class ParamWrite:
 class GripperCommand:
     action: GripperAction
     angle: float = 0.0        # rad, for TURN_KNOB
+    speed: float = 0.0        # m/s, for CLOSE: the fingers' closing speed (0: the gripper's own)
 
 
 @dataclass(slots=True)

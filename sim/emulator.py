@@ -251,7 +251,7 @@ class Emulator:
         before = (self.base.gripper_closed, self.base.knob_turned)
         for action in self.base.take_gripper_actions():
             if action.action is GripperAction.CLOSE:
-                self.plant.grasp()
+                self.plant.grasp(action.speed)
             elif action.action is GripperAction.OPEN:
                 self.plant.release()
             elif action.action is GripperAction.TURN_KNOB:

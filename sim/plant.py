@@ -133,6 +133,7 @@ class Plant:
         self._roll_target = 0.0
         self._weld_ref: tuple[np.ndarray, np.ndarray] | None = None
         self._centred = False         # the fingers have centred the knob on the roll axis
+        self._centring_speed = self.scenario.plant.finger_centring_speed   # m/s, the close in progress
         self._closer = (scenario.door.closer_preload, scenario.door.closer_stiffness)
 
         imp, pc = S.GRASP_IMPEDANCE, scenario.plant
@@ -379,7 +380,7 @@ class Plant:
         """
         pos0, quat0 = self._weld_ref
         across = float(math.hypot(pos0[1], pos0[2]))
-        step = self.scenario.plant.finger_centring_speed * self.timestep
+        step = self._centring_speed * self.timestep
         if across <= step:
             pos0[1] = pos0[2] = 0.0
             self._centred = True
@@ -415,10 +416,14 @@ class Plant:
         """What the gripper's sensor says: holding the knob, the fingers closed (the knob centred)."""
         return self._grasped and self._centred
 
-    def grasp(self) -> bool:
-        """Close the gripper on the knob: only within the scenario's tolerance.  Returns whether it grasped."""
+    def grasp(self, speed: float = 0.0) -> bool:
+        """Close the gripper on the knob: only within the scenario's tolerance.  Returns whether it grasped.
+        speed: the fingers' closing speed (m/s), at most the gripper's own (the scenario's
+        finger_centring_speed, also what 0 asks for)."""
         if self._grasped:
             return True
+        top = self.scenario.plant.finger_centring_speed
+        self._centring_speed = top if not 0.0 < speed < top else speed
         pc = self.scenario.plant
         dist, ang = self.grasp_error()
         if dist > pc.grasp_tolerance_m or ang > pc.grasp_tolerance_rad:

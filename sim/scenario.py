@@ -145,7 +145,8 @@ class PlantConfig(_Strict):
     knob_turn_rate: float = Field(3.0, ge=0.1, le=20.0, description="gripper roll rate when turning the knob (rad/s)")
     finger_centring_speed: float = Field(0.02, ge=0.001, le=1.0,
                                          description="closing fingers pull the knob onto the gripper's roll axis "
-                                                     "at this speed (m/s); the gripper reports closed once centred")
+                                                     "at this speed (m/s) at most (a close may ask for less); the "
+                                                     "gripper reports closed once centred")
 
 
 class Scenario(_Strict):
@@ -309,11 +310,16 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     return scenario_from_dict(data, where)
 
 
+#: The odometry errors' own random stream in random_scenario: Generator((seed, ODOMETRY_STREAM)).
+ODOMETRY_STREAM = 17
+
+
 def random_scenario(seed: int, *, radius_range: tuple[float, float] = (0.70, 0.95),
                     knob_height_range: tuple[float, float] = (0.85, 1.10),
                     start_error_xy_m: float = 0.05, start_error_yaw_rad: float = math.radians(5.0),
                     friction_scale_range: tuple[float, float] = (0.70, 1.30), side: str | None = None,
-                    base: Scenario | None = None) -> Scenario:
+                    base: Scenario | None = None,
+                    odometry: tuple[float, float, float, float] | None = None) -> Scenario:
     """A scenario of the robustness sweep (`mrr-hil sweep`), drawn from numpy Generator(seed).
 
     Door radius and knob height uniform in their ranges, start error uniform
@@ -321,6 +327,9 @@ def random_scenario(seed: int, *, radius_range: tuple[float, float] = (0.70, 0.9
     friction parameters (b_m, f_c, f_s) scaled by uniform(*friction_scale_range),
     independently.  The scenario's own seed (sensor noise) is `seed` too.
     The order of the draws is part of the contract: a seed names one door.
+    `odometry` (speed scale std, yaw-rate scale std, speed noise std, yaw-rate noise std): the base's
+    odometry errors, the scales drawn from N(0, std) on their own stream, Generator((seed,
+    ODOMETRY_STREAM)), so that the door's other draws stay what they were; None: the base's odometry.
     """
     rng = np.random.default_rng(seed)
     base = base or Scenario()
@@ -340,4 +349,10 @@ def random_scenario(seed: int, *, radius_range: tuple[float, float] = (0.70, 0.9
     data = base.model_dump()
     data.update(name=f"random-{seed}", seed=int(seed), door=door.model_dump(), start_error=err.model_dump(),
                 joints={k: v.model_dump() for k, v in joints.items()})
+    if odometry is not None:
+        speed_std, yaw_std, speed_noise, yaw_noise = odometry
+        e = np.random.default_rng((seed, ODOMETRY_STREAM)).normal(0.0, 1.0, 2)
+        data["odometry"] = OdometryConfig(speed_scale_error=float(speed_std * e[0]),
+                                          yaw_rate_scale_error=float(yaw_std * e[1]),
+                                          speed_noise_std=speed_noise, yaw_rate_noise_std=yaw_noise).model_dump()
     return scenario_from_dict(data, f"random_scenario({seed})")

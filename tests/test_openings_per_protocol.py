@@ -83,8 +83,11 @@ def test_the_recording_shows_every_joint_from_its_own_protocols_frames(robot):
     # The arm ends where the project's own modules' arm ends (the same opening: within 2 deg a joint).
     mrr_end = read_mcap(ref["mcap_path"], skip=frozenset({"/telemetry", "/can/frames"}))["messages"]["/joint_states"][-1]
     assert states[-1]["position"] == pytest.approx(mrr_end["position"], abs=math.radians(2.0))
-    # J2 and J3 hold their grasp angles through the pull (they are post-active): the same in both.
-    pull = [m["position"] for m in states[len(states) // 2:]]
+    # J2 and J3 hold their grasp angles from the alignment on (they are post-active): the same in both.
+    progress = zip(rec["log_times"]["/task/progress"], rec["messages"]["/task/progress"])
+    align_ns = next(t for t, p in progress if p["phase"] == "align")
+    pull = [m["position"] for t, m in zip(rec["log_times"]["/joint_states"], states) if t >= align_ns]
+    assert len(pull) > 200
     for j in (1, 2):
         assert max(p[j] for p in pull) - min(p[j] for p in pull) < math.radians(1.0), j
     frames = rec["messages"]["/can/frames"]

@@ -14,6 +14,7 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -44,7 +45,20 @@ def _rows(path: Path, wall: bool = False) -> list[dict]:
 
 def test_default_space_draws_the_robustness_scenarios_and_hinge_errors_have_their_own_stream():
     space = SweepSpace()
-    assert space.scenario(5) == random_scenario(5) and space.request(5).hinge_error_mm == 0.0
+    drawn = space.scenario(5)
+    # the default space's doors: random_scenario's, with the odometry's errors drawn on their own stream at
+    # the robot description's stated accuracy (1 %, 2 %); everything else as random_scenario(5) draws it
+    assert drawn.model_copy(update={"odometry": random_scenario(5).odometry}) == random_scenario(5)
+    assert drawn == random_scenario(5, odometry=(0.01, 0.02, 0.002, 0.004))
+    scales = [(sc.odometry.speed_scale_error, sc.odometry.yaw_rate_scale_error)
+              for sc in map(space.scenario, range(200))]
+    assert len(set(scales)) == 200
+    assert np.std([v for v, _ in scales]) == pytest.approx(0.01, rel=0.2)
+    assert np.std([w for _, w in scales]) == pytest.approx(0.02, rel=0.2)
+    assert SweepSpace(odometry_scale_std=(0.0, 0.0), odometry_noise_std=(0.0, 0.0)).scenario(5) == random_scenario(5)
+    with pytest.raises(ValueError, match="odometry_scale_std"):
+        SweepSpace(odometry_scale_std=(0.2, 0.02))
+    assert space.request(5).hinge_error_mm == 0.0 and space.request(5).calibrate_odometry
     h = SweepSpace(hinge_error_mm=(0.0, 50.0))
     errs = [h.hinge_error(s) for s in range(20)]
     assert all(0.0 <= e <= 50.0 for e in errs) and len(set(errs)) == 20 and errs == [h.hinge_error(s) for s in range(20)]
@@ -171,7 +185,10 @@ def test_summary_and_figures_from_the_rows(local_sweep, tmp_path):
     radius = next(e for e in s.errors if e.label == "radius")
     assert radius.n == 4 and 0 < radius.percentiles[50] <= radius.max < 20.0
     assert "**0/4 opened" in s.markdown() and "| plan: the door is already at" in s.markdown()
-    assert s.identification == [] and "friction fit" not in s.markdown()     # none was identified
+    # no friction was identified; each task calibrated its odometry (within a per cent of the truth)
+    assert [i.label for i in s.identification] == ["odometry's distance scale off the truth",
+                                                   "odometry's yaw scale off the truth"]
+    assert all(i.n == 4 and i.max < 1.0 for i in s.identification) and "friction fit" not in s.markdown()
     figs = write_figures(pq.read_table(out), tmp_path / "figs")
     assert [f.name for f in figs] == ["success_map.png", "forces.png", "estimate_errors.png"]
     assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000 for f in figs)
@@ -241,7 +258,9 @@ def test_identify_friction_makes_each_task_identify_its_robots_friction_first(tm
     from mrr_hil.sweep.row import SCHEMA
     summary = summarize(pa.Table.from_pylist([row], schema=SCHEMA))
     assert [s.label for s in summary.identification] == ["friction fit RMS residual, worst joint",
-                                                        "identified B, f_c, f_s off the plant's, worst"]
+                                                        "identified B, f_c, f_s off the plant's, worst",
+                                                        "odometry's distance scale off the truth",
+                                                        "odometry's yaw scale off the truth"]
     assert summary.identification[1].max == pytest.approx(100 * row["friction_param_error"])
     assert "| identified B, f_c, f_s off the plant's, worst (%) | 1 |" in summary.markdown()
     peak_phase = next(ph for p, ph in FORCE_PHASES.items() if ph and row[f"{p}_radial_peak_n"] == row["grasp_radial_peak_n"])

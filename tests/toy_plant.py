@@ -82,7 +82,7 @@ class ToyPlant:
     def base_speeds(self):
         return self.v, self.w
 
-    def grasp(self) -> bool:
+    def grasp(self, speed: float = 0.0) -> bool:
         self.grasped = True
         return True
 

@@ -82,8 +82,8 @@ class CanHardware:
     async def request_mode(self, joint: int, mode: Mode) -> None:
         self.owner.joints[joint].send_mode(mode)
 
-    async def gripper(self, action: GripperAction, angle: float = 0.0) -> None:
-        self.owner.base.gripper(action, angle)
+    async def gripper(self, action: GripperAction, angle: float = 0.0, speed: float = 0.0) -> None:
+        self.owner.base.gripper(action, angle, speed)
 
     async def reset_faults(self, mask: Fault = Fault(0xFFFF)) -> None:
         """The e-stop latch off in every node, then every node's faults in `mask` cleared."""

@@ -48,6 +48,7 @@ from mrr_hil.robot.friction import FrictionParams
 from mrr_hil.control.hardware import HardwareCommands, HardwareInterface, HardwareState
 from mrr_hil.control.joint_modes import HostMode, JointModeManager, ModeEvent, ModeTransitionError, PreparedSwitch
 from mrr_hil.control.mode_laws import ActiveLaw, HoldLaw, PassiveLaw
+from mrr_hil.control.odometry_correction import OdometryCorrection, OdometryFactors
 from mrr_hil.control.pacing import CycleStats, LoopThread, LoopTiming, make_pacer
 from mrr_hil.robot.robot_description import RobotDescription, load_robot
 from mrr_hil.control.trajectory import min_jerk
@@ -155,6 +156,7 @@ class Gripper:
 
     action: GripperAction
     angle: float = 0.0
+    speed: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -283,7 +285,9 @@ class ControlLoop:
         self.feedback_jumps = 0       # implausible encoder jumps seen
         self.brake_slips = 0          # braked joints seen moving
         self.dropped_out = 0          # enabled joints that fell out of their mode unasked (a reboot)
-        self.base: BaseOdometry | None = None
+        self.base: BaseOdometry | None = None        # the odometry as calibrated (see correct_odometry)
+        self.base_raw: BaseOdometry | None = None    # as the base reported it
+        self._odometry: OdometryCorrection | None = None
         self.base_cmd = BaseCommand(0.0, 0.0, True)
         self.constraint_torque: np.ndarray | None = None
         self._controller: tuple[CycleController, concurrent.futures.Future] | None = None
@@ -355,7 +359,22 @@ class ControlLoop:
         TimeoutError after timeout_s of loop time (simulated time in lockstep)."""
         return self.run_controller(_WaitUntil(predicate, timeout_s, what))
 
+    @property
+    def odometry_factors(self) -> OdometryFactors:
+        """The odometry's calibration in force (true / reported; 1, 1 until one is made)."""
+        return OdometryFactors() if self._odometry is None else self._odometry.factors
+
     # Loop-thread only: for CycleControllers.
+    def correct_odometry(self, factors: OdometryFactors) -> None:
+        """Scale the base's reported pose increments by `factors` from the next odometry frame on
+        (`loop.base` carries on from where it is: no jump in the task's frame)."""
+        if self._odometry is None:
+            self._odometry = OdometryCorrection(factors)
+            if self.base_raw is not None:
+                self._odometry(self.base_raw)          # anchored on the last frame
+        else:
+            self._odometry.set_factors(factors)
+
     def command_base(self, speed: float, yaw_rate: float) -> None:
         b = self.robot.base
         # min/max: np.clip on a scalar costs ~20x more, every cycle of a pull
@@ -380,9 +399,10 @@ class ControlLoop:
         """A future resolved once `seconds` of loop time have passed (simulated time in lockstep)."""
         return self.submit(After(float(seconds)))
 
-    def gripper(self, action: GripperAction, angle: float = 0.0) -> concurrent.futures.Future:
-        """Send a gripper action from the loop's thread; resolved once it is on the bus."""
-        return self.submit(Gripper(GripperAction(action), float(angle)))
+    def gripper(self, action: GripperAction, angle: float = 0.0, speed: float = 0.0) -> concurrent.futures.Future:
+        """Send a gripper action from the loop's thread; resolved once it is on the bus.  angle: the knob
+        turn's (rad); speed: the fingers' closing speed (m/s, 0: the gripper's own)."""
+        return self.submit(Gripper(GripperAction(action), float(angle), float(speed)))
 
     def reset_faults(self, mask: Fault = Fault(0xFFFF)) -> concurrent.futures.Future:
         """Clear the e-stop latch and the faults in every module; resolved once the frames are sent."""
@@ -648,7 +668,7 @@ class ControlLoop:
         return None
 
     async def _on_gripper(self, req: "Gripper", fut, cycle: int, t: float):
-        await self._hardware_call("gripper", "a gripper")(req.action, req.angle)
+        await self._hardware_call("gripper", "a gripper")(req.action, req.angle, req.speed)
         return None
 
     async def _on_reset_faults(self, req: "ResetFaults", fut, cycle: int, t: float):
@@ -772,7 +792,8 @@ class ControlLoop:
             self._base_seq = b.seq
             self._have_base = True
             self._base_age = 0
-            self.base = b
+            self.base_raw = b
+            self.base = b if self._odometry is None else self._odometry(b)
         else:
             self._base_age += 1
         if jumped:

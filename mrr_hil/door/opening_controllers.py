@@ -73,6 +73,14 @@ class Samples:
         return len(self.points)
 
 
+def _trapezoid(remaining: float, current: float, cruise: float, accel: float, period: float) -> float:
+    """The next command of a trapezoid toward the goal: sqrt(2 a d) near it, capped at the cruise
+    rate, changed by at most accel * period a cycle."""
+    goal = math.copysign(min(cruise, math.sqrt(2 * accel * abs(remaining))), remaining)
+    step = accel * period
+    return min(max(goal, current - step), current + step)
+
+
 class DriveStraight:
     """Drive the base `distance` m along its heading (negative: backward), then stop.
 
@@ -116,11 +124,49 @@ class DriveStraight:
         if t - self._t0 > self.timeout_s:
             raise TimeoutError(f"base did not cover {self.distance:+.3f} m in {self.timeout_s:g} s "
                                f"(covered {travelled:+.3f} m)")
-        # Trapezoid toward the goal: v = sqrt(2 a d) near it, capped at the cruise speed.
-        v_goal = math.copysign(min(self.speed, math.sqrt(2 * self.accel * abs(remaining))), remaining)
-        dv = self.accel * loop.period
-        self._v = min(max(v_goal, self._v - dv), self._v + dv)
+        self._v = _trapezoid(remaining, self._v, self.speed, self.accel, loop.period)
         loop.command_base(self._v, 0.0)
+        return None
+
+
+class TimedMove:
+    """Drive `distance` m along the heading or turn `angle` rad (positive: left) on a trapezoid in time,
+    open loop, then stop; returns the travel the profile commanded.
+
+    For motions whose end need not be exact (the odometry's calibration measures wherever the base
+    came to rest): a feedback stop on the odometry, which the base reports every few SYNCs, comes
+    late and backs up, and every reversal makes a passive joint stick and slip under the grasp."""
+
+    def __init__(self, distance: float = 0.0, angle: float = 0.0, *, speed: float, accel: float):
+        if (distance == 0.0) == (angle == 0.0):
+            raise ValueError("a TimedMove drives or turns: give a distance or an angle, not both")
+        travel = distance or angle
+        cruise, accel = abs(speed), abs(accel)
+        ramp = cruise / accel
+        if accel * ramp * ramp > abs(travel):          # too short to reach the cruise rate: a triangle
+            ramp = math.sqrt(abs(travel) / accel)
+            cruise = accel * ramp
+        self._rate, self._ramp = math.copysign(cruise, travel), ramp
+        self._duration = 2 * ramp + (abs(travel) - cruise * ramp) / cruise
+        self._turn = angle != 0.0
+        self.travel = travel
+        self._t0: float | None = None
+
+    def rate(self, elapsed: float) -> float:
+        """The commanded speed (m/s) or yaw rate (rad/s) `elapsed` s into the move."""
+        if elapsed <= 0.0 or elapsed >= self._duration:
+            return 0.0
+        return self._rate * min(1.0, elapsed / self._ramp, (self._duration - elapsed) / self._ramp)
+
+    def update(self, loop, t: float):
+        if self._t0 is None:
+            self._t0 = t
+        elapsed = t - self._t0
+        if elapsed >= self._duration:
+            loop.command_base(0.0, 0.0)
+            return self.travel
+        r = self.rate(elapsed + loop.period)        # the command in force over the coming period
+        loop.command_base(0.0, r) if self._turn else loop.command_base(r, 0.0)
         return None
 
 

@@ -46,6 +46,7 @@ from mrr_hil.control.friction_identification import (FrictionIdentification, Fri
                                                      FrictionSweepConfig, identify_friction)
 from mrr_hil.control.holding import hold_where_they_are
 from mrr_hil.control.joint_modes import HostMode
+from mrr_hil.door.odometry_calibration import OdometryCalibration, OdometryCalibrationResult
 from mrr_hil.robot.kinematics import ArmKinematics, IKError
 from mrr_hil.door.opening_controllers import (
     AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
@@ -59,6 +60,12 @@ HELD_JOINTS = (1, 2)            # J2, J3 (post-active, step 4)
 GRASP_MODES = {**{j: HostMode.POST_ACTIVE for j in HELD_JOINTS}, **{j: HostMode.PASSIVE for j in PASSIVE_JOINTS}}
 
 PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob first
+# The fingers close slowly: the arm they pull into place (across the knob, by the approach's few mm)
+# starts from rest at their speed, and J5's rotor (I_m gamma^2 = 0.06 kg m^2) seen through the
+# gripper's 0.12 m is ~4 kg at the fingers: at the gripper's own 20 mm/s the grasp took 3-4 N to
+# start it, the largest force of the whole grasp on most random doors; at 5 mm/s, 1-2 N.
+GRASP_CLOSE_SPEED = 0.005       # m/s
+GRASP_CLOSE_TIMEOUT_S = 5.0     # s: 20 mm across (the most the fingers take) at that speed, and a margin
 REACH_SETTLED_TOL = 0.006       # m: the knob reached, once the arm is at rest this near (the fingers centre it)
 SETTLED_SPEED = 0.005           # rad/s, every joint slower than this for SETTLED_S: the arm has come to rest
 SETTLED_S = 0.25
@@ -107,6 +114,10 @@ class OpenDoorRequest(BaseModel):
                     "frame O, deg, from a vision system: the gripper approaches the knob along it; default: the "
                     "simulator's vision, without one the robot's heading (0)")
     timeout_scale: float = Field(1.0, ge=0.2, le=20.0, description="multiplies every phase timeout")
+    calibrate_odometry: bool = Field(
+        True, description="with the knob grasped and the door still latched, drive the base 5 cm back and forth and "
+                          "turn it 0.1 rad each way, the arm passive, and scale the odometry by what the arm's "
+                          "encoders measured of that motion (~6 s of robot time; docs/planning.md)")
     identify_friction: bool = Field(
         False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
                            "and compensate that in the passive joints (~30 s of robot time; the result is kept as "
@@ -143,6 +154,7 @@ class OpenDoorResult:
     phases: list[PhaseRecord]
     message: str = ""
     friction: dict | None = None       # the identification made first (identify_friction), its account
+    odometry: dict | None = None       # the odometry's calibration (calibrate_odometry), its account
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -191,6 +203,7 @@ class OpenDoor:
         self.plan_info: dict[str, Any] = {}
         self._pull: Pull | None = None
         self.friction: FrictionIdentification | None = None
+        self.odometry: OdometryCalibrationResult | None = None
         self._weight = dict(_WEIGHT)
         if request.identify_friction:
             self._weight = {k: (IDENTIFY_WEIGHT if k == "identify-friction" else w * (1 - IDENTIFY_WEIGHT))
@@ -254,20 +267,18 @@ class OpenDoor:
             raise SequenceError(self.phase, f"{what}: {exc}") from exc
         return await self._await(fut, what)
 
-    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float = 0.003, timeout_s: float = 20.0,
-                        settled_tol: float | None = None) -> float:
-        """Move ACTIVE joints to `goals` and wait until the TCP is within `tol` m of where they put it, or,
-        with `settled_tol`, until the arm has come to rest (SETTLED_SPEED for SETTLED_S) within that:
-        a joint's static friction can stop a last few milliradians short.  Returns the TCP's error (m)."""
+    async def _move_tcp(self, goals: dict[int, float], what: str, tol: float, timeout_s: float = 20.0) -> float:
+        """Move ACTIVE joints to `goals` and wait until the arm has come to rest (SETTLED_SPEED for
+        SETTLED_S) with the TCP within `tol` m of where they put it: a joint's static friction can stop a
+        last few milliradians short, and the gripper must not close on a knob while the arm still moves
+        (the grasp would stop it: a 4 N impulse at 2 cm/s).  Returns the TCP's error (m)."""
         await self._await(self.loop.move_joints(goals, None), what)
         target = self.kin.tcp_position(np.array([goals[j] for j in sorted(goals)]))
         settled = _still(SETTLED_SPEED, max(1, round(SETTLED_S / self.loop.period)))
 
         def there(lp) -> bool:
-            err = float(np.linalg.norm(self.kin.tcp_position(lp.q) - target))
             at_rest = settled(lp)
-            return (err < tol and float(np.max(np.abs(lp.qd))) < 0.05) or (
-                settled_tol is not None and at_rest and err < settled_tol)
+            return at_rest and float(np.linalg.norm(self.kin.tcp_position(lp.q) - target)) < tol
         await self._wait(there, timeout_s, what)
         return float(np.linalg.norm(self.kin.tcp_position(self.loop.snapshot().q) - target))
 
@@ -299,7 +310,8 @@ class OpenDoor:
         return OpenDoorResult(success, math.degrees(final), self.req.target_angle_deg, self.req.strategy,
                               estimate_dict(self.estimate), self.plan_info, self.phases,
                               f"door at {math.degrees(final):.1f} deg ({self._pull.finished_by})",
-                              None if self.friction is None else self.friction.info())
+                              None if self.friction is None else self.friction.info(),
+                              None if self.odometry is None else self.odometry.to_dict())
 
     async def _make_safe(self, reason: str) -> None:
         """Base stopped, every joint holding where it is; braked if holding cannot be had."""
@@ -408,7 +420,7 @@ class OpenDoor:
         self._report(0.8, "arm to the knob")
         # The fingers centre the knob across their span as they close (the plant grasps within 20 mm):
         # an arm that stiction stops a few mm short is close enough.
-        err = await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob", settled_tol=REACH_SETTLED_TOL)
+        err = await self._move_tcp(dict(enumerate(q_grasp)), "reach the knob", tol=REACH_SETTLED_TOL)
         self.phases[-1].detail = f"the gripper at {math.degrees(target_yaw):+.1f} deg, {1000 * err:.1f} mm from the knob"
 
     async def _grasp(self) -> None:
@@ -418,13 +430,27 @@ class OpenDoor:
         # its own position loops, and would keep that load through the grasp. Then J2, J3 take hold
         # where the fingers put them.
         await self._switch({j: HostMode.PASSIVE for j in ALL}, what="arm passive")
-        await self._await(self.loop.gripper(GripperAction.CLOSE), "close the gripper")
-        await self._wait(lambda lp: _base_status(lp, "gripper_closed"), 1.0, "the gripper closing on the knob")
+        await self._await(self.loop.gripper(GripperAction.CLOSE, speed=GRASP_CLOSE_SPEED), "close the gripper")
+        await self._wait(lambda lp: _base_status(lp, "gripper_closed"), GRASP_CLOSE_TIMEOUT_S,
+                         "the gripper closing on the knob")
+        if self.req.calibrate_odometry:
+            await self._calibrate_odometry()
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         self._report(0.5, "turning the knob")
         await self._await(self.loop.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle),
                           "turn the knob")
         await self._wait(lambda lp: _base_status(lp, "knob_turned"), 5.0, "the knob turning")
+
+    async def _calibrate_odometry(self) -> None:
+        """The latched door holds the knob still: the passive arm's encoders measure the base's motion."""
+        self._report(0.3, "calibrating the odometry against the latched door")
+        b = self.robot.base
+        cal = OdometryCalibration(self.kin, b.odometry, b.max_accel, b.max_yaw_accel)
+        self.odometry = res = await self._await(self.loop.run_controller(cal), "calibrate the odometry")
+        self.phases[-1].detail = (f"odometry x{res.factors.speed:.4f} +-{100 * res.speed_std:.2f} % (speed), "
+                                  f"x{res.factors.yaw_rate:.4f} +-{100 * res.yaw_rate_std:.2f} % (yaw)"
+                                  + (f", {res.unsettled_rests} rests with the arm not settled" if res.unsettled_rests
+                                     else ""))
 
     async def _estimate(self) -> None:
         self._enter("estimate")
@@ -443,9 +469,12 @@ class OpenDoor:
             # sagitta, which the odometry's errors bend (3x the pose fit's spread with robot.toml's odometry).
             poses, times = samples.odometry()
             odo = self.robot.base.odometry
-            track = OdometryTrack(poses, times, self.loop.period, speed_scale_std=odo.speed_scale_std,
-                                  yaw_rate_scale_std=odo.yaw_rate_scale_std, speed_noise_std=odo.speed_noise_std,
-                                  yaw_rate_noise_std=odo.yaw_rate_noise_std)
+            # The scale errors are what the calibration left (its own sigma), else the robot's stated ones.
+            cal = self.odometry
+            track = OdometryTrack(poses, times, self.loop.period,
+                                  speed_scale_std=odo.speed_scale_std if cal is None else cal.speed_std,
+                                  yaw_rate_scale_std=odo.yaw_rate_scale_std if cal is None else cal.yaw_rate_std,
+                                  speed_noise_std=odo.speed_noise_std, yaw_rate_noise_std=odo.yaw_rate_noise_std)
             est = fit_door(points, yaws, method=ESTIMATION_METHOD, fit_mask=samples.steady_mask(), odometry=track)
         except ValueError as exc:
             raise SequenceError("estimate", f"the door could not be estimated: {exc}") from exc

@@ -133,6 +133,8 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
         est = result.estimate
         if result.friction is not None:
             out["friction"] = result.friction
+        if result.odometry is not None:
+            out["odometry"] = result.odometry
     except SequenceError as exc:
         out.update(success=False, final_door_angle_deg=None, message=str(exc), failed_phase=exc.phase)
         est = None
@@ -142,6 +144,13 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
         if friction.get("source") == "identified":
             out["friction"] = dict(friction)
             out["friction_truth"] = beside_truth(out["friction"], sim_truth(system))
+        # The odometry's calibration in force at the end (a later phase's failure drops the task's account)
+        f = system.loop.odometry_factors
+        out["odometry_in_force"] = {"speed_factor": f.speed, "yaw_rate_factor": f.yaw_rate}
+        o = system.plant.scenario.odometry
+        # what a perfect calibration would find: true / reported
+        out["odometry_truth"] = {"speed_factor": 1.0 / (1.0 + o.speed_scale_error),
+                                 "yaw_rate_factor": 1.0 / (1.0 + o.yaw_rate_scale_error)}
         truth = system.plant.truth
         true_angle = math.degrees(truth.door_angle)
         sim_time = system.plant.time
@@ -194,6 +203,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--identify-friction", action="store_true",
                    help="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, and compensate that "
                         "(as `mrr-hil identify-friction`; ~30 s of robot time more)")
+    p.add_argument("--no-calibrate-odometry", dest="calibrate_odometry", action="store_false",
+                   help="skip the odometry's calibration against the latched door (the door estimate then carries "
+                        "the odometry's scale errors: ~1 %% of the radius a per cent)")
     p.add_argument("--mcap", type=Path, metavar="FILE", help="write the run's MCAP recording (joint states every "
                    "cycle, base, phases, estimate, grasp wrench, CAN frames: open it in Foxglove)")
 
@@ -209,7 +221,7 @@ def main(args: argparse.Namespace) -> int:
         scenario = scenario.model_copy(update={"seed": args.seed})
     request = OpenDoorRequest(side=args.side or scenario.door.side, target_angle_deg=args.target_angle,
                               strategy=args.strategy, planner=args.planner, hinge_error_mm=args.hinge_error_mm,
-                              identify_friction=args.identify_friction)
+                              identify_friction=args.identify_friction, calibrate_odometry=args.calibrate_odometry)
     last = [None]
 
     def progress(p: Progress) -> None:
@@ -248,6 +260,11 @@ def main(args: argparse.Namespace) -> int:
             for name, j in out["friction"]["joints"].items():
                 print(f"  friction {name} (identified first): B {j['viscous']:.4f} N m s/rad, f_c {j['f_c']:.4f} N m, "
                       f"f_s {j['f_s']:.4f} N m, f_tau {j['f_tau']:.2f} s^2/rad^2, RMS {j['rms_nm']:.4f} N m")
+        if out.get("odometry"):
+            o, ot = out["odometry"], out["odometry_truth"]
+            print(f"  odometry calibrated: speed x{o['speed_factor']:.4f} +-{o['speed_factor_std']:.4f} (true "
+                  f"{ot['speed_factor']:.4f}), yaw rate x{o['yaw_rate_factor']:.4f} +-{o['yaw_rate_factor_std']:.4f} "
+                  f"(true {ot['yaw_rate_factor']:.4f})")
         for phase, fp in out["grasp_force_by_phase_n"].items():
             print(f"    {phase:<9} radial peak {fp['radial_peak']:6.2f} N (rms {fp['radial_rms']:.2f})")
         for fig in [*out.get("figures", []), *([out["mcap"]] if args.mcap else [])]:

@@ -76,10 +76,19 @@ def _columns() -> list[Column]:
         Column("friction_param_error", f, "identify_friction: the largest |identified / true - 1| over the three "
                                           "joints' B, f_c, f_s (f_tau, the Stribeck velocity, left out: docs/"
                                           "control.md); null otherwise"),
+        Column("odometry_speed_scale_error", f, "the base's odometry: reported / true distance - 1 (the door's "
+                                                "draw)"),
+        Column("odometry_yaw_rate_scale_error", f, "the base's odometry: reported / true yaw - 1 (the door's draw)"),
+        Column("calibrate_odometry", b, "the task calibrated the odometry against the latched door first"),
+        Column("odometry_speed_factor_error", f, "the speed factor in force at the end over the true one, - 1 "
+                                                 "(0: the odometry's distances exactly right)"),
+        Column("odometry_yaw_rate_factor_error", f, "the yaw-rate factor in force at the end over the true one, - 1"),
+        Column("odometry_speed_factor_std", f, "calibrate_odometry: the calibration's own 1-sigma of the speed "
+                                               "factor; null otherwise"),
     ]
     for prefix, phase in FORCE_PHASES.items():
         where = ("the whole grasp (the gripper closing on the knob to the end)" if phase is None else
-                 "the `grasp` phase (the fingers closing on the knob, the knob turning)" if phase == "grasp" else
+                 "the `grasp` phase (the fingers closing on the knob, the odometry calibrated, the knob turning)" if phase == "grasp" else
                  f"the `{phase}` phase")
         for fig in FORCE_FIGURES:
             comp, stat = fig.split("_")
@@ -139,7 +148,10 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
                knob_height_m=scenario.door.knob_height_m, start_dx_m=scenario.start_error.dx_m,
                start_dy_m=scenario.start_error.dy_m, start_dyaw_rad=scenario.start_error.dyaw_rad,
                hinge_error_mm=request.hinge_error_mm, strategy=request.strategy, planner=request.planner,
-               target_angle_deg=request.target_angle_deg, identify_friction=request.identify_friction)
+               target_angle_deg=request.target_angle_deg, identify_friction=request.identify_friction,
+               calibrate_odometry=request.calibrate_odometry,
+               odometry_speed_scale_error=scenario.odometry.speed_scale_error,
+               odometry_yaw_rate_scale_error=scenario.odometry.yaw_rate_scale_error)
     for i, j in enumerate(JOINTS):
         jp = scenario.joints[i]
         for p in FRICTION:
@@ -180,6 +192,11 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
         errors = [abs(v["error"]) for joint in truth.values() for k, v in joint.items()
                   if k in FRICTION_CHECKED and v["error"] is not None]
         row["friction_param_error"] = max(errors) if errors else None
+    factors, true_factors = out["odometry_in_force"], out["odometry_truth"]
+    for key in ("speed", "yaw_rate"):
+        row[f"odometry_{key}_factor_error"] = factors[f"{key}_factor"] / true_factors[f"{key}_factor"] - 1.0
+    if out.get("odometry"):
+        row["odometry_speed_factor_std"] = out["odometry"]["speed_factor_std"]
     by_phase = out.get("grasp_force_by_phase_n", {})
     for prefix, phase in FORCE_PHASES.items():
         figures = out["grasp_force_n"] if phase is None else by_phase.get(phase)

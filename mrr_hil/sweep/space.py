@@ -44,6 +44,12 @@ from sim.scenario import Scenario, ScenarioError, nominal_base_start, random_sce
 HINGE_STREAM = 13
 
 
+def _robot_odometry() -> tuple[float, float, float, float]:
+    from mrr_hil.robot.robot_description import load_robot
+    o = load_robot().base.odometry
+    return o.speed_scale_std, o.yaw_rate_scale_std, o.speed_noise_std, o.yaw_rate_noise_std
+
+
 class SweepError(ValueError):
     """A sweep that cannot run as asked (bad file, bad range): the message says what and where."""
 
@@ -77,6 +83,17 @@ class SweepSpace(BaseModel):
                                                        "(eq. 2) and compensates that, as open-door "
                                                        "--identify-friction: the seeds' robots have their "
                                                        "friction drawn off the model's")
+    calibrate_odometry: bool = Field(True, description="each task first calibrates its base's odometry against "
+                                                       "the latched door, as open-door does by default")
+    odometry_scale_std: Range = Field(
+        default_factory=lambda: _robot_odometry()[:2],
+        description="each door's base: its odometry's speed and yaw-rate scale errors drawn from N(0, these) "
+                    "(default: the robot description's stated accuracy); (0, 0) with odometry_noise_std (0, 0): "
+                    "the base scenario's odometry")
+    odometry_noise_std: Range = Field(
+        default_factory=lambda: _robot_odometry()[2:],
+        description="each door's base: the odometry's white noise on speed (m/s) and yaw rate (rad/s), held over "
+                    "each control period (default: the robot description's)")
     angle_tolerance_deg: float = Field(2.0, gt=0.0, le=30.0,
                                        description="a run succeeds when the true door angle is within this of "
                                                    "the target (deg)")
@@ -88,6 +105,11 @@ class SweepSpace(BaseModel):
             lo, hi = getattr(self, name)
             if not lo <= hi:
                 raise ValueError(f"{name} = [{lo}, {hi}]: the low end must not exceed the high end")
+        for name, highest in (("odometry_scale_std", (0.05, 0.075)), ("odometry_noise_std", (0.05, 0.1))):
+            for value, top, what in zip(getattr(self, name), highest, ("speed", "yaw rate")):
+                if not 0.0 <= value <= top:
+                    raise ValueError(f"{name} = {list(getattr(self, name))}: the {what}'s must be within 0..{top} "
+                                     f"(a scale error is drawn within +-4 of these)")
         # What the scenario and the task accept is defined once, by their own models: draw the corners
         # of the space through them, so a range is refused here rather than in a worker hours later.
         from mrr_hil.robot.robot_description import load_robot
@@ -99,7 +121,8 @@ class SweepSpace(BaseModel):
                                      knob_height_range=pick(self.knob_height_m),
                                      friction_scale_range=pick(self.friction_scale), side=self.side,
                                      start_error_xy_m=self.start_error_xy_m,
-                                     start_error_yaw_rad=self.start_error_yaw_rad, base=self.base)
+                                     start_error_yaw_rad=self.start_error_yaw_rad, base=self.base,
+                                     odometry=self._odometry())
             except ScenarioError as exc:
                 raise ValueError(f"the {('low', 'high')[corner]} end of the ranges makes an invalid door: "
                                  f"{_sweep_terms(str(exc))}") from None
@@ -124,7 +147,12 @@ class SweepSpace(BaseModel):
         return random_scenario(seed, radius_range=self.radius_m, knob_height_range=self.knob_height_m,
                                friction_scale_range=self.friction_scale, side=self.side,
                                start_error_xy_m=self.start_error_xy_m,
-                               start_error_yaw_rad=self.start_error_yaw_rad, base=self.base)
+                               start_error_yaw_rad=self.start_error_yaw_rad, base=self.base,
+                               odometry=self._odometry())
+
+    def _odometry(self) -> tuple[float, float, float, float] | None:
+        spread = (*self.odometry_scale_std, *self.odometry_noise_std)
+        return None if not any(spread) else spread
 
     def hinge_error(self, seed: int) -> float:
         lo, hi = self.hinge_error_mm
@@ -137,6 +165,7 @@ class SweepSpace(BaseModel):
         side = self.side or self.base.door.side
         return OpenDoorRequest(side=side, target_angle_deg=self.target_angle_deg, strategy=self.strategy,
                                planner=self.planner, identify_friction=self.identify_friction,
+                               calibrate_odometry=self.calibrate_odometry,
                                hinge_error_mm=self.hinge_error(seed) if hinge_error_mm is None else hinge_error_mm)
 
     def identity(self) -> dict[str, Any]:

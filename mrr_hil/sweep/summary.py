@@ -29,9 +29,12 @@ ERRORS = (("radius_error_m", "radius", 1e3, "mm"),
           ("base_y_error_m", "base y1", 1e3, "mm"),
           ("knob_height_error_m", "knob height", 1e3, "mm"))
 
-#: The friction identified first (sweeps with identify_friction): how well eq. 2 fitted and matched the truth.
+#: What the tasks identified on their robots: the friction (sweeps with identify_friction), how well eq. 2
+#: fitted and matched the truth; the odometry's factors in force at the end against the truth.
 IDENTIFICATION = (("friction_fit_rms_nm", "friction fit RMS residual, worst joint", 1e3, "mN m"),
-                  ("friction_param_error", "identified B, f_c, f_s off the plant's, worst", 100.0, "%"))
+                  ("friction_param_error", "identified B, f_c, f_s off the plant's, worst", 100.0, "%"),
+                  ("odometry_speed_factor_error", "odometry's distance scale off the truth", 100.0, "%"),
+                  ("odometry_yaw_rate_factor_error", "odometry's yaw scale off the truth", 100.0, "%"))
 
 
 @dataclass
