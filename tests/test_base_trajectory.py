@@ -89,8 +89,10 @@ def test_closed_loop_tracking_from_a_start_error(trajectory):
     assert dist[0] == pytest.approx(0.05, abs=1e-9)
     assert np.max(np.abs(cmds[:, 0])) <= LIMITS.max_speed + 1e-9
     assert np.max(np.abs(cmds[:, 1])) <= LIMITS.max_yaw_rate + 1e-9
-    settled = t > 3.0
-    assert dist[settled].max() < 0.03          # shrinks and stays small
+    # a tracked base corrects a sideways error only by driving: it shrinks within 2 s of the
+    # first drive (the shortest plan turns in place first, for 3.1 s on its eased rate) and stays small
+    settled = t > max(3.0, tr.t[np.argmax(np.abs(tr.v) > 1e-6)] + 2.0)
+    assert dist[settled].max() < 0.03
     assert dist[-1] < 0.01
     assert np.abs(errors[settled, 2]).max() < np.radians(3.0)
 
@@ -206,3 +208,20 @@ def test_monotone_cubic_keeps_monotone_data_monotone_and_refuses_bad_nodes():
         MonotoneCubic([0.0, 0.0, 1.0], [0.0, 1.0, 2.0])
     with pytest.raises(ValueError, match="same length"):
         MonotoneCubic([0.0, 1.0], [0.0])
+
+
+def test_a_turn_in_place_eases_its_rate_in_and_out():
+    """The rate starts with zero acceleration (a smoothstep, not a linear ramp: the passive joints under
+    a grasped knob break away from rest with less), its acceleration within 1.5 / TURN_EASE of the
+    limit, and the turn reaches its angle exactly."""
+    from mrr_hil.door.base_trajectory import TURN_EASE, _turn_profile
+    for dist, w_max in ((1.6, 0.4), (0.05, 0.4)):           # cruising, and too short to cruise
+        yaw, w = _turn_profile(0.3, 0.3 + dist, w_max, 1.0, 0.001)
+        accel = np.diff(w) / 0.001
+        assert yaw[0] == 0.3 and yaw[-1] == pytest.approx(0.3 + dist, abs=1e-12)
+        assert np.sum(0.5 * (w[1:] + w[:-1])) * 0.001 == pytest.approx(dist, rel=1e-3)
+        assert np.max(np.abs(accel)) <= 1.5 / TURN_EASE * 1.0 + 1e-3
+        assert abs(accel[0]) < 0.01 and abs(accel[-1]) < 0.01    # no step in acceleration at either end
+        assert np.all(w >= 0.0) and np.max(w) <= w_max + 1e-12
+    yaw, w = _turn_profile(1.0, 0.2, 0.4, 1.0, 0.01)
+    assert yaw[-1] == pytest.approx(0.2) and np.all(w <= 0.0)

@@ -54,10 +54,9 @@ def test_default_scenario_opens_to_90_with_small_internal_forces():
 
 def test_passive_against_all_active_at_20_mm_hinge_error():
     """The paper's claim, guarded where it is measured: the hinge believed 20 mm off, the passive
-    method's whole-grasp radial peak against the all-active baseline's (18 Dec 2026: 2.84 N against
-    64.55 N, 22.7x, the odometry calibrated first; 2.17 N against 67.41 N before, with the radius
-    estimated 13 mm long: the alignment's peak moves with the plan; the goal is < 2 N, not met: the
-    alignment's J1/J5 reversals, issue 12)."""
+    method's whole-grasp radial peak against the all-active baseline's: issue 12's goal, < 2 N and
+    >= 20x (18 Dec 2026: 1.59 N against 64.00 N, 40x, the base's turns eased in and out; 2.84 N with
+    linear ramps, the J1/J5 break-aways at each turn's start)."""
     out = {s: run_once(load_scenario(), OpenDoorRequest(strategy=s, hinge_error_mm=20.0))
            for s in ("passive", "all-active")}
     for s, o in out.items():
@@ -69,7 +68,7 @@ def test_passive_against_all_active_at_20_mm_hinge_error():
         refit = o["plan"]["hinge_refit"]
         assert refit["active"] and refit["shift_x_m"] < -0.005 and refit["rms_m"] < 0.005, (s, refit)
     passive, active = (out[s]["grasp_force_n"]["radial_peak"] for s in ("passive", "all-active"))
-    assert passive < 3.0
+    assert passive < 2.0
     assert active / passive >= 20.0
     # the gripper along the door's normal: turning the knob left it level, so the grasp's pitch is not
     # forced through the pull (the vertical peak was 10.4 N with the gripper along the base's heading)

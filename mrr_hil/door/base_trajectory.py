@@ -92,25 +92,41 @@ class BaseTrajectory:
 # profiles
 # ----------------------------------------------------------------------------
 
+#: A turn in place ramps its rate over TURN_EASE x (rate / the yaw acceleration limit), on a smoothstep:
+#: the acceleration starts from zero and peaks at 1.5 / TURN_EASE of the limit. A base that starts
+#: turning under a grasped knob loads the passive joints, still at rest, through a stiff grasp within
+#: milliseconds, faster than their torque trend follows: the first to break away (J1, J5) took 2-4 N
+#: to do it. Default opening, whole-grasp radial peak at 0 / 5 / 20 / 50 mm hinge error: linear ramps
+#: 2.27 / 4.34 / 2.84 / 3.09 N; smoothstep over 1.5 x: 1.80 / 1.85 / 2.11 / 2.44; 4 x: 1.42 / - /
+#: 1.56 / 2.16; 6 x: 1.51 / 1.43 / 1.59 / 1.54 N, for 3.6 s more of a 47 s opening.
+TURN_EASE = 6.0
+
+
 def _turn_profile(yaw0: float, yaw1: float, w_max: float, alpha_max: float,
-                  dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Trapezoidal (or triangular) turn in place from yaw0 to yaw1 (rad): yaw, w samples."""
+                  dt: float, ease: float = TURN_EASE) -> tuple[np.ndarray, np.ndarray]:
+    """Turn in place from yaw0 to yaw1 (rad), the yaw rate eased in and out: yaw, w samples.
+
+    The rate ramps on a smoothstep (3u^2 - 2u^3 of the ramp's time u) lasting ease x w / alpha_max,
+    whose acceleration starts from zero and peaks at 1.5 alpha_max / ease mid-ramp (TURN_EASE)."""
     dist = abs(yaw1 - yaw0)
     if dist < 1e-12:
         return np.array([yaw0]), np.array([0.0])
-    w_peak = min(w_max, np.sqrt(alpha_max * dist))
-    t_acc = w_peak / alpha_max
-    t_total = dist / w_peak + t_acc
+    # the two ramps cover w * ramp together
+    w_peak = min(w_max, np.sqrt(alpha_max * dist / ease))
+    t_ramp = ease * w_peak / alpha_max
+    t_total = dist / w_peak + t_ramp
     t = np.append(np.arange(0.0, t_total, dt), t_total)
-    ramp_up = np.minimum(t, t_acc)
-    ramp_down = np.clip(t - (t_total - t_acc), 0.0, t_acc)
-    w = alpha_max * (ramp_up - ramp_down)
-    # Position: the integral of the trapezoid, piecewise in closed form.
-    cruise_end = t_total - t_acc
-    angle = np.where(
-        t < t_acc, 0.5 * alpha_max * t**2,
-        np.where(t <= cruise_end, 0.5 * alpha_max * t_acc**2 + w_peak * (t - t_acc),
-                 dist - 0.5 * alpha_max * np.maximum(t_total - t, 0.0) ** 2))
+    u_up = np.clip(t / t_ramp, 0.0, 1.0)
+    u_down = np.clip((t_total - t) / t_ramp, 0.0, 1.0)
+    u = np.minimum(u_up, u_down)
+    w = w_peak * u * u * (3.0 - 2.0 * u)
+
+    def ramp(v: np.ndarray) -> np.ndarray:          # the eased rate's integral over a ramp's first v
+        return w_peak * t_ramp * (v ** 3 - 0.5 * v ** 4)
+    cruise_end = t_total - t_ramp
+    angle = np.where(t < t_ramp, ramp(u_up),
+                     np.where(t <= cruise_end, 0.5 * w_peak * t_ramp + w_peak * (t - t_ramp),
+                              dist - ramp(u_down)))
     sign = np.sign(yaw1 - yaw0)
     return yaw0 + sign * angle, sign * w
 

@@ -142,10 +142,14 @@ class TimedMove:
             raise ValueError("a TimedMove drives or turns: give a distance or an angle, not both")
         travel = distance or angle
         cruise, accel = abs(speed), abs(accel)
-        ramp = cruise / accel
-        if accel * ramp * ramp > abs(travel):          # too short to reach the cruise rate: a triangle
-            ramp = math.sqrt(abs(travel) / accel)
-            cruise = accel * ramp
+        # The rate eases in and out (smoothstep: its acceleration peaks at 1.5 rate / ramp, mid-ramp,
+        # and starts from zero): a base that starts turning under a grasped knob loads the still
+        # passive joints through a stiff grasp within milliseconds, faster than their torque trend
+        # can follow (a linear ramp broke J1 away at 2.3 N).
+        ramp = 1.5 * cruise / accel
+        if cruise * ramp > abs(travel):                # too short to reach the cruise rate
+            ramp = math.sqrt(1.5 * abs(travel) / accel)
+            cruise = abs(travel) / ramp
         self._rate, self._ramp = math.copysign(cruise, travel), ramp
         self._duration = 2 * ramp + (abs(travel) - cruise * ramp) / cruise
         self._turn = angle != 0.0
@@ -156,7 +160,8 @@ class TimedMove:
         """The commanded speed (m/s) or yaw rate (rad/s) `elapsed` s into the move."""
         if elapsed <= 0.0 or elapsed >= self._duration:
             return 0.0
-        return self._rate * min(1.0, elapsed / self._ramp, (self._duration - elapsed) / self._ramp)
+        u = min(1.0, elapsed / self._ramp, (self._duration - elapsed) / self._ramp)
+        return self._rate * u * u * (3.0 - 2.0 * u)
 
     def update(self, loop, t: float):
         if self._t0 is None:
