@@ -130,8 +130,8 @@ class DriveStraight:
 
 
 class TimedMove:
-    """Drive `distance` m along the heading or turn `angle` rad (positive: left) on a trapezoid in time,
-    open loop, then stop; returns the travel the profile commanded.
+    """Drive `distance` m along the heading or turn `angle` rad (positive: left) on an eased trapezoid
+    in time (see rate()), open loop, then stop; returns the travel the profile commanded.
 
     For motions whose end need not be exact (the odometry's calibration measures wherever the base
     came to rest): a feedback stop on the odometry, which the base reports every few SYNCs, comes

@@ -117,7 +117,7 @@ class OpenDoorRequest(BaseModel):
     calibrate_odometry: bool = Field(
         True, description="with the knob grasped and the door still latched, drive the base 5 cm back and forth and "
                           "turn it 0.1 rad each way, the arm passive, and scale the odometry by what the arm's "
-                          "encoders measured of that motion (~6 s of robot time; docs/planning.md)")
+                          "encoders measured of that motion (~7 s of robot time; docs/planning.md)")
     identify_friction: bool = Field(
         False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
                            "and compensate that in the passive joints (~30 s of robot time; the result is kept as "
