@@ -7,7 +7,11 @@ at 250 Hz (below), with the `shortest` planner: about 2,900 SYNC cycles of some
 time it was reached. What is tested here is the bus, not the forces or the
 path: the default `arc` planner first turns the base in place to square the arm
 to the leaf (10 of its 22 simulated seconds, at the base's full yaw rate), the
-`shortest` one aligns in 0.4 s, so the opening simulates 11.6 s instead of 22.
+`shortest` one aligns in 0.4 s, so the opening simulates 11.6 s instead of 22; and it skips the
+odometry's calibration against the latched door (7 s of base motion with the arm passive, no frame
+kind the rest of the opening does not send; tests/test_odometry_calibration.py runs it, and the
+real-time opening of `make test` has it: with it this test took 202 s of the guest's 344 s; the last
+stop's version, without it, 117 s).
 For the same reason the loop runs at 250 Hz (half the cycles of the default
 500 Hz, the same frames per cycle), J1's damping gain k_r lowered from 60 to 50
 so that the discrete-time check (k_r dt / armature < 1) holds at the longer
@@ -59,7 +63,8 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
         result = asyncio.run(open_door(system, OpenDoorRequest(
             target_angle_deg=TARGET_DEG, knob_position=tuple(float(x) for x in knob),
             door_yaw_deg=door_yaw_deg,
-            max_yaw_rate=load_robot().base.max_yaw_rate, planner="shortest"), progress))
+            max_yaw_rate=load_robot().base.max_yaw_rate, planner="shortest", calibrate_odometry=False),
+            progress))
         assert result.success, result.message
         assert result.final_door_angle_deg == pytest.approx(TARGET_DEG, abs=2.0)
         # Within 3 sigma of the truth: the sigma includes the odometry's errors (robot.toml's
