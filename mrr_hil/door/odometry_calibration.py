@@ -3,10 +3,11 @@
 With the knob grasped and the door still on its latch, the knob is a point fixed in the world.
 The arm's encoders then measure the base's own motion: with every joint passive (weightless,
 friction compensated) the arm follows wherever the base goes, and the grasp point's position in
-the base frame O, from the forward kinematics, moves by the inverse of the base's true motion. Driving the base a few cm forth and back and turning
-it a few degrees each way compares that with what the odometry reported: the factors true /
-reported of the distance along the heading and of the yaw, the odometry's scale errors, which
-nothing else the task does can tell from the door's radius (docs/planning.md).
+the base frame O, from the forward kinematics, moves by the inverse of the base's true motion.
+Driving the base a few cm forth and back and turning it a few degrees each way compares that with
+what the odometry reported: the factors true / reported of the distance along the heading and of
+the yaw, the odometry's scale errors, which nothing else the task does can tell from the door's
+radius (docs/planning.md).
 
 The legs go out and back so the arm ends where it started (J2, J3 then take hold there). Each
 factor is the slope of the arm's measure against the odometry's over the frames the base sent on
@@ -204,7 +205,9 @@ class OdometryCalibration:
         self._legs = [TimedMove(CALIBRATION_DISTANCE, speed=CALIBRATION_SPEED, accel=accel),
                       TimedMove(-CALIBRATION_DISTANCE, speed=CALIBRATION_SPEED, accel=accel),
                       TimedMove(angle=CALIBRATION_TURN, speed=CALIBRATION_YAW_RATE, accel=yaw_accel),
-                      TimedMove(angle=-CALIBRATION_TURN, speed=CALIBRATION_YAW_RATE, accel=yaw_accel)][:4 if turns else 2]
+                      TimedMove(angle=-CALIBRATION_TURN, speed=CALIBRATION_YAW_RATE, accel=yaw_accel)]
+        if not turns:
+            del self._legs[2:]
         self.rests: list[Rest] = []
         self._samples: list[list[Rest]] = [[] for _ in self._legs]
         self._seen: object = None

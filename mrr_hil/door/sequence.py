@@ -115,8 +115,8 @@ class OpenDoorRequest(BaseModel):
                     "simulator's vision, without one the robot's heading (0)")
     timeout_scale: float = Field(1.0, ge=0.2, le=20.0, description="multiplies every phase timeout")
     calibrate_odometry: bool = Field(
-        True, description="with the knob grasped and the door still latched, drive the base 5 cm back and forth and "
-                          "turn it 0.1 rad each way, the arm passive, and scale the odometry by what the arm's "
+        True, description="with the knob grasped and the door still latched, drive the base 5 cm toward the door and "
+                          "back and turn it 0.1 rad each way, the arm passive, and scale the odometry by what the arm's "
                           "encoders measured of that motion (~7 s of robot time; docs/planning.md)")
     identify_friction: bool = Field(
         False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
