@@ -109,6 +109,9 @@ class _Node:
         self.faults = Fault.NONE
         self.estop_latched = False
         self.heartbeat_counter = 0
+        # Of a heartbeat period, how much later than the boot's announcement this module's heartbeats
+        # fall: modules that boot together would otherwise all send theirs in the same SYNC's burst.
+        self.heartbeat_phase = 0.0
         self._next_heartbeat = 0.0
         self._last_command = 0.0
         self._syncs = 0
@@ -200,12 +203,14 @@ class _Node:
 
     def poll(self, now: float) -> list[can.Message]:
         """The heartbeat, when it is due."""
-        if self.state is _BOOT:
+        booting = self.state is _BOOT
+        if booting:
             self.state = _READY
             self._last_command = now
         if now + 1e-12 < self._next_heartbeat:
             return _NO_REPLY
-        self._next_heartbeat = now + 1.0 / max(self.params["heartbeat_rate"], 1e-3)
+        period = 1.0 / max(self.params["heartbeat_rate"], 1e-3)
+        self._next_heartbeat = now + period * (1.0 + self.heartbeat_phase if booting else 1.0)
         frame = self.status_frame()
         self.heartbeat_counter = (self.heartbeat_counter + 1) & 0xFF
         return [frame]

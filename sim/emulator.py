@@ -112,6 +112,11 @@ class Emulator:
         self.base = self._base_firmware()
         self._by_node = {fw.node: fw for fw in self.joints if isinstance(fw, JointFirmware)}
         self._by_node[self.base.node] = self.base
+        # Spread over a period as modules booting apart have them: together, every module's heartbeat
+        # came in one SYNC's burst, 13 frames into a host's 10-datagram `unixdgram` queue, and a late
+        # host lost the last of them (J5's: "heartbeat lost" safe stops in real time).
+        for k, fw in enumerate(self._by_node.values()):
+            fw.heartbeat_phase = k / len(self._by_node)
         # Other protocols' firmware by the identifiers each listens on (an MIT module's CAN id, an
         # ODrive's node block): checked before the project's codec, which does not know them.
         self.foreign = [fw for fw in self.joints if not isinstance(fw, JointFirmware)]

@@ -139,3 +139,35 @@ def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
     assert [(f["spec"]["kind"], f["state"]) for f in out["faults"]] == [("frame_flood", "scheduled")]
     assert out["rx_errors"] == 0
 
+
+
+def test_the_modules_heartbeats_are_spread_over_their_period(virtual_channel):
+    """Modules booted together keep their heartbeats apart (as modules booting apart have them): all in
+    one SYNC's burst, after its feedback, they were 13 frames into a host's 10-datagram unixdgram queue,
+    and a late host lost J5's every time ("heartbeat lost" safe stops in real time)."""
+    from firmware_interface.module_firmware import HEARTBEAT
+    plant, codec, emu, host, buses = _rig(virtual_channel)
+    sent = []
+    send = emu._send
+
+    def spy(msg, module=None):
+        if module is not None and module.frame_kind(msg) == HEARTBEAT:
+            sent.append((round(plant.time / PERIOD), module.node))
+        send(msg, module)
+    emu._send = spy
+    try:
+        emu.run_idle(0.45, PERIOD)
+    finally:
+        for b in buses:
+            b.shutdown()
+    nodes = {n for _, n in sent}
+    assert nodes == {1, 2, 3, 4, 5, 8}
+    later = [(c, n) for c, n in sent if c > 0]            # after the boot's announcement, all at once
+    per_cycle = {}
+    for c, n in later:
+        per_cycle.setdefault(c, set()).add(n)
+    assert max(len(v) for v in per_cycle.values()) == 1, per_cycle
+    # still 10 Hz each
+    for n in nodes:
+        cycles = [c for c, m in later if m == n]
+        assert all(b - a == round(0.1 / PERIOD) for a, b in zip(cycles, cycles[1:])), (n, cycles)
