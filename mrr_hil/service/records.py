@@ -31,6 +31,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
+from mrr_hil.service.can_log import FastASCWriter
 from mrr_hil.service.task_model import Column, TaskRecord
 from mrr_hil.service.task_status import TaskStatus
 
@@ -278,7 +279,7 @@ class TaskRecorder:
         self.sinks: list[RecorderSink] = list(sinks)
         self._yield_every = YIELD_EVERY if yield_gil else 0
         self._writer = None if self.can_path is None else (
-            can.ASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path))
+            FastASCWriter(self.can_path) if fmt == "asc" else can.BLFWriter(self.can_path))
         self._tele = None if self.telemetry_path is None else open(self.telemetry_path, "a", buffering=1 << 16,
                                                                    encoding="utf-8")
         self._stop = threading.Event()
