@@ -234,3 +234,66 @@ def test_loop_thread_pins_itself():
     assert th.affinity_set and seen["cpus"] == {cpu}
     assert os.sched_getaffinity(0) != {cpu} or len(os.sched_getaffinity(0)) == 1   # only that thread
     assert set_thread_affinity(10_000) is False
+
+
+def _in_fifo_thread(fn):
+    """fn() on a thread started by a SCHED_FIFO thread (as the HTTP server's starts the recorder's); skip where
+    SCHED_FIFO is not permitted."""
+    import threading
+    out: dict = {}
+
+    def fifo():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except (AttributeError, PermissionError, OSError):
+            out["skip"] = True
+            return
+        child = threading.Thread(target=lambda: out.update(fn()))
+        child.start()
+        child.join()
+
+    t = threading.Thread(target=fifo)
+    t.start()
+    t.join()
+    if out.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    return out
+
+
+def test_a_background_thread_leaves_the_real_time_class_it_inherited():
+    from mrr_hil.control.pacing import set_thread_background
+    import threading
+
+    def child():
+        tid = threading.get_native_id()
+        inherited, nice0 = os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, tid)
+        ok = set_thread_background(3)
+        return {"inherited": inherited, "ok": ok, "now": os.sched_getscheduler(0),
+                "nice": os.getpriority(os.PRIO_PROCESS, tid) - nice0}
+
+    out = _in_fifo_thread(child)
+    assert out["inherited"] == os.SCHED_FIFO        # what happened to the MCAP builder
+    assert out["ok"] and out["now"] == os.SCHED_OTHER and out["nice"] == 3
+
+
+def test_the_mcap_builder_does_not_run_real_time(tmp_path):
+    from firmware_interface.codec import Codec
+    from mrr_hil.recording.mcap_recording import McapSink
+
+    seen: dict = {}
+
+    def child():
+        sink = McapSink(tmp_path / "recording.mcap", Codec())
+        real_build = sink.build
+
+        def build():
+            seen["builder"] = os.sched_getscheduler(0)
+            return real_build()
+        sink.build = build
+        sink.close()
+        sink.wait(30.0)
+        return {}
+
+    _in_fifo_thread(child)
+    assert seen == {"builder": os.SCHED_OTHER}
+    assert (tmp_path / "recording.mcap").exists()

@@ -59,6 +59,29 @@ def set_thread_realtime(priority: int) -> bool:
         return False
 
 
+def set_thread_background(nice_increment: int = 0) -> bool:
+    """Take the calling thread out of real-time scheduling (SCHED_OTHER), `nice_increment` nicer than it was.
+
+    A thread inherits its creator's policy: one started by the HTTP server's SCHED_FIFO thread is
+    SCHED_FIFO too.  Work that can take the CPU for seconds (building a task's MCAP file) must not run
+    so: the kernel caps real-time threads at 95 % of each CPU (sched_rt_runtime_us) and, once a CPU's
+    share is spent, runs none of them there for the rest of the second, the emulated robot's and the
+    loop's included.  False if the change was not possible (the thread keeps what it had)."""
+    ok = True
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, PermissionError, OSError):
+        ok = False
+    if nice_increment:
+        try:   # Linux: a thread's id is its own PRIO_PROCESS target
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice_increment))
+        except (AttributeError, PermissionError, OSError):
+            ok = False
+    return ok
+
+
 def precise_event_loop() -> asyncio.AbstractEventLoop:
     """An event loop whose timers have microsecond resolution (select(2) based)."""
     return asyncio.SelectorEventLoop(selectors.SelectSelector())

@@ -23,10 +23,13 @@ from foxglove.messages import LogLevel
 
 from firmware_interface.codec import Codec
 from firmware_interface.joint_driver import FrameReader
+from mrr_hil.control.pacing import set_thread_background
 from mrr_hil.recording.foxglove_channels import RobotChannels, grasp_wrench_sample
 from mrr_hil.service.records import MCAP_NAME  # noqa: F401  (re-exported: the file's name in a task's directory)
 
 log = logging.getLogger("mrr_hil.recording.mcap_recording")
+
+BUILD_NICE = 10        # the builder is the least urgent work in the process: it gives way to everything else
 
 _LEVELS = {"info": LogLevel.Info, "warning": LogLevel.Warning, "error": LogLevel.Error}
 
@@ -97,6 +100,9 @@ class McapSink:
 
     # After it: the builder's thread ---------------------------------------------------
     def _build_safely(self) -> None:
+        # Started by the recorder's thread, it would inherit the HTTP server's SCHED_FIFO: seconds of CPU
+        # at a real-time priority, during the next task's first seconds when tasks follow each other.
+        set_thread_background(BUILD_NICE)
         try:
             self.counts = self.build()
         except Exception as exc:

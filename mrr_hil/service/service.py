@@ -633,7 +633,8 @@ def _raise_http_thread(priority: int | None, system: System) -> tuple[int, int] 
     robot's priorities; returns what to restore, or None.
 
     Called after the loop's and the robot's threads exist (they set their own priorities); threads
-    this one starts later inherit it (the task recorder's, asyncio.to_thread's workers), all light."""
+    this one starts later inherit it (the task recorder's, asyncio.to_thread's workers, all light; the
+    MCAP builder, seconds of CPU, leaves it: pacing.set_thread_background)."""
     th = getattr(system.loop, "_thread", None)
     loop_prio = system.settings.realtime_priority
     if priority is None or loop_prio is None or system.lockstep or th is None or not th.realtime_set:
