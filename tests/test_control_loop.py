@@ -180,6 +180,25 @@ def test_mode_request_times_out():
     assert any(e.kind == "timeout" for e in loop.events())
 
 
+@pytest.mark.parametrize("rate_hz, tolerated", [(500.0, 5), (1000.0, 10), (2000.0, 20), (400.0, 5)])
+def test_stale_feedback_limit_is_cycles_and_never_less_than_its_time(rate_hz, tolerated):
+    """stale_feedback_cycles (5), and at least stale_feedback_s (10 ms): at 1 kHz 10 cycles are tolerated."""
+    fake = FakeArm()
+    loop = make_loop(fake, rate_hz=rate_hz, stale_feedback_cycles=5, stale_feedback_s=0.010)
+
+    async def scenario():
+        await enable(loop)
+        await cycles(loop, 20)
+        fake.frozen.add(1)
+        await cycles(loop, tolerated + 1)
+        assert not loop.snapshot().safe_stopped
+        await cycles(loop, 1)
+        snap = loop.snapshot()
+        assert snap.safe_stopped and f"(limit {tolerated})" in snap.safe_stop_reason
+
+    asyncio.run(scenario())
+
+
 def test_stale_feedback_trips_safe_stop():
     fake = FakeArm()
     loop = make_loop(fake, stale_feedback_cycles=5)

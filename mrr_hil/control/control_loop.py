@@ -7,7 +7,7 @@ Each cycle:
      faults); bumpless entry actions (POST_ACTIVE holds the angle it has,
      ACTIVE starts its trajectory from where the joint is);
   4. staleness: a joint (or the base) without a new feedback frame (seq) for
-     more than `stale_feedback_cycles` trips a safe stop;
+     more than `stale_feedback_cycles` (and `stale_feedback_s`) trips a safe stop;
   5. each joint's torque by the law of its *acknowledged* mode;
   6. `hardware.write()` once, for all joints and the base (this also feeds
      every module's watchdog: commands go out every cycle, safe-stopped or not);
@@ -276,6 +276,8 @@ class ControlLoop:
         self._status: list[JointStatus | None] = [None] * n
         self._hb_age = [0] * n        # cycles since the module last spoke for its status (heartbeat or ack)
         self._hb_limit = max(1, math.ceil(lc.stale_heartbeat_s / self.period))
+        # Feedback staleness: stale_feedback_cycles, and never less time than stale_feedback_s.
+        self._fb_limit = max(lc.stale_feedback_cycles, math.ceil(lc.stale_feedback_s / self.period - 1e-9))
         self._jump_limit = (2.0 * self.robot.array("max_velocity") * self.period).tolist()
         # (lower, upper) per joint as floats: robot.lower / .upper build their arrays on each access, and
         # a controller streams every joint's reference every cycle.
@@ -836,9 +838,9 @@ class ControlLoop:
         lc = self.cfg.loop
         # Every cycle, and nearly always nothing is stale: the joints are looked at one by one only
         # when some age is beyond the lower of the two limits (the same answer, far fewer steps).
-        if max(self._age) > min(lc.stale_feedback_cycles, lc.startup_grace_cycles):
+        if max(self._age) > min(self._fb_limit, lc.startup_grace_cycles):
             for i in range(self.n):
-                limit = lc.stale_feedback_cycles if self._have_fb[i] else lc.startup_grace_cycles
+                limit = self._fb_limit if self._have_fb[i] else lc.startup_grace_cycles
                 if self._age[i] > limit:
                     what = "no new feedback frame" if self._have_fb[i] else "no feedback ever received"
                     return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})"
