@@ -66,3 +66,17 @@ def test_the_recorder_writes_it(tmp_path):
     from mrr_hil.service.records import TaskRecorder
     rec = TaskRecorder(tmp_path, lambda: {"t": 0.0})
     assert isinstance(rec._writer, FastASCWriter)
+
+
+def test_a_flood_of_kinds_is_still_written_as_python_can_writes_it(tmp_path, monkeypatch):
+    import mrr_hil.service.can_log as can_log
+    monkeypatch.setattr(can_log, "MAX_KINDS", 16)
+    frames = _frames(400, seed=5)
+    ours = _write(FastASCWriter, tmp_path / "fast.asc", frames)
+    theirs = _write(can.ASCWriter, tmp_path / "stock.asc", frames)
+    assert ours[1:] == theirs[1:]
+    w = FastASCWriter(tmp_path / "x.asc")
+    for m in frames:
+        w.on_message_received(m)
+    assert len(w._parts) == 16
+    w.stop()

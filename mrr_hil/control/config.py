@@ -107,8 +107,8 @@ class LoopConfig(_Cfg):
     realtime_priority: int | None = Field(None, ge=1, le=99)  # SCHED_FIFO if permitted
     stale_feedback_cycles: int = Field(5, ge=1)       # fault if no new feedback for more cycles
     # ... and for no less time than this. In cycles alone, 1 kHz was twice as strict in time as 500 Hz
-    # (5 ms against 10): this 2-vCPU VM loses a vCPU to its host for 4-8 ms now and then (steal
-    # time), and the robot's feedback then stops that long. At 500 Hz and below: 5 cycles, as before.
+    # (5 ms against 10): this 2-vCPU VM loses a vCPU to its host for milliseconds now and then (steal
+    # time), and the robot's feedback stops that long. At 500 Hz and below: 5 cycles, as before.
     stale_feedback_s: float = Field(0.010, gt=0, le=1.0)
     startup_grace_cycles: int = Field(50, ge=1)       # cycles allowed before the first feedback
     require_base: bool = True                         # base odometry staleness is a fault too

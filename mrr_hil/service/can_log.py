@@ -18,6 +18,7 @@ from typing import Any
 import can
 from can.util import channel2int, len2dlc
 
+MAX_KINDS = 4096     # frame kinds remembered; beyond them (a fault injector's flood) each line is python-can's
 _SPLIT = "\x00"      # stands in for the data while a kind's text is formatted (never in hex text)
 
 
@@ -37,6 +38,9 @@ class FastASCWriter(can.ASCWriter):
                msg.bitrate_switch, msg.error_state_indicator)
         parts = self._parts.get(key)
         if parts is None:
+            if len(self._parts) >= MAX_KINDS:        # a flood of random identifiers: python-can's own way
+                super().on_message_received(msg)
+                return
             parts = self._parts[key] = self._line_parts(msg)
         # log_event's arithmetic: relative to the first frame's time
         t = msg.timestamp
