@@ -249,6 +249,10 @@ class JointFirmware(_Node):
         self.brake = True
         self.homed = homed
         self.command: JointCommand | None = None
+        # The torque of the last setpoint of the mode the module left, applied until the new mode's first
+        # setpoint (None: nothing to carry); and whether the brake stays on until that setpoint
+        self._carried_torque: float | None = None
+        self._brake_until_setpoint = False
         self.hold_position = 0.0
         self.position_offset = 0.0    # set by homing
         self.feedback_seq = 0
@@ -295,8 +299,12 @@ class JointFirmware(_Node):
             return
         self.command = c
         self._last_command = now
+        self._carried_torque = None
         if self.mode is _POST_ACTIVE:
             self.brake = c.brake
+        elif self._brake_until_setpoint:
+            self.brake = False
+        self._brake_until_setpoint = False
 
     def _mode_result(self, target: Mode) -> ModeResult:
         if self.state is ModuleState.ESTOP or self.estop_latched:
@@ -320,11 +328,20 @@ class JointFirmware(_Node):
     def _enter(self, mode: Mode, now: float) -> None:
         if mode is self.mode:
             return
+        # Bumpless entry.  The host learns of the switch from the MODE_ACK and only then sends setpoints
+        # of the new mode (one of the old mode is refused): a cycle in lockstep, more when the host runs
+        # late.  Limp in that gap, a joint falls under gravity (OVER_VELOCITY within ~20 ms at J3/J4), so
+        # a module leaving an enabled mode keeps the torque of its last setpoint, and one leaving a
+        # holding mode keeps its brake on, until the new mode's first setpoint arrives.
+        carried = self.command.torque if self.command is not None and self.mode in ENABLED_MODES else None
         self.mode = mode
         self.command = None
         self._last_command = now            # the watchdog starts at the switch
         self.hold_position = self._last_position
-        self.brake = mode in (Mode.DISABLED, Mode.BRAKED)
+        enabled = mode in ENABLED_MODES
+        self._carried_torque = carried if enabled else None
+        self._brake_until_setpoint = enabled and carried is None and self.brake
+        self.brake = not enabled or self._brake_until_setpoint
 
     def _on_brake(self, b: BrakeRequest) -> None:
         if b.engage:
@@ -362,6 +379,8 @@ class JointFirmware(_Node):
         self.mode = Mode.BRAKED
         self.brake = True
         self.command = None
+        self._carried_torque = None
+        self._brake_until_setpoint = False
 
     def _on_faults_cleared(self) -> None:
         # A cleared module waits, braked, for the host to choose a mode again.
@@ -401,8 +420,12 @@ class JointFirmware(_Node):
         c = self.command
         kp, kd = self.params["kp"], self.params["kd"]
         if c is None:
-            # Entered the mode, no setpoint yet: hold (if gains are set) or stay limp.
-            return kp * (self.hold_position - q) - kd * s.velocity if self.mode is _POST_ACTIVE else 0.0
+            # Entered the mode, no setpoint yet: the carried torque, and the hold on the entry angle where
+            # gains are set (ACTIVE and POST_ACTIVE; PASSIVE applies torque only).
+            tau = self._carried_torque or 0.0
+            if self.mode is _PASSIVE:
+                return tau
+            return tau + kp * (self.hold_position - q) - kd * s.velocity
         if self.mode is _PASSIVE:
             return c.torque
         return c.torque + kp * (c.position - q) + kd * (c.velocity - s.velocity)

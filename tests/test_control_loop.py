@@ -155,6 +155,62 @@ def test_enable_hold_then_active_move_bumpless():
     assert fake.refused <= 6      # only the cycle or two around each acknowledgement
 
 
+def _silent_for(fake, reads):
+    """The fake's modules report their status but no feedback for the first `reads` reads (a robot
+    whose first frames are still on their way when the loop starts: real time)."""
+    orig, left = fake.read, [reads]
+
+    async def read():
+        st = await orig()
+        if left[0] > 0:
+            left[0] -= 1
+            st = HardwareState([JointReading(None, r.status) for r in st.joints], None)
+        return st
+    fake.read = read
+
+
+def test_a_switch_asked_before_the_first_feedback_waits_for_it():
+    # Performed at once, the hold would be the zeroed state's 0 rad; with the real angle coming in
+    # the next cycle, the hold's PD saturated the drives (J4 OVER_VELOCITY at start-up, real time).
+    fake = FakeArm(ack_delay=1)
+    _silent_for(fake, 8)
+    loop = make_loop(fake)
+
+    async def scenario():
+        fut = loop.switch_modes({j: Mode.POST_ACTIVE for j in range(5)})
+        await cycles(loop, 8)
+        assert not fut.done() and fake.requests == []
+        await cycles(loop, 6)
+        assert fut.result() == {j: HostMode.POST_ACTIVE for j in range(5)}
+        assert [m for _, m in fake.requests[:5]] == [Mode.POST_ACTIVE] * 5
+        snap = loop.snapshot()
+        assert np.allclose(snap.q_reference, START, atol=1e-3)    # held where they are
+        await cycles(loop, 300)
+        assert np.allclose(loop.snapshot().q, START, atol=0.01)
+        assert not snap.safe_stopped and loop.errors == 0
+
+    asyncio.run(scenario())
+
+
+def test_a_switch_waiting_for_feedback_that_never_comes_is_refused_by_the_safe_stop():
+    fake = FakeArm()
+    _silent_for(fake, 10_000)
+    loop = make_loop(fake, startup_grace_cycles=20)
+
+    async def scenario():
+        fut = loop.switch_modes({j: Mode.POST_ACTIVE for j in range(5)})
+        await cycles(loop, 30)
+        assert loop.snapshot().safe_stopped and "no feedback ever received" in loop.snapshot().safe_stop_reason
+        with pytest.raises(ModeTransitionError, match="safe-stopped"):
+            fut.result(timeout=0)
+        assert all(m in (Mode.BRAKED, Mode.DISABLED) for _, m in fake.requests)
+        stopped = loop.switch_modes({0: Mode.BRAKED})     # a switch to a holding mode needs no feedback
+        await cycles(loop, 5)
+        assert stopped.done()
+
+    asyncio.run(scenario())
+
+
 def test_illegal_switch_refused_with_reason():
     fake = FakeArm()
     loop = make_loop(fake)

@@ -114,6 +114,35 @@ def test_torque_command_moves_the_joint_only_in_its_mode(rig):
     assert rig.emu.joints[1].refused == 1
 
 
+def test_a_mode_switch_is_bumpless_until_the_new_modes_first_setpoint(rig):
+    """The host sends the new mode's setpoints only once the MODE_ACK is back; in that gap the module
+    keeps its last setpoint's torque (leaving an enabled mode) or its brake (leaving a holding one), so a
+    joint under load does not fall while the host is late.  Limp there, the joint below falls at 1 rad/s
+    within 30 ms (OVER_VELOCITY at J3/J4 under gravity, in real time, with the host late)."""
+    rig.plant.external[2] = -0.5 * rig.plant.inertia * 30.0     # a steady load: 15 rad/s^2 if unheld
+    fw = rig.emu.joints[2]
+    rig.set_mode(2, Mode.POST_ACTIVE)
+    assert fw.brake and rig.plant.brake[2]          # from BRAKED/DISABLED: braked until the first setpoint
+    rig.cycle(n=15)                                 # 30 ms with no setpoint: the brake holds
+    assert rig.plant.q[2] == 0.0 and fw.brake
+    hold = rig.codec.command(3, JointCommand(Mode.POST_ACTIVE, 15.0 / 2, 0.0, 0.0, brake=False))
+    rig.cycle([hold], n=5)
+    assert not fw.brake and abs(rig.plant.qd[2]) < 1e-9     # released, held by its setpoint's torque
+    for target in (Mode.ACTIVE, Mode.PASSIVE, Mode.POST_ACTIVE):
+        q0 = rig.plant.q[2]
+        rig.set_mode(2, target)
+        assert fw.mode is target and fw.command is None
+        rig.cycle(n=15)                             # the host late by 15 cycles: the torque carried
+        assert abs(rig.plant.q[2] - q0) < 1e-9 and abs(rig.plant.qd[2]) < 1e-9 and not fw.brake
+        rig.cycle([rig.codec.command(3, JointCommand(target, 15.0 / 2, q0, 0.0))], n=2)
+    # A setpoint of the new mode replaces the carried torque: 0 N m lets the load move the joint.
+    rig.cycle([rig.codec.command(3, JointCommand(Mode.POST_ACTIVE, 0.0, rig.plant.q[2], 0.0))], n=15)
+    assert rig.plant.qd[2] < -0.3
+    # A safe stop carries nothing: braked, and a later switch starts braked again.
+    rig.set_mode(2, Mode.BRAKED)
+    assert fw.brake and fw._carried_torque is None
+
+
 def test_watchdog_trips_latches_and_clears(rig):
     rig.set_mode(0, Mode.ACTIVE)
     cmd = rig.codec.command(1, JointCommand(Mode.ACTIVE, 0.0))

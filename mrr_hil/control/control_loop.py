@@ -308,6 +308,8 @@ class ControlLoop:
         self._timers: list[tuple[int, int, concurrent.futures.Future]] = []   # heap: (cycle due, n, future)
         self._timer_count = 0
         self._switches: dict[int, tuple[concurrent.futures.Future, set[int], PreparedSwitch]] = {}
+        # Switches into a driven mode asked before their joints' first feedback, in order (_on_switch_modes)
+        self._held_switches: collections.deque = collections.deque()
         self._to_settle: list = []
         self._fest: dict | None = None
         self._fest_cycle = 0
@@ -480,6 +482,9 @@ class ControlLoop:
                 await self._exit_safely()
                 while self._timers:    # nobody waits forever on a clock that has stopped
                     self._settle(heapq.heappop(self._timers)[2], exc=RuntimeError("the control loop stopped"))
+                while self._held_switches:
+                    self._settle(self._held_switches.popleft()[1],
+                                 exc=ModeTransitionError(None, "the control loop stopped before the joints' first feedback"))
             self._snapshot = self._make_snapshot(self.pacer.k, self.pacer.time)
             self._flush_settled()
 
@@ -589,6 +594,10 @@ class ControlLoop:
 
     # ----------------------------------------------------------- requests
     async def _drain_requests(self, cycle: int, t: float) -> None:
+        if self._held_switches:
+            # held back for feedback: before the newer requests, in their order
+            self._requests.extendleft(reversed(self._held_switches))
+            self._held_switches.clear()
         while self._requests:
             req, fut = self._requests.popleft()
             try:
@@ -615,6 +624,14 @@ class ControlLoop:
     # -> the result, or _DEFERRED when the future is settled later.
     async def _on_switch_modes(self, req: "SwitchModes", fut, cycle: int, t: float):
         self._refuse_if_safe_stopped(": clear it first")
+        if self._held_switches or any(not self._have_fb[j] and m in _HOLDABLE
+                                      for j, m in req.switch.targets.items()):
+            # A driven mode starts from the measured angle (the hold, the trajectory, gravity), so the
+            # switch waits for the joint's first feedback: taken from the zeroed state, a hold at 0 rad
+            # saturated the drives when the real angle came (J4 OVER_VELOCITY at start-up, real time).
+            # No feedback within startup_grace_cycles is a safe stop, which refuses it.
+            self._held_switches.append((req, fut))
+            return _DEFERRED
         issue = self.modes.perform(req.switch, cycle)
         for j, m in issue:
             await self.hw.request_mode(j, m.module_mode)     # the wire's mode: the hardware boundary
