@@ -139,6 +139,9 @@ def one_opening(client, url: str, timeout: float = 300.0, body: dict | None = No
         "missed_deadlines": loop.get("missed_deadlines"), "cycles": loop.get("cycles"), "rate_hz": loop.get("rate_hz"),
         "module_faults": faults, "stale_trip": "stale" in (safe + " " + msg).lower(), "safe_stop_reason": safe or None,
         "robot_max_lag_ms": None if "max_lag_s" not in stats else round(stats["max_lag_s"] * 1e3, 2),
+        # stalls of the robot's process beyond its catch-up, which its plant sat out (sim.emulator)
+        "robot_pauses": stats.get("pauses"),
+        "robot_paused_ms": None if "paused_s" not in stats else round(stats["paused_s"] * 1e3, 1),
         "robot_realtime_set": robot.get("realtime_set"),
     }
 
@@ -206,6 +209,7 @@ def _line(o: dict) -> str:
             f"compute p99/max {f((o.get('compute_us') or {}).get('p99'))}/{f((o.get('compute_us') or {}).get('max'))} us  "
             f"overruns {o.get('overruns')}  faults {o.get('module_faults') or 'none'}  "
             f"stale {'YES' if o.get('stale_trip') else 'no'}  robot lag max {o.get('robot_max_lag_ms')} ms"
+            f" (sat out {o.get('robot_pauses')}x, {o.get('robot_paused_ms')} ms)"
             + (f"  | {o['message']}" if o.get("outcome") != "succeeded" and o.get("message") else ""))
 
 

@@ -89,6 +89,8 @@ class EmulatorStats:
     wall_time_s: float = 0.0
     real_time_factor: float = 0.0
     max_lag_s: float = 0.0      # realtime: how far the plant fell behind the wall clock
+    pauses: int = 0             # realtime: stalls of this process the plant sat out (Emulator.max_catch_up_s)
+    paused_s: float = 0.0       # realtime: the plant time those stalls took from the wall clock's
     steps: int = 0              # plant substeps
 
 
@@ -433,8 +435,17 @@ class Emulator:
             time.sleep(min(timeout, 0.001) if timeout > 0 else 0.0)
             return None
 
+    # How far behind the wall clock the real-time plant catches up.  Catching up runs the plant faster
+    # than real time, so the host sees the motion of the lag compressed into a few periods: after a stall
+    # of this process (tens of ms, when the VM's CPU is taken from it) J1 moved 10 mrad between two
+    # feedbacks 2 ms apart and the host rightly judged the encoder implausible (5 rad/s).  A real module's
+    # physics does not stall; an emulator that has stalled cannot give the motion it missed in time, so
+    # the plant sits out what is beyond this (the world paused with the process), counted in the stats.
+    # 4 ms: a joint at half its max velocity moves 2 max velocities x 1 ms in it, inside the host's limit.
+    max_catch_up_s = 0.004
+
     def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
-        recv, plant = self._recv, self.plant
+        recv, plant, stats = self._recv, self.plant, self.stats
         while not self._stop.is_set():
             # Answer everything that has arrived, then catch the plant up with the wall clock.  (Bringing the
             # plant to each queued frame's arrival time first, by its timestamp, was tried: after a stall of
@@ -444,6 +455,13 @@ class Emulator:
                 self.handle(msg)
             target = sim0 + (time.perf_counter() - wall0)
             behind = target - plant.time
+            if behind > self.max_catch_up_s:
+                stats.max_lag_s = max(stats.max_lag_s, behind - chunk)
+                skipped = behind - self.max_catch_up_s
+                sim0 -= skipped
+                stats.pauses += 1
+                stats.paused_s += skipped
+                behind = self.max_catch_up_s
             if behind >= chunk:
                 self._advance_chunk(chunk, behind)
             else:

@@ -124,6 +124,38 @@ def test_realtime_clock_keeps_real_time(virtual_channel):
             b.shutdown()
 
 
+@pytest.mark.realtime
+def test_a_stall_of_the_robots_process_is_sat_out_not_run_through_faster(virtual_channel):
+    """A stall of the emulator's process (a VM's stolen CPU: tens of ms) is sat out by its plant beyond
+    `max_catch_up_s`: caught up at once, its motion would reach the host compressed into a few periods
+    (J1 10 mrad in 2 ms after a 54 ms stall: "encoder implausible")."""
+    plant, codec, emu, host, buses = _rig(virtual_channel, Clock.REALTIME)
+    answered = []            # (wall, plant time) at each SYNC the robot answers
+
+    def probe(p):
+        answered.append((time.perf_counter(), p.time))
+        if len(answered) == 100:
+            time.sleep(0.060)        # the robot's process stalls 60 ms
+
+    emu.probes.append(probe)
+    try:
+        emu.start()
+        t0 = time.perf_counter()
+        for k in range(300):
+            host.send_cycle([codec.sync(k, PERIOD)])
+            time.sleep(max(0.0, t0 + (k + 1) * PERIOD - time.perf_counter()))
+        emu.stop()
+    finally:
+        for b in buses:
+            b.shutdown()
+    s = emu.stats
+    assert s.pauses >= 1 and 0.045 < s.paused_s < 0.075 and s.max_lag_s > 0.05
+    # between two answers, never more plant time than wall time plus the catch-up (and a chunk)
+    worst = max((t1 - t0) - (w1 - w0) for (w0, t0), (w1, t1) in zip(answered, answered[1:]))
+    assert worst <= emu.max_catch_up_s + 0.0015, worst
+    assert len(answered) > 250
+
+
 def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
     """`mrr-hil sim --scenario F` schedules F's [[faults]] (it once built the emulator without them)."""
     import json
