@@ -33,7 +33,8 @@ def _opening(robot: str) -> dict:
     return _RUNS[robot]
 
 
-@pytest.mark.parametrize("robot", ["robot-mit.toml", "robot-odrive.toml", "robot-mixed.toml", "robot-cia402.toml"])
+@pytest.mark.parametrize("robot", ["robot-mit.toml", "robot-odrive.toml", "robot-mixed.toml", "robot-cia402.toml",
+                                   "robot-every-protocol.toml"])
 def test_the_short_opening_on_each_protocol(robot):
     mrr, out = _opening("robot.toml"), _opening(robot)
     assert mrr["success"] and out["success"], out["message"]
@@ -47,7 +48,8 @@ def test_the_short_opening_on_each_protocol(robot):
         assert pull["tangential_peak"] == pytest.approx(ref_pull["tangential_peak"], rel=0.1)
         assert f["radial_peak"] == pytest.approx(ref["radial_peak"], rel=0.2)
     else:
-        # Current-only modules (MIT stock, ODrive, a CiA 402 drive's 0x6077): no torque trend on the
+        # Current-only modules (MIT stock, ODrive, a CiA 402 drive's 0x6077; the every-protocol arm's J4 and
+        # J5 are CiA 402 drives): no torque trend on the
         # passive joints, so the door breaks them away from their static friction itself (the pull's
         # tangential 9.4-9.5 N vs 6.3 N) and the knob feels more (radial 7.7-8.9 N vs 5.3 N), never a runaway.
         assert ref_pull["tangential_peak"] < pull["tangential_peak"] < 2.0 * ref_pull["tangential_peak"]

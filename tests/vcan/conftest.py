@@ -166,6 +166,23 @@ BASE_NODE = 8
 # The loop at 250 Hz (half the cycles of the default 500 Hz, the same frames per cycle), J1's damping
 # gain k_r lowered from 60 to 50 so that the discrete-time check (k_r dt / armature < 1) holds
 CONTROL_250_HZ = ControlConfig(active=ActiveGains(k_r=(50.0, 80.0, 40.0, 6.0, 6.0)))
+
+
+def shipped_robot(name: str) -> Path:
+    """A robot description shipped in mrr_hil/data."""
+    from importlib import resources
+    return Path(str(resources.files("mrr_hil.data").joinpath(name)))
+
+
+def mrr_heartbeats(robot) -> dict[int, str]:
+    """The boot heartbeats of the robot's mrr nodes (the base's too), what SimProcess.start() waits for:
+    MIT modules send none, an ODrive axis and a CANopen drive send theirs on their clock, which in
+    lockstep runs only with the SYNCs."""
+    joints = {(n << 5) | 3: j.name for j, n in zip(robot.joints, robot.protocol_node_ids)
+              if j.module.protocol == "mrr"}
+    return {**joints, (robot.base_node_id << 5) | 3: "base"}
+
+
 EXCLUSIVE_MODULES = ("test_liveness_vcan", "test_bus_down_vcan", "test_open_door_vcan", "test_protocols_vcan")   # need the bus without the shared robot
 
 

@@ -1,4 +1,7 @@
-"""A short lockstep opening over vcan: the host here, the emulated robot in its own process.
+"""A short lockstep opening over vcan: the host here, the emulated robot in its own process, the arm
+with a joint on every protocol (mrr_hil/data/robot-every-protocol.toml: J1 and the base mrr, J2 an
+MIT-mode actuator, J3 an ODrive, J4 and J5 CiA 402 drives configured by SDO through the kernel), so
+each protocol's frames cross the host socket's kernel filters beside the others' for a whole opening.
 
 The whole sequence (approach, grasp, estimate, set J2, plan, align, pull) runs
 at 250 Hz (below), with the `shortest` planner: about 2,900 SYNC cycles of some
@@ -31,11 +34,12 @@ from mrr_hil.service.system import SimMode, System, SystemSettings
 from sim.plant import Plant
 from sim.scenario import load_scenario
 
-from .conftest import CONTROL_250_HZ as CONTROL, SLOW, SimProcess
+from .conftest import CONTROL_250_HZ as CONTROL, SLOW, SimProcess, mrr_heartbeats, shipped_robot
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(2400 if SLOW > 1 else 300)]
 TARGET_DEG = 25.0          # the estimation arc ends near 15 deg: ten degrees of passive pulling
 RATE_HZ = 250.0            # with CONTROL's J1 gain (conftest)
+ARM = "robot-every-protocol.toml"
 
 
 def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
@@ -44,8 +48,13 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
     seen = Plant(load_robot(), load_scenario())
     knob = seen.truth.knob_in_O()
     door_yaw_deg = math.degrees(seen.observe_door_normal())     # and the door's plane, with its noise
-    sim = SimProcess(vcan_channel, clock="lockstep").start()
+    path = shipped_robot(ARM)
+    robot = load_robot(path)
+    assert sorted({j.module.protocol for j in robot.joints}) == ["cia402", "mit", "mrr", "odrive"]
+    sim = SimProcess(vcan_channel, clock="lockstep", extra=("--robot", str(path)),
+                     heartbeat_ids=mrr_heartbeats(robot)).start()
     system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, control=CONTROL,
+                                   robot=path,
                                    bus=BusConfig(interface="socketcan", channel=vcan_channel),
                                    liveness_timeout_s=min(60.0, 5.0 * SLOW),
                                    feedback_timeout_s=min(60.0, 2.0 * SLOW)))
@@ -73,6 +82,8 @@ def test_short_lockstep_opening_over_vcan(vcan_channel, shared_sim_manager):
         assert system.owner.kernel_filters
         c = system.owner.counters
         assert c.malformed == 0 and c.tx_errors == 0 and c.frames_in > 1000
+        # every joint fed through its own protocol's filtered identifiers to the end: no stale trip
+        assert not system.loop.snapshot().safe_stopped
     finally:
         system.stop()
         stats = sim.stop()

@@ -8,14 +8,12 @@ identifiers (its CAN id and the shared reply id), the CANopen drives' PDO, SDO, 
 identifiers; the drives are configured by SDO through the kernel before the loop's first cycle. A filter that left one of them out would
 starve that joint of feedback; one too wide would let the other nodes' frames in as unknown ids.
 The arm is made ACTIVE, moved a little, held (each protocol's own hold for J2 and J3), all in
-lockstep: a short run, not an opening (one opening in the guest takes minutes; the openings per
-protocol are the unit suite's).
+lockstep: a short run, each protocol's every mode through the kernel; the suite's opening
+(test_open_door_vcan.py) runs an arm with a joint on every protocol.
 """
 from __future__ import annotations
 
 import math
-from importlib import resources
-from pathlib import Path
 
 import pytest
 
@@ -24,7 +22,7 @@ from mrr_hil.control.joint_modes import HostMode
 from mrr_hil.robot.robot_description import load_robot
 from mrr_hil.service.system import SimMode, System, SystemSettings
 
-from .conftest import CONTROL_250_HZ, SLOW, SimProcess
+from .conftest import CONTROL_250_HZ, SLOW, SimProcess, mrr_heartbeats, shipped_robot
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1200 if SLOW > 1 else 120)]
 ARMS = {"robot-mixed.toml": ["mrr", "mit", "odrive", "mrr", "mrr"], "robot-cia402.toml": ["cia402"] * 5}
@@ -33,26 +31,14 @@ MOVE = 0.05           # rad, each joint
 WAIT = 60.0 * SLOW    # s of the wall clock for one loop future (the TCG guest is ~50x slower)
 
 
-def _mrr_heartbeats(robot) -> dict[int, str]:
-    """The boot heartbeats of the robot's mrr nodes (the base's too): MIT modules send none, an ODrive
-    axis and a CANopen drive send theirs on their clock, which in lockstep runs only with the SYNCs."""
-    joints = {(n << 5) | 3: j.name for j, n in zip(robot.joints, robot.protocol_node_ids)
-              if j.module.protocol == "mrr"}
-    return {**joints, (robot.base_node_id << 5) | 3: "base"}
-
-
-def shipped(name: str) -> Path:
-    return Path(str(resources.files("mrr_hil.data").joinpath(name)))
-
-
 @pytest.mark.parametrize("arm", list(ARMS))
 def test_an_arm_of_other_modules_moves_and_holds_through_the_kernels_filters(arm, vcan_channel, shared_sim_manager):
     shared_sim_manager.stop()          # this robot alone on the bus
-    path = shipped(arm)
+    path = shipped_robot(arm)
     robot = load_robot(path)
     assert [j.module.protocol for j in robot.joints] == ARMS[arm]
     sim = SimProcess(vcan_channel, clock="lockstep", extra=("--robot", str(path)),
-                     heartbeat_ids=_mrr_heartbeats(robot)).start()
+                     heartbeat_ids=mrr_heartbeats(robot)).start()
     system = System(SystemSettings(sim=SimMode.NONE, host_clock="lockstep", rate_hz=RATE_HZ, robot=path,
                                    control=CONTROL_250_HZ, bus=BusConfig(interface="socketcan", channel=vcan_channel),
                                    liveness_timeout_s=min(60.0, 5.0 * SLOW),
