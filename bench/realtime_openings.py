@@ -127,6 +127,7 @@ def one_opening(client, url: str, timeout: float = 300.0, body: dict | None = No
     if errors:
         msg = "; ".join(f"{e.get('phase')}: {e.get('detail')}" for e in errors)
     safe = health.get("loop", {}).get("safe_stop_reason") or ""
+    tripped_at = health.get("loop", {}).get("safe_stop_at_monotonic")
     faults = {j["name"]: j["faults"] for j in joints if j.get("faults")}
     true_angle = robot.get("door_angle_rad")
     stats = robot.get("stats") or {}
@@ -143,7 +144,17 @@ def one_opening(client, url: str, timeout: float = 300.0, body: dict | None = No
         "robot_pauses": stats.get("pauses"),
         "robot_paused_ms": None if "paused_s" not in stats else round(stats["paused_s"] * 1e3, 1),
         "robot_realtime_set": robot.get("realtime_set"),
+        "robot_stall_before_trip_ms": stall_before(stats.get("stalls") or [], tripped_at),
     }
+
+
+def stall_before(stalls: list, tripped_at: float | None, window_s: float = 0.1) -> float | None:
+    """The longest stall of the robot's process (its (end, length) on the machine's monotonic clock) that
+    overlapped the `window_s` before the loop's safe stop; None without a trip, 0.0 if none did."""
+    if tripped_at is None:
+        return None
+    near = [length for end, length in stalls if end >= tripped_at - window_s and end - length <= tripped_at]
+    return round(max(near, default=0.0) * 1e3, 1)
 
 
 def mcap_summary(client, url: str, tid: str) -> dict:
@@ -210,6 +221,8 @@ def _line(o: dict) -> str:
             f"overruns {o.get('overruns')}  faults {o.get('module_faults') or 'none'}  "
             f"stale {'YES' if o.get('stale_trip') else 'no'}  robot lag max {o.get('robot_max_lag_ms')} ms"
             f" (sat out {o.get('robot_pauses')}x, {o.get('robot_paused_ms')} ms)"
+            + ("" if o.get("robot_stall_before_trip_ms") is None
+               else f"  robot stalled {o['robot_stall_before_trip_ms']} ms before the trip")
             + (f"  | {o['message']}" if o.get("outcome") != "succeeded" and o.get("message") else ""))
 
 

@@ -18,7 +18,7 @@ import enum
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol as TypingProtocol, Sequence
 
 import can
@@ -91,6 +91,9 @@ class EmulatorStats:
     max_lag_s: float = 0.0      # realtime: how far the plant fell behind the wall clock
     pauses: int = 0             # realtime: stalls of this process the plant sat out (Emulator.max_catch_up_s)
     paused_s: float = 0.0       # realtime: the plant time those stalls took from the wall clock's
+    # realtime: the latest stalls beyond the catch-up, (time.monotonic() at their end, their length in s):
+    # CLOCK_MONOTONIC is the machine's, so the host can tell whether its stale feedback was this process.
+    stalls: list[tuple[float, float]] = field(default_factory=list)
     steps: int = 0              # plant substeps
 
 
@@ -443,6 +446,7 @@ class Emulator:
     # the plant sits out what is beyond this (the world paused with the process), counted in the stats.
     # 4 ms: a joint at half its max velocity moves 2 max velocities x 1 ms in it, inside the host's limit.
     max_catch_up_s = 0.004
+    stalls_kept = 32
 
     def _run_realtime(self, wall0: float, sim0: float, chunk: float = 0.001) -> None:
         recv, plant, stats = self._recv, self.plant, self.stats
@@ -461,6 +465,9 @@ class Emulator:
                 sim0 -= skipped
                 stats.pauses += 1
                 stats.paused_s += skipped
+                stats.stalls.append((time.monotonic(), behind))
+                if len(stats.stalls) > self.stalls_kept:
+                    del stats.stalls[0]
                 behind = self.max_catch_up_s
             if behind >= chunk:
                 self._advance_chunk(chunk, behind)

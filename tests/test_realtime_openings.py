@@ -18,6 +18,18 @@ from realtime_gate import MIN_HEADROOM, robot_headroom
 pytestmark = [pytest.mark.timeout(400), pytest.mark.realtime]
 
 
+# A stale-feedback trip is the machine's, not the modules', when the robot's process was itself stalled
+# (the VM's CPU taken from it) for the staleness window but one period just before it: the loop at 500 Hz
+# trips after 6 periods without a new frame, 12 ms; the robot answering 2 ms before its stall began.
+STALL_EXCUSES_MS = 10.0
+ATTEMPTS = 3
+
+
+def machine_stalled(o: dict) -> bool:
+    return (o["stale_trip"] and not o["module_faults"]
+            and (o.get("robot_stall_before_trip_ms") or 0.0) >= STALL_EXCUSES_MS)
+
+
 def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_trip():
     # A shared machine can be several times slower than its quiet self: then no real-time robot keeps
     # its 500 Hz, and the opening rightly safe-stops. Say so, with the figure, rather than fail on it.
@@ -25,10 +37,20 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
     if headroom < MIN_HEADROOM:
         pytest.skip(f"the emulated robot runs at {headroom:.2f}x real time in lockstep on this machine now "
                     f"(needs >= {MIN_HEADROOM}x for 500 Hz in real time beside the host): too slow for the test")
-    out = run_mode("500", 1, verbose=False)
-    assert out.get("error") is None, out
-    assert out["bus"].startswith(("unixdgram:", "socketcan:vcan0")), out["bus"]
-    (o,) = out["openings"]
+    # Another opening, on a new service, only after a trip the robot's own stall explains; any other
+    # failure fails the test at once.
+    excused = []
+    for _ in range(ATTEMPTS):
+        out = run_mode("500", 1, verbose=False)
+        assert out.get("error") is None, out
+        assert out["bus"].startswith(("unixdgram:", "socketcan:vcan0")), out["bus"]
+        (o,) = out["openings"]
+        if not machine_stalled(o):
+            break
+        excused.append(o["robot_stall_before_trip_ms"])
+    else:
+        pytest.skip(f"{ATTEMPTS} openings safe-stopped on stale feedback, each while the emulated robot's "
+                    f"process was stalled (by {excused} ms): this machine cannot keep it in real time now")
     assert not o["module_faults"] and not o["stale_trip"], o
     assert o["outcome"] == "succeeded", o
     assert o["door_true_deg"] is not None and abs(o["door_true_deg"] - 90.0) < 5.0, o
@@ -37,3 +59,16 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
     counts = o["mcap"]["counts"]
     assert 0 <= counts["/joint_states"] - o["cycles"] < 0.01 * o["cycles"], (counts, o["cycles"])
     assert counts["/truth/grasp_wrench"] > 0 and counts["/task/log"] >= 10 and counts["/estimate"] >= 1, counts
+
+
+def test_a_stale_trip_is_the_machines_only_with_the_robots_own_stall_just_before_it():
+    stalls = [(100.0, 0.006), (100.5, 0.013)]           # (end on the monotonic clock, length s)
+    assert _bench.stall_before(stalls, None) is None     # no trip
+    assert _bench.stall_before(stalls, 100.495) == 13.0  # the trip inside the stall
+    assert _bench.stall_before(stalls, 100.004) == 6.0   # only the short one near
+    assert _bench.stall_before(stalls, 101.0) == 0.0     # both long over
+    row = {"stale_trip": True, "module_faults": {}, "robot_stall_before_trip_ms": 13.0}
+    assert machine_stalled(row)
+    assert not machine_stalled({**row, "robot_stall_before_trip_ms": 6.0})
+    assert not machine_stalled({**row, "module_faults": {"J3": ["OVER_VELOCITY"]}})
+    assert not machine_stalled({**row, "stale_trip": False})

@@ -131,10 +131,12 @@ def test_a_stall_of_the_robots_process_is_sat_out_not_run_through_faster(virtual
     (J1 10 mrad in 2 ms after a 54 ms stall: "encoder implausible")."""
     plant, codec, emu, host, buses = _rig(virtual_channel, Clock.REALTIME)
     answered = []            # (wall, plant time) at each SYNC the robot answers
+    stalled = []             # time.monotonic() at the stall's start
 
     def probe(p):
         answered.append((time.perf_counter(), p.time))
         if len(answered) == 100:
+            stalled.append(time.monotonic())
             time.sleep(0.060)        # the robot's process stalls 60 ms
 
     emu.probes.append(probe)
@@ -150,6 +152,9 @@ def test_a_stall_of_the_robots_process_is_sat_out_not_run_through_faster(virtual
             b.shutdown()
     s = emu.stats
     assert s.pauses >= 1 and 0.045 < s.paused_s < 0.075 and s.max_lag_s > 0.05
+    # the stall as the host's staleness can be told it: its end and length on the machine's clock
+    end, length = max(s.stalls, key=lambda st: st[1])
+    assert 0.055 < length < 0.075 and abs((end - length) - stalled[0]) < 0.005, (s.stalls, stalled)
     # between two answers, never more plant time than wall time plus the catch-up (and a chunk)
     worst = max((t1 - t0) - (w1 - w0) for (w0, t0), (w1, t1) in zip(answered, answered[1:]))
     assert worst <= emu.max_catch_up_s + 0.0015, worst

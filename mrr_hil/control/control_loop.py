@@ -221,6 +221,9 @@ class LoopSnapshot:
     joint_status: tuple[JointStatus | None, ...] = ()
     status_age: tuple[int, ...] = ()   # cycles since each joint's status last changed (a heartbeat or an ack)
     base_status: BaseStatus | None = None
+    # time.monotonic() when the safe stop tripped (the machine's clock: an emulated robot's process
+    # reports its own stalls on it), None while not safe-stopped
+    safe_stop_at: float | None = None
 
 
 class ControlLoop:
@@ -296,6 +299,7 @@ class ControlLoop:
         self._stream: _Streamed | None = None
 
         self.safe_stop_reason: str | None = None
+        self.safe_stop_at: float | None = None
         self._q_safe = np.zeros(n)
         self._safe_retry_cycle = 0
         self.errors = 0
@@ -705,6 +709,7 @@ class ControlLoop:
         if stale:
             raise ModeTransitionError(None, f"cannot clear the safe stop: {stale}")
         self.safe_stop_reason = None
+        self.safe_stop_at = None
         self._brake_failed.clear()      # the operator cleared the cause
         self.base_cmd = BaseCommand(0.0, 0.0, True)
         for j in range(self.n):   # bumpless: every held joint keeps the angle it has
@@ -925,6 +930,7 @@ class ControlLoop:
         if self.safe_stop_reason is not None:
             return
         self.safe_stop_reason = reason
+        self.safe_stop_at = time.monotonic()
         self._q_safe[:] = self.q
         self.base_cmd = BaseCommand(0.0, 0.0, True)
         self._safe_retry_cycle = -1
@@ -1065,7 +1071,8 @@ class ControlLoop:
             tuple(self.tau_meas.tolist()), tuple(self.tau_cmd.tolist()), tuple(self.q_ref.tolist()),
             tuple(self.modes.modes), pend, tuple(self._age), self.base, self.base_cmd,
             self.safe_stop_reason is not None, self.safe_stop_reason, self.errors, self.last_error, ends,
-            self._friction_estimate(cycle), tuple(self._status), tuple(self._hb_age), self._base_status)
+            self._friction_estimate(cycle), tuple(self._status), tuple(self._hb_age), self._base_status,
+            self.safe_stop_at)
 
 
 _DEFERRED = object()

@@ -604,7 +604,7 @@ class Service:
             "bus": f"{sys_.settings.bus.interface}:{sys_.settings.bus.channel}",
             "loop": {"running": alive, "cycle": snap.cycle, "rate_hz": sys_.settings.rate_hz,
                      "safe_stopped": snap.safe_stopped, "safe_stop_reason": snap.safe_stop_reason,
-                     "errors": snap.errors},
+                     "safe_stop_at_monotonic": snap.safe_stop_at, "errors": snap.errors},
             "estop": {"latched": sys_.estop_latched, "reason": sys_.estop_reason},
             "nodes_dead": dead, "active_task": None if a is None else {"id": a.id, "url": f"/tasks/{a.id}",
                                                                         "status": a.status.value, "phase": a.phase},

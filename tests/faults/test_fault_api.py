@@ -35,6 +35,9 @@ def test_faults_through_the_api(tmp_path):
         assert listing["scheduled"] == [later.json()["id"]] and listing["active"] == []
         # The loop saw 20 missing frames: a safe stop, with the reason.
         assert "J2 feedback stale" in s.service.system.loop.snapshot().safe_stop_reason
+        # /health says when, on the machine's monotonic clock (an emulated robot's stalls are on it too)
+        at = c.get("/health").json()["loop"]["safe_stop_at_monotonic"]
+        assert time.monotonic() - 10 < at < time.monotonic(), at
         assert c.delete(f"/sim/faults/{later.json()['id']}", headers=AUTH).status_code == 200
         assert c.delete("/sim/faults/f99", headers=AUTH).status_code == 404
         deadline = time.monotonic() + 5
