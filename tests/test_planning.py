@@ -7,9 +7,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mrr_hil.door.planning import (
-    OpeningGeometry, PlanError, check_plan, check_workable_area,
+    ARC_ROD_DRIFT, OpeningGeometry, PlanError, check_plan, check_workable_area, door_directions,
                               ellipse_constraint_violation, j5_position, knob_position,
                               paper_ellipse, path_constraint_errors, plan_opening, transmission)
+from mrr_hil.robot.angles import wrap_angle
 from mrr_hil.robot.robot_description import load_robot
 
 ROBOT = load_robot()
@@ -115,7 +116,7 @@ def test_shortest_is_shorter_than_ellipse_but_meets_a_toggle(plans):
     assert info.value.what == "transmission" and "toggle" in str(info.value)
 
 
-def test_arc_keeps_the_arm_square_to_the_leaf_and_passes_every_check(plans):
+def test_arc_keeps_the_arm_nearly_square_to_the_leaf_turning_it_steadily_and_passes_every_check(plans):
     a = plans["arc"]
     check_plan(a, ROBOT)
     g = a.geometry
@@ -123,9 +124,17 @@ def test_arc_keeps_the_arm_square_to_the_leaf_and_passes_every_check(plans):
     # Rod length held (eq. 28), J5 on its circle (eq. 27), start where the base is.
     err = path_constraint_errors(g, a.phi, a.base_xy, start_for(g))
     assert err["rod_length"] < 1e-9 and err["j5_circle"] < 1e-9 and err["start"] < 1e-9
-    assert np.all(np.abs(a.q[:, 4]) < 0.1)          # q5 ~ 0: the gripper in line with the arm
+    # The rod off the leaf's normal: 0 at the start, then turning one way in proportion to the
+    # opening, ARC_ROD_DRIFT at the end, away from the hinge (J1 further from it than square).
+    _, n = door_directions(g, a.phi)
+    off = wrap_angle(np.arctan2(*(a.base_xy - j5_position(g, a.phi)).T[::-1]) - np.arctan2(n[:, 1], n[:, 0]))
+    opened = (a.phi - a.phi[0]) / (a.phi[-1] - a.phi[0])
+    assert np.allclose(off, g.sign * ARC_ROD_DRIFT * opened, atol=1e-9)
+    assert np.all(np.diff(a.q[:, 4]) * np.sign(a.q[-1, 4] - a.q[0, 4]) >= -1e-9)   # q5 turns one way
+    assert abs(a.q[-1, 4] - a.q[0, 4]) > 0.5 * ARC_ROD_DRIFT
+    assert np.all(np.abs(a.q[:, 4]) < 0.1 + ARC_ROD_DRIFT)
     radius = np.linalg.norm(a.base_xy, axis=1)
-    assert np.ptp(radius) < 1e-6                    # a circle about the hinge
+    assert radius[-1] > radius[0] + 0.01              # away from the hinge
 
 
 def test_paper_ellipse_plan_is_refused_naming_the_joint(plans):
@@ -284,9 +293,14 @@ def test_arc_squares_the_arm_about_j5_before_the_door_moves(side):
     assert np.all(plan.phi[:n + 1] == phi0)                      # the door stays where it is
     assert np.allclose(plan.base_xy[0], start)
     assert np.allclose(np.linalg.norm(plan.base_xy[:n + 1] - plan.j5_xy[0], axis=1), g.d15)
-    # Square after the swing: the rod along the leaf's normal, so J5 and the gripper in line.
-    assert np.allclose(plan.q[n:, 4], 0.0, atol=0.05)
-    assert transmission(g, plan.phi[n:], plan.base_xy[n:]).min() > 0.98   # J5 moves atan(l_g / r) off n
+    # Square after the swing: the rod along the leaf's normal, so J5 and the gripper in line; then
+    # the rod turns off it steadily over the pull (ARC_ROD_DRIFT), J5 with it.
+    opened = (plan.phi[n:] - phi0) / (np.pi / 2 - phi0)
+    assert abs(plan.q[n, 4]) < 0.01
+    assert np.allclose(plan.q[n:, 4], -g.sign * ARC_ROD_DRIFT * opened, atol=0.05)
+    # J5 moves atan(l_g / r) off n, and the rod turns ARC_ROD_DRIFT further from it by the end
+    floor = np.cos(np.arctan2(g.gripper_length, g.radius) + ARC_ROD_DRIFT)
+    assert transmission(g, plan.phi[n:], plan.base_xy[n:]).min() > floor - 1e-3
     # The turn from the swing's heading to the pull's goes the way the pull then steers, so
     # the passive J1 keeps turning one way from the turn into the pull.
     turn = plan.base_yaw[n] - plan.base_yaw[n - 1]

@@ -48,6 +48,15 @@ ARC_BLEND = np.radians(20.0)      # the arc planner squares the arm to the leaf 
 # off the normal by delta pushes the knob radially with sin(delta) of the pull, and the
 # pull peaks when the door breaks away from its hinge friction, at the very start.
 SQUARE_UP_MIN = np.radians(3.0)
+# Over the pull the arc planner turns the rod off the leaf's normal by this much, one way, in
+# proportion to the opening, away from the hinge (positive in the leaf's frame for a left door):
+# J5 and J1 then turn steadily through the pull, in the kinetic friction their compensation
+# knows the sign of, where square to the leaf all the way they stood still and stuck and slipped
+# at +-3 mrad/s. The tilt costs sin(ARC_ROD_DRIFT) of the pull radially at the end. 12 random
+# doors, friction identified, whole-grasp radial peak median / pull peak median: 0 rad 1.85 /
+# 1.81 N; 0.10: 1.61 / 1.51; 0.15: 1.49 / 1.37; 0.20: 1.52 / 1.40; 0.25: 1.56 / 1.44 (the
+# pull's peak at its end, the tilt's); -0.15: 1.63 / 1.48; -0.25: 1.79 / 1.56.
+ARC_ROD_DRIFT = 0.15
 _SQUARE_UP_STEP = np.radians(0.5)
 
 #: How far the leaf extends beyond the grasp point (m): the knob sits a few
@@ -744,13 +753,16 @@ def _swing_then_pull_headings(J1: np.ndarray, rod: np.ndarray, n_square: int) ->
     return yaw, np.r_[swing_dir, pull_dir]
 
 
-def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray) -> np.ndarray:
-    """J1 keeps the rod along the leaf's normal: the arm pulls square to the door.
+def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray,
+              drift: float = ARC_ROD_DRIFT) -> np.ndarray:
+    """J1 keeps the rod along the leaf's normal, turned off it by `drift` (rad) in proportion
+    to the opening (ARC_ROD_DRIFT): the arm pulls nearly square to the door.
 
-    Then J1 runs on a circle about the hinge (radius sqrt(r^2 + (l_g + d15)^2)),
-    the transmission is r / dw ~ 1 all the way and q5 ~ 0. The rod's initial
-    direction (the start pose is what it is) is blended into the normal over the
-    first ARC_BLEND of opening.
+    Without the drift J1 runs on a circle about the hinge (radius
+    sqrt(r^2 + (l_g + d15)^2)), the transmission is r / dw ~ 1 all the way and
+    q5 ~ 0; with it q5 turns by `drift` over the pull. The rod's initial direction
+    (the start pose is what it is) is blended into the normal over the first
+    ARC_BLEND of opening.
     """
     J5 = j5_position(geometry, phi)
     _, n = door_directions(geometry, phi)
@@ -758,7 +770,8 @@ def _arc_path(geometry: OpeningGeometry, phi: np.ndarray, j1_0: np.ndarray) -> n
     delta0 = float(wrap_angle(rod0 - _angle(n[0])))
     w = np.clip(1.0 - (phi - phi[0]) / ARC_BLEND, 0.0, 1.0)
     w = w * w * (3 - 2 * w)                       # smoothstep: no kink where the blend ends
-    ang = _angle(n) + delta0 * w
+    opened = (phi - phi[0]) / max(float(phi[-1] - phi[0]), 1e-12)
+    ang = _angle(n) + delta0 * w + geometry.sign * drift * opened
     return J5 + geometry.d15 * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
 
 
