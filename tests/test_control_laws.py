@@ -440,3 +440,28 @@ def test_quintic_sample_floats_is_the_per_index_formula_bit_for_bit():
                         [2 * c2[j] + tau * (6 * c3[j] + tau * (12 * c4[j] + t20 * c5[j])) for j in range(n)])
             got = tr.sample_floats(float(t))
             assert [np.array(g).tobytes() for g in got] == [np.array(w).tobytes() for w in want]
+
+
+def test_passive_law_anticipates_a_forecast_near_rest_and_below_the_breakaway():
+    from mrr_hil.control.mode_laws import PassiveLaw, PassiveRates
+    pc = ControlConfig().passive.model_copy(update={"torque_trend": False, "gravity_ff": False})
+    law = PassiveLaw(NOM, pc, MAXT, 0.002)
+    mask, g, ts = (True,) * 5, [0.0] * 5, np.zeros(5)
+    level = pc.kappa_c * NOM.f_c + pc.kappa_s * NOM.f_s
+    still = np.zeros(5)
+    forecast = PassiveRates([0.5, 0.0, 0.0, 0.0, -0.5])
+    plain = np.array(law.torques(mask, still, g, ts))
+    ahead = np.array(law.torques(mask, still, g, ts, forecast)) - plain
+    assert ahead[0] == pytest.approx(pc.anticipation * level[0], rel=1e-6)
+    assert ahead[4] == pytest.approx(-pc.anticipation * level[4], rel=1e-6)
+    assert np.all(ahead[1:4] == 0.0)
+    assert np.all(np.abs(ahead) < NOM.f_c + NOM.f_s)        # a wrong forecast alone cannot move a joint
+    # A joint already moving has its own velocity's compensation: the forecast fades out.
+    moving = np.array([0.5, 0.0, 0.0, 0.0, -0.5])
+    assert np.allclose(law.torques(mask, moving, g, ts, forecast), law.torques(mask, moving, g, ts), atol=1e-6)
+    off = PassiveLaw(NOM, pc.model_copy(update={"anticipation": 0.0}), MAXT, 0.002)
+    assert off.torques(mask, still, g, ts, forecast) == off.torques(mask, still, g, ts)
+    # sensorless_only: the joints with a link-side torque sensor (their trend knows) get none.
+    mixed = PassiveLaw(NOM, pc, MAXT, 0.002, torque_sensors=(True, True, True, True, False))
+    only = np.array(mixed.torques(mask, still, g, ts, PassiveRates(forecast.rates, sensorless_only=True)))
+    assert only[0] == plain[0] and only[4] == pytest.approx(plain[4] + ahead[4])

@@ -406,6 +406,42 @@ def test_passive_torque_trend_is_low_passed():
     asyncio.run(scenario())
 
 
+def test_a_controllers_forecast_turns_a_passive_joint_at_rest_ahead_and_ends_with_it():
+    """A joint held still by the door gets friction compensation the way a running controller says it
+    will turn, below the breakaway level; the forecast ends with the controller."""
+    fake = FakeArm()
+    fake.m.dof_damping[0] = 1e6       # J1 held still, as by a grasped door
+    loop = make_loop(fake)
+    pc = loop.cfg.passive
+    level = pc.kappa_c * loop.friction.f_c[0] + pc.kappa_s * loop.friction.f_s[0]
+
+    class Forecasting:
+        def __init__(self, n: int):
+            self.n = n
+
+        def update(self, loop, t):
+            loop.expect_passive_rates([-0.5, 0.0, 0.0, 0.0, 0.0])
+            self.n -= 1
+            return "done" if self.n == 0 else None
+
+    async def scenario():
+        await enable(loop)
+        loop.switch_modes({0: Mode.PASSIVE})
+        await cycles(loop, 60)
+        assert loop.snapshot().modes[0] == HostMode.PASSIVE
+        base = fake.writes[-1].joints[0].torque
+        run = loop.run_controller(Forecasting(30))
+        await cycles(loop, 10)
+        ahead = fake.writes[-1].joints[0].torque - base
+        assert ahead == pytest.approx(-pc.anticipation * level, rel=0.02)
+        assert abs(ahead) < loop.friction.f_c[0] + loop.friction.f_s[0]
+        await cycles(loop, 30)
+        assert run.result() == "done" and loop.passive_forecast is None
+        assert fake.writes[-1].joints[0].torque == pytest.approx(base, abs=0.02 * level)
+
+    asyncio.run(scenario())
+
+
 def test_threaded_realtime_loop_api():
     fake = FakeArm()
     cfg = ControlConfig(loop=LoopConfig(rate_hz=500, pacing="realtime"))

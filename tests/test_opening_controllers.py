@@ -93,3 +93,23 @@ def test_pull_slows_the_base_to_arrive_at_the_target_angle_at_rest():
     assert speeds.max() <= uncapped + 1e-9
     assert speeds[-1] <= math.sqrt(2 * pull.stop_accel * pull.tolerance * 1.5) + 1e-3   # arrives nearly at rest
     assert speeds[-1] < 0.3 * uncapped
+
+
+def test_drive_straight_stops_past_its_goal_instead_of_driving_back():
+    """The odometry reaches the host a few cycles late, so the stop overshoots: the base must stay
+    where it stopped (a reversal turns every passive joint under the grasp), and still finish."""
+    from mrr_hil.door.opening_controllers import DriveStraight
+    loop, dt, lag = StandInLoop(), 0.002, 8
+    loop.period = dt
+    drive = DriveStraight(-0.20, 0.05, 0.08)
+    x, sent, t, done = 0.0, [0.0] * lag, 0.0, None
+    while done is None and t < 20.0:
+        loop.base.x = x                      # what the host reads: the base as it was `lag` cycles ago
+        done = drive.update(loop, t)
+        sent.append(loop.commands[-1][0])
+        x += sent.pop(0) * dt * 3.0          # and it overshoots: the base runs ahead of the command
+        t += dt
+    speeds = [v for v, _ in loop.commands]
+    assert done is not None and done < -0.20                     # finished, past the goal
+    assert max(speeds) <= 0.0                                    # never drove forward
+    assert speeds[-1] == 0.0

@@ -86,6 +86,9 @@ class PassiveConfig(_Cfg):
     # Low-pass time constant (s) of the outside torque that trend feeds back: times trend_gain,
     # the sensor's noise would otherwise swing the drive by much of the friction level every cycle.
     trend_filter_s: float = Field(0.01, ge=0, le=0.5)
+    # The share of the friction level fed forward, near rest, in the direction a task's forecast says the
+    # joint will turn (ControlLoop.expect_passive_rates; mrr_hil.door.passive_forecast): 0 turns it off.
+    anticipation: float = Field(1.0, ge=0, le=1)
 
 
 class TrajectoryLimits(_Cfg):

@@ -47,7 +47,7 @@ from mrr_hil.robot.dynamics import ArmDynamics
 from mrr_hil.robot.friction import FrictionParams
 from mrr_hil.control.hardware import HardwareCommands, HardwareInterface, HardwareState
 from mrr_hil.control.joint_modes import HostMode, JointModeManager, ModeEvent, ModeTransitionError, PreparedSwitch
-from mrr_hil.control.mode_laws import ActiveLaw, HoldLaw, PassiveLaw
+from mrr_hil.control.mode_laws import ActiveLaw, HoldLaw, PassiveLaw, PassiveRates
 from mrr_hil.control.odometry_correction import OdometryCorrection, OdometryFactors
 from mrr_hil.control.pacing import CycleStats, LoopThread, LoopTiming, make_pacer
 from mrr_hil.robot.robot_description import RobotDescription, load_robot
@@ -297,6 +297,7 @@ class ControlLoop:
         self.constraint_torque: np.ndarray | None = None
         self._controller: tuple[CycleController, concurrent.futures.Future] | None = None
         self._stream: _Streamed | None = None
+        self.passive_forecast: PassiveRates | None = None     # a controller's, while it runs
 
         self.safe_stop_reason: str | None = None
         self.safe_stop_at: float | None = None
@@ -388,6 +389,12 @@ class ControlLoop:
         # min/max: np.clip on a scalar costs ~20x more, every cycle of a pull
         self.base_cmd = BaseCommand(min(max(float(speed), -b.max_speed), b.max_speed),
                                     min(max(float(yaw_rate), -b.max_yaw_rate), b.max_yaw_rate), True)
+
+    def expect_passive_rates(self, rates: list[float] | None, sensorless_only: bool = False) -> None:
+        """The rates (rad/s, per joint) this controller expects of the passive joints from now on, for
+        their friction compensation to anticipate (PassiveConfig.anticipation); None: no forecast.
+        Kept until replaced or the controller ends."""
+        self.passive_forecast = None if rates is None else PassiveRates(list(rates), sensorless_only)
 
     def stream_reference(self, joint: int, q: float, qd: float = 0.0, qdd: float = 0.0) -> None:
         """Set an ACTIVE joint's reference for this cycle (replaces its trajectory)."""
@@ -588,6 +595,7 @@ class ControlLoop:
             return
         ctrl, fut = self._controller
         self._controller = None
+        self.passive_forecast = None
         if exc is not None:
             self.base_cmd = BaseCommand(0.0, 0.0, True)
         if self._stream is not None:
@@ -1027,7 +1035,7 @@ class ControlLoop:
         if safe or masks.post_active_joints:
             hold = self.hold_law.torques(q, qd, self._q_safe if safe else self.q_hold, g, safe)
         if masks.passive_joints:
-            passive = self.passive_law.torques(masks.passive_flags, qd, g, self.tau_meas)
+            passive = self.passive_law.torques(masks.passive_flags, qd, g, self.tau_meas, self.passive_forecast)
         else:
             self.passive_law.idle()
         ctx = _CommandInputs(tau, hold, passive, q.tolist(), qd.tolist(),

@@ -8,6 +8,7 @@ mrr_hil.control.control_laws and mrr_hil.robot.friction; docs/control.md says wh
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -70,6 +71,15 @@ class HoldLaw:
         return out
 
 
+@dataclass(frozen=True, slots=True)
+class PassiveRates:
+    """The rates (rad/s, per joint) a task forecasts for the passive joints; `sensorless_only`: for the
+    joints whose module has no link-side torque sensor only (the others have their torque trend)."""
+
+    rates: list[float]
+    sensorless_only: bool = False
+
+
 class PassiveLaw:
     """Passive mode (eq. 32) with the torque trend of a joint at rest (mrr_hil.robot.friction.passive_trend_torque).
 
@@ -103,15 +113,25 @@ class PassiveLaw:
         """No joint is passive this cycle: every filter starts afresh when one becomes passive."""
         self._was_passive = [False] * len(self._was_passive)
 
-    def torques(self, mask: Sequence[bool], qd: np.ndarray, gravity: list[float], tau_s: np.ndarray) -> list[float]:
+    def torques(self, mask: Sequence[bool], qd: np.ndarray, gravity: list[float], tau_s: np.ndarray,
+                forecast: "PassiveRates | None" = None) -> list[float]:
+        """forecast: the rates a task expects of the passive joints (ControlLoop.expect_passive_rates)."""
         pc = self.cfg
         tau = [_clip(t, tmax) for t, tmax in zip(self._model.torque(qd), self._tmax)]     # passive_law
+        anticipate = forecast is not None and pc.anticipation > 0.0
+        at_rest = self._model.at_rest(qd) if anticipate or pc.torque_trend else None
+        if anticipate:
+            ahead = self._model.anticipation(forecast.rates, pc.anticipation, at_rest)
+            if forecast.sensorless_only:
+                sensorless = self._no_sensor or (False,) * len(ahead)
+                ahead = [a if none else 0.0 for a, none in zip(ahead, sensorless)]
+            tau = [t + a for t, a in zip(tau, ahead)]
         if pc.torque_trend:
             alpha = self._alpha
             self._outside = [prev + alpha * ((g - ts) - prev) if was else g - ts
                              for prev, was, g, ts in zip(self._outside, self._was_passive, gravity, tau_s.tolist())]
             self._was_passive = list(mask)
-            trend = self._model.trend(qd, self._outside, pc.trend_gain)
+            trend = self._model.trend(qd, self._outside, pc.trend_gain, at_rest)
             if self._no_sensor is not None:
                 trend = [0.0 if none else tr for tr, none in zip(trend, self._no_sensor)]
             tau = [t + tr for t, tr in zip(tau, trend)]

@@ -14,8 +14,9 @@ import numpy as np
 
 from mrr_hil.door.base_trajectory import BaseTrajectory, TrackingController
 from mrr_hil.robot.kinematics import ArmKinematics
-from mrr_hil.door.planning import OpeningGeometry, j5_position
+from mrr_hil.door.planning import OpeningGeometry
 from mrr_hil.door.hinge_refit import HingeRefit
+from mrr_hil.door.passive_forecast import BelievedArm, PassiveForecast
 from mrr_hil.robot.angles import wrap_angle
 
 
@@ -95,9 +96,15 @@ class DriveStraight:
     """
 
     def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
-                 samples: Samples | None = None, tolerance: float = 0.002, timeout_s: float = 30.0):
+                 samples: Samples | None = None, tolerance: float = 0.002, timeout_s: float = 30.0,
+                 forecast: PassiveForecast | None = None, hinge: np.ndarray | None = None):
+        """forecast, hinge: the passive joints' rates for each command, on a door hinged at `hinge` (in T),
+        for the joints without a torque sensor (see Pull)."""
+        if (forecast is None) != (hinge is None):
+            raise ValueError("a forecast needs the hinge it is about, and a hinge a forecast")
         self.distance, self.speed, self.accel = distance, abs(speed), accel
         self.kin, self.samples = kin, samples
+        self.forecast, self.hinge = forecast, hinge
         self._sampled: object = None        # the odometry frame the last sample was taken with
         self.tolerance, self.timeout_s = tolerance, timeout_s
         self._start: np.ndarray | None = None
@@ -118,14 +125,22 @@ class DriveStraight:
         heading = np.array([math.cos(self._start[2]), math.sin(self._start[2])])
         travelled = float(heading @ (pose[:2] - self._start[:2]))
         remaining = self.distance - travelled
-        if abs(remaining) < self.tolerance and abs(self._v) < 1e-3:
+        # Past the goal the base stops where it is rather than come back: the odometry reaches the host a
+        # few SYNCs late, so the stop overshoots by a few mm, and driving back reverses every passive
+        # joint under the grasp (each reversal a stick and slip: 1.8 N at the estimation's end).
+        past = remaining * self.distance < 0.0
+        if (abs(remaining) < self.tolerance or past) and abs(self._v) < 1e-3:
             loop.command_base(0.0, 0.0)
             return travelled
         if t - self._t0 > self.timeout_s:
             raise TimeoutError(f"base did not cover {self.distance:+.3f} m in {self.timeout_s:g} s "
                                f"(covered {travelled:+.3f} m)")
-        self._v = _trapezoid(remaining, self._v, self.speed, self.accel, loop.period)
+        self._v = _trapezoid(0.0 if past else remaining, self._v, self.speed, self.accel, loop.period)
         loop.command_base(self._v, 0.0)
+        if self.forecast is not None:
+            loop.expect_passive_rates(self.forecast.rates(float(pose[0] - self.hinge[0]), float(pose[1] - self.hinge[1]),
+                                                          float(pose[2]), loop.base_cmd.speed, 0.0),
+                                      sensorless_only=True)
         return None
 
 
@@ -200,9 +215,13 @@ class Pull:
                  kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
                  every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
                  tolerance: float = math.radians(0.5), settle_s: float = 0.3, stop_accel: float = 0.08,
-                 refit: "HingeRefit | None" = None):
+                 refit: "HingeRefit | None" = None, forecast: PassiveForecast | None = None,
+                 forecast_sensorless_only: bool = False):
         """refit: the door angle from a hinge refined to the pull's own knob points (hinge_refit.py)
-        once it has them, else from the believed hinge (`door`)."""
+        once it has them, else from the believed hinge (`door`). forecast: the passive joints' rates
+        for each cycle's command, handed to the loop's passive law (for the joints without a torque
+        sensor only, with `forecast_sensorless_only`)."""
+        self.forecast, self.forecast_sensorless_only = forecast, forecast_sensorless_only
         self.trajectory, self.tracker, self.door, self.kin = trajectory, tracker, door, kin
         self.refit = refit
         # The base slows as the door nears the target so that it arrives at rest: no more than
@@ -261,6 +280,10 @@ class Pull:
             if abs(v) > cap:
                 v, w = math.copysign(cap, v), w * cap / abs(v)
         loop.command_base(v, w)
+        if self.forecast is not None:
+            cmd = loop.base_cmd
+            loop.expect_passive_rates(self.forecast.rates(float(pose_g[0]), float(pose_g[1]), float(pose_g[2]),
+                                                          cmd.speed, cmd.yaw_rate), self.forecast_sensorless_only)
         if self.all_active is not None:
             self.all_active.stream(loop, pose_g)
         return None
@@ -274,7 +297,7 @@ class AllActiveIK:
 
     def __init__(self, kin: ArmKinematics, geometry: OpeningGeometry, phi0: float, knob_height: float):
         self.kin, self.g = kin, geometry
-        self.phi = phi0
+        self._arm = BelievedArm(geometry, phi0)
         self.z = knob_height - kin.robot.shoulder_height
         self.l2 = float(np.linalg.norm(kin.offsets[2]))
         self.l3 = float(np.linalg.norm(kin.offsets[3]))
@@ -282,37 +305,18 @@ class AllActiveIK:
         self._limits_of = None      # the robot whose joint limits _lower, _upper are
         self._lower = self._upper = None
 
-    def _believed_phi(self, j1: np.ndarray) -> float:
-        # Solve |J1 - J5(phi)| = d15 for phi near the previous solution (Newton, numeric slope).
-        d15, phi = self.g.d15, self.phi
-        for _ in range(4):
-            f = float(np.linalg.norm(j1 - j5_position(self.g, phi))) - d15
-            h = 1e-5
-            df = (float(np.linalg.norm(j1 - j5_position(self.g, phi + h))) - d15 - f) / h
-            if abs(df) < 1e-9:
-                break
-            phi -= f / df
-        self.phi = phi
-        return phi
+    @property
+    def phi(self) -> float:
+        """The believed door angle of the last references (rad)."""
+        return self._arm.phi
 
     def references(self, pose_g: np.ndarray) -> np.ndarray:
-        phi = self._believed_phi(pose_g[:2])
-        j5 = j5_position(self.g, phi)
-        from mrr_hil.door.planning import door_directions
-        _, n = door_directions(self.g, phi)
-        c, s = math.cos(pose_g[2]), math.sin(pose_g[2])
-        rel = j5 - pose_g[:2]
-        j5_o = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
-        grip = -np.asarray(n)               # the gripper points into the door
-        grip_o = np.array([c * grip[0] + s * grip[1], -s * grip[0] + c * grip[1]])
-        q1 = math.atan2(j5_o[1], j5_o[0])
-        r = math.hypot(j5_o[0], j5_o[1])
+        q1, q5, r = self._arm.at(float(pose_g[0]), float(pose_g[1]), float(pose_g[2]))
         c3 = (r * r + self.z * self.z - self.l2 ** 2 - self.l3 ** 2) / (2 * self.l2 * self.l3)
         c3 = min(1.0, max(-1.0, c3))
         q3 = -math.acos(c3)
         q2 = math.atan2(self.z, r) - math.atan2(self.l3 * math.sin(q3), self.l2 + self.l3 * math.cos(q3))
         q4 = -(q2 + q3)
-        q5 = wrap_angle(math.atan2(grip_o[1], grip_o[0]) - q1)
         return np.array([q1, q2, q3, q4, q5])
 
     def stream(self, loop, pose_g: np.ndarray) -> None:

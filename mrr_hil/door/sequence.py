@@ -51,7 +51,9 @@ from mrr_hil.robot.kinematics import ArmKinematics, IKError
 from mrr_hil.door.opening_controllers import (
     AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
 )
-from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, plan_opening
+from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, door_directions, plan_opening
+from mrr_hil.door.passive_forecast import PassiveForecast
+from mrr_hil.robot.angles import wrap_angle
 
 ALL = range(5)
 PASSIVE_JOINTS = (0, 3, 4)      # J1 and the double universal joint J4, J5 (paper III.C step 5)
@@ -77,6 +79,9 @@ HOLD_SETTLE_S = 3.0             # s, loop time: a hold that does not settle by t
 MAX_APPROACH = 0.30             # m, the base may adjust its distance to the door by this much
 ESTIMATION_BACKUP = 0.20        # m, the base backs this far while the door is estimated
 ESTIMATION_SPEED = 0.05         # m/s
+PRIOR_RADIUS = 0.80             # m: the door the forecast assumes before the estimate (doors: 0.70-0.95)
+FORECAST_AHEAD_S = 0.01        # s: the passive joints' forecast looks this far along the base's command
+FORECAST_EVERY = 5             # cycles: ... worked out this often (the base's trajectory has a point every 5)
 ESTIMATION_METHOD = "pose"       # see _estimate
 #: m/s^2 while the door follows: below what the hinge's own friction decelerates the knob at, so
 #: stopping never has the arm brake the swinging leaf (that pushes the knob along the arm's rod).
@@ -456,8 +461,9 @@ class OpenDoor:
         self._enter("estimate")
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
+        forecast, hinge = self._prior_forecast()
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, min(ESTIMATION_ACCEL, self.robot.base.max_accel),
-                              self.kin, samples)
+                              self.kin, samples, forecast=forecast, hinge=hinge)
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
         # the door is off its latch by now
         await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
@@ -488,6 +494,19 @@ class OpenDoor:
         self.door_angle = self.door.angle(points[-1])
         self._report(1.0, f"r = {est.radius:.3f} m, h = {est.knob_height:.3f} m ({est.method}, "
                           f"{math.degrees(est.arc):.1f} deg arc)")
+
+    def _prior_forecast(self) -> tuple[PassiveForecast, np.ndarray]:
+        """The passive joints' forecast before the door is known, and its hinge in T: a door of
+        PRIOR_RADIUS on the task's side, its leaf square to the gripper, through the knob as held.
+        For the joints without a torque sensor (J5 turns with the leaf from the first mm; at rest, with
+        nothing to tell it which way, it stuck until the door had turned 13 deg and broke away at 5.9 N)."""
+        pose = base_pose(self.loop)
+        q = self.loop.q
+        knob, yaw = tool_pose(self.kin, q, pose)
+        g = OpeningGeometry.from_robot(self.robot, PRIOR_RADIUS, float(knob[2]), self.req.side,
+                                       door_yaw=wrap_angle(yaw), held_arm=(float(q[1]), float(q[2])))
+        u0, _ = door_directions(g, 0.0)
+        return PassiveForecast(g, 0.0, FORECAST_AHEAD_S, every=FORECAST_EVERY), knob[:2] - g.radius * np.asarray(u0)
 
     async def _set_j2(self) -> None:
         self._enter("set-j2")
@@ -559,18 +578,26 @@ class OpenDoor:
                           "q_plan": plan.q.tolist(), "hinge_t": hinge.tolist()}
         door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
 
-        def follower(traj, target_angle: float, overtime_s: float, refit: HingeRefit | None = None) -> Pull:
-            all_active = None
+        def follower(traj, target_angle: float, overtime_s: float, refit: HingeRefit | None = None,
+                     forecast_sensorless_only: bool = False) -> Pull:
+            all_active = forecast = None
             if self.req.strategy == "all-active":
                 all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
+            else:
+                forecast = PassiveForecast(g, phi0, FORECAST_AHEAD_S, every=FORECAST_EVERY)
             return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
-                        samples=self.samples, all_active=all_active, overtime_s=overtime_s, refit=refit)
+                        samples=self.samples, all_active=all_active, overtime_s=overtime_s, refit=refit,
+                        forecast=forecast, forecast_sensorless_only=forecast_sensorless_only)
 
         # The alignment never ends by the door angle: the door is meant to stay where it is. Both
         # end when the base is done (or a generous overtime: a simulator may run behind real time).
         # The pull's door angle comes from the hinge refined to its own knob points (hinge_refit.py).
+        # The passive joints anticipate the forecast in the alignment, where the door stays put and the base
+        # alone turns them (J1's reversals at the turns' ends); in the pull only those without a torque
+        # sensor do: with one, the trend already knows, and the forecast added to it raised the pull's peaks.
         align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S)
-        return align, follower(pull_traj, target, PULL_OVERTIME_S, HingeRefit(hinge, est.radius, self.door.sign))
+        return align, follower(pull_traj, target, PULL_OVERTIME_S, HingeRefit(hinge, est.radius, self.door.sign),
+                               forecast_sensorless_only=True)
 
     async def _all_active(self) -> None:
         if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):

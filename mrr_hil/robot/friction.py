@@ -141,11 +141,21 @@ class PassiveFloats:
         return [(kc_fc + f_m * r) * sj + kb_b * v      # f_tau >= 0: no overflow
                 for (kc_fc, f_m, _, kb_b), v, sj, r in zip(self._c, qdl, s, rho)]
 
-    def trend(self, qd: np.ndarray, external: list[float], gain: float) -> list[float]:
-        """passive_trend_torque(qd, external, p, kappa_c, kappa_s, v_eps, gain)."""
-        at_rest = np.tanh(qd / self.v_eps).tolist()
-        return [np_minimum(np_maximum(gain * x, -lvl), lvl) * (1.0 - abs(t))
-                for x, lvl, t in zip(external, self._level, at_rest)]
+    def at_rest(self, qd: np.ndarray) -> list[float]:
+        """1 - |tanh(qd / v_eps)| per joint: how far each joint is from moving, for trend and anticipation."""
+        return [1.0 - abs(t) for t in np.tanh(qd / self.v_eps).tolist()]
+
+    def trend(self, qd: np.ndarray, external: list[float], gain: float, at_rest: list[float] | None = None) -> list[float]:
+        """passive_trend_torque(qd, external, p, kappa_c, kappa_s, v_eps, gain); at_rest: self.at_rest(qd)."""
+        rest = self.at_rest(qd) if at_rest is None else at_rest
+        return [np_minimum(np_maximum(gain * x, -lvl), lvl) * r for x, lvl, r in zip(external, self._level, rest)]
+
+    def anticipation(self, forecast: list[float], share: float, at_rest: list[float]) -> list[float]:
+        """`share` of the compensated friction level in the forecast rate's direction (its smooth sign),
+        fading out as the joint's own velocity takes over (at_rest: self.at_rest(qd)): below the
+        breakaway level, so a wrong forecast alone cannot move the joint."""
+        ahead = np.tanh(np.asarray(forecast, float) / self.v_eps).tolist()
+        return [share * lvl * a * r for lvl, a, r in zip(self._level, ahead, at_rest)]
 
 
 # ------------------------------------------------------------ identification

@@ -1,0 +1,96 @@
+"""Where the believed door takes the passive joints: the rates the base's command will give J1 and J5.
+
+A passive joint's friction compensation (eq. 32) follows its velocity, so a joint at rest gets none
+and is broken away by the grasp, and a joint that reverses gets it a cycle late. The host knows more
+than the joint does: it commands the base, and the estimated door says how the held arm, a rod of
+length d15 from J1 to J5 pinned to the leaf's circle (planning.py), must turn for that command. This
+module gives those rates for the passive law to anticipate (mode_laws.PassiveLaw, `anticipation`).
+
+Plain floats (math, not numpy): it runs on the control loop's thread every cycle of the alignment
+and the pull, on 2-vectors where numpy's per-call cost is most of the work.
+"""
+from __future__ import annotations
+
+import math
+
+from mrr_hil.door.planning import OpeningGeometry
+from mrr_hil.robot.angles import wrap_angle
+
+
+class BelievedArm:
+    """The passive arm's J1 and J5 angles that the believed door implies at a base pose in G.
+
+    The door angle solves |J1 - J5(phi)| = d15 (eq. 28) near the previous solution (Newton);
+    q1 points the rod from J1 to J5(phi), q5 the gripper along the leaf's normal into the door."""
+
+    def __init__(self, geometry: OpeningGeometry, phi0: float):
+        g = geometry
+        self.phi = float(phi0)
+        self._r, self._lg, self._s, self._d15 = g.radius, g.gripper_length, g.sign, g.d15
+        self._cy, self._sy = math.cos(g.door_yaw), math.sin(g.door_yaw)
+
+    def _directions(self, phi: float) -> tuple[float, float, float, float]:
+        """planning.door_directions in floats: (u_x, u_y, n_x, n_y) in G."""
+        c, s, sg, cy, sy = math.cos(phi), math.sin(phi), self._s, self._cy, self._sy
+        ux, uy, nx, ny = -s, -sg * c, -c, sg * s
+        return cy * ux - sy * uy, sy * ux + cy * uy, cy * nx - sy * ny, sy * nx + cy * ny
+
+    def _rod_error(self, jx: float, jy: float, phi: float) -> float:
+        ux, uy, nx, ny = self._directions(phi)
+        return math.hypot(jx - (self._r * ux + self._lg * nx), jy - (self._r * uy + self._lg * ny)) - self._d15
+
+    def door_angle(self, jx: float, jy: float) -> float:
+        """The believed door angle with J1 at (jx, jy) in G (rad); the solution is kept for the next call."""
+        phi, h = self.phi, 1e-5
+        for _ in range(4):
+            f = self._rod_error(jx, jy, phi)
+            df = (self._rod_error(jx, jy, phi + h) - f) / h
+            if abs(df) < 1e-9:
+                break
+            phi -= f / df
+        self.phi = phi
+        return phi
+
+    def at(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
+        """(q1, q5, reach): J1's and J5's angles (rad) and J1 to J5 in the horizontal plane (m), with the
+        base at (x, y, yaw) in G (J1 on the base's origin, as planned)."""
+        phi = self.door_angle(x, y)
+        ux, uy, nx, ny = self._directions(phi)
+        j5x, j5y = self._r * ux + self._lg * nx - x, self._r * uy + self._lg * ny - y
+        q1 = wrap_angle(math.atan2(j5y, j5x) - yaw)
+        q5 = wrap_angle(math.atan2(-ny, -nx) - yaw - q1)     # the gripper points into the door: -n
+        return q1, q5, math.hypot(j5x, j5y)
+
+
+class PassiveForecast:
+    """J1's and J5's rates (rad/s) over the next `ahead_s` if the base follows its command (v, w).
+
+    The difference of the believed arm at the pose now and at the pose the command reaches: the same
+    model at both ends, so its offsets from the measured arm cancel."""
+
+    def __init__(self, geometry: OpeningGeometry, phi0: float, ahead_s: float, n_joints: int = 5, every: int = 1):
+        """every: work the rates out on every `every`-th call, and give the last ones in between (the
+        base's command changes by its acceleration limits; ~15 us a forecast on the loop's thread)."""
+        if not ahead_s > 0:
+            raise ValueError(f"ahead_s must be positive, got {ahead_s}")
+        if every < 1:
+            raise ValueError(f"every must be at least 1, got {every}")
+        self._now, self._then = BelievedArm(geometry, phi0), BelievedArm(geometry, phi0)
+        self.ahead_s, self.n, self.every = ahead_s, n_joints, every
+        self._calls = 0
+        self._last: list[float] = [0.0] * n_joints
+
+    def rates(self, x: float, y: float, yaw: float, v: float, w: float) -> list[float]:
+        """Per joint (J1..Jn): J1's and J5's forecast rates, 0 for the rest."""
+        self._calls += 1
+        if (self._calls - 1) % self.every:
+            return self._last
+        dt = self.ahead_s
+        q1a, q5a, _ = self._now.at(x, y, yaw)
+        yaw_mid = yaw + 0.5 * w * dt
+        q1b, q5b, _ = self._then.at(x + v * dt * math.cos(yaw_mid), y + v * dt * math.sin(yaw_mid), yaw + w * dt)
+        out = [0.0] * self.n
+        out[0] = wrap_angle(q1b - q1a) / dt
+        out[self.n - 1] = wrap_angle(q5b - q5a) / dt
+        self._last = out
+        return out

@@ -1,0 +1,75 @@
+"""The passive joints' forecast (mrr_hil.door.passive_forecast) against the planner's own arm."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mrr_hil.door.passive_forecast import BelievedArm, PassiveForecast
+from mrr_hil.door.planning import OpeningGeometry, j5_position, plan_opening
+from mrr_hil.robot.angles import wrap_angle
+from mrr_hil.robot.robot_description import load_robot
+
+ROBOT = load_robot()
+
+
+def _plan(side: str, door_yaw: float = 0.0):
+    g = OpeningGeometry.from_robot(ROBOT, 0.80, 0.95, side, door_yaw)
+    start = j5_position(g, 0.0) - g.d15 * np.array([math.cos(0.2), g.sign * math.sin(0.2)])
+    return g, plan_opening(g, start, 0.0, math.pi / 2, "arc")
+
+
+@pytest.mark.parametrize("side,door_yaw", [("left", 0.0), ("right", 0.0), ("left", 0.05)])
+def test_the_believed_arm_is_the_plans_arm_at_every_node(side, door_yaw):
+    g, plan = _plan(side, door_yaw)
+    arm = BelievedArm(g, float(plan.phi[0]))
+    for k in range(len(plan.phi)):              # node after node, as the loop walks the path
+        x, y = plan.base_xy[k]
+        q1, q5, reach = arm.at(float(x), float(y), float(plan.base_yaw[k]))
+        assert arm.phi == pytest.approx(plan.phi[k], abs=1e-6), k
+        assert wrap_angle(q1 - plan.q[k, 0]) == pytest.approx(0.0, abs=1e-6), k
+        assert wrap_angle(q5 - plan.q[k, 4]) == pytest.approx(0.0, abs=1e-6), k
+        assert reach == pytest.approx(g.d15, abs=1e-6)
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_the_forecast_is_the_plans_joint_motion_for_the_command_that_drives_along_it(side):
+    g, plan = _plan(side)
+    dt = 0.05
+    checked = 0
+    for k in range(plan.n_square, len(plan.phi) - 1, 7):
+        step = plan.base_xy[k + 1] - plan.base_xy[k]
+        dyaw = plan.base_yaw[k + 1] - plan.base_yaw[k]
+        heading = np.array([math.cos(plan.base_yaw[k] + dyaw / 2), math.sin(plan.base_yaw[k] + dyaw / 2)])
+        v, w = float(step @ heading) / dt, dyaw / dt       # the twist that carries the base node to node
+        forecast = PassiveForecast(g, float(plan.phi[k]), ahead_s=dt)
+        rates = forecast.rates(*map(float, plan.base_xy[k]), float(plan.base_yaw[k]), v, w)
+        want = [wrap_angle(plan.q[k + 1, j] - plan.q[k, j]) / dt for j in (0, 4)]
+        for got, exp in zip((rates[0], rates[4]), want):
+            assert got == pytest.approx(exp, rel=0.05, abs=2e-3), k
+        assert rates[1:4] == [0.0, 0.0, 0.0]
+        checked += 1
+    assert checked >= 5
+
+
+def test_a_base_at_rest_forecasts_no_motion_and_a_forecast_needs_a_horizon():
+    g, plan = _plan("left")
+    forecast = PassiveForecast(g, float(plan.phi[0]), ahead_s=0.01)
+    assert forecast.rates(*map(float, plan.base_xy[0]), float(plan.base_yaw[0]), 0.0, 0.0) == [0.0] * 5
+    with pytest.raises(ValueError, match="ahead_s"):
+        PassiveForecast(g, 0.0, ahead_s=0.0)
+
+
+def test_a_forecast_every_nth_call_gives_the_last_rates_in_between():
+    g, plan = _plan("left")
+    k = plan.n_square + 10
+    pose = (*map(float, plan.base_xy[k]), float(plan.base_yaw[k]))
+    every = PassiveForecast(g, float(plan.phi[k]), ahead_s=0.01, every=3)
+    fresh = PassiveForecast(g, float(plan.phi[k]), ahead_s=0.01)
+    first = every.rates(*pose, -0.1, 0.0)
+    assert first == fresh.rates(*pose, -0.1, 0.0) and first[0] != 0.0
+    assert every.rates(*pose, 0.0, 0.0) == first and every.rates(*pose, 0.0, 0.0) == first
+    assert every.rates(*pose, 0.0, 0.0) == [0.0] * 5          # the third call after: worked out again
+    with pytest.raises(ValueError, match="every"):
+        PassiveForecast(g, 0.0, ahead_s=0.01, every=0)
