@@ -73,3 +73,34 @@ def test_a_forecast_every_nth_call_gives_the_last_rates_in_between():
     assert every.rates(*pose, 0.0, 0.0) == [0.0] * 5          # the third call after: worked out again
     with pytest.raises(ValueError, match="every"):
         PassiveForecast(g, 0.0, ahead_s=0.01, every=0)
+
+
+def test_the_resting_forecast_keeps_j5_and_the_gripper_where_the_grasp_holds_them():
+    """The door at rest: turned by the forecast rates while the base follows its command, the arm's J5
+    and its gripper stay put in the world (to first order: 1 ms of the command). The held arm keeps
+    |J1 - J5|, so the base moves as the planner's paths do: turning about J1, or along its heading
+    with the rod across it."""
+    from mrr_hil.door.passive_forecast import RestingDoorForecast
+    from mrr_hil.robot.kinematics import ArmKinematics
+    kin = ArmKinematics(ROBOT)
+
+    def in_world(q, pose):
+        chain = kin.chain(q)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        j5 = chain.origins[-1]
+        r = chain.tcp_rotation
+        return (np.array([pose[0] + c * j5[0] - s * j5[1], pose[1] + s * j5[0] + c * j5[1]]),
+                pose[2] + math.atan2(r[1, 0], r[0, 0]))
+
+    pose, dt = (0.1, -0.2, 0.3), 1e-3
+    for q1, v, w in ((0.3, 0.0, 0.3), (math.pi / 2, 0.1, 0.0), (-math.pi / 2, -0.12, -0.2)):
+        q = np.array([q1, 0.5, -0.6, 0.1, -0.4])
+        j5, grip = in_world(q, pose)
+        f = RestingDoorForecast(tuple(kin.chain(q).origins[0][:2]), tuple(j5), ahead_s=dt)
+        rates = f.rates(*pose, v, w)
+        assert rates[1:4] == [0.0, 0.0, 0.0] and abs(rates[0]) + abs(rates[4]) > 0.01
+        mid = pose[2] + 0.5 * w * dt
+        after = (pose[0] + v * dt * math.cos(mid), pose[1] + v * dt * math.sin(mid), pose[2] + w * dt)
+        j5_after, grip_after = in_world(q + dt * np.array(rates), after)
+        assert np.linalg.norm(j5_after - j5) < 1e-6, (q1, v, w)
+        assert abs(wrap_angle(grip_after - grip)) < 1e-6, (q1, v, w)

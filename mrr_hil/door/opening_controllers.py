@@ -16,7 +16,7 @@ from mrr_hil.door.base_trajectory import BaseTrajectory, TrackingController
 from mrr_hil.robot.kinematics import ArmKinematics
 from mrr_hil.door.planning import OpeningGeometry
 from mrr_hil.door.hinge_refit import HingeRefit
-from mrr_hil.door.passive_forecast import BelievedArm, PassiveForecast
+from mrr_hil.door.passive_forecast import BelievedArm, JointRateForecast
 from mrr_hil.robot.angles import wrap_angle
 
 
@@ -97,7 +97,7 @@ class DriveStraight:
 
     def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
                  samples: Samples | None = None, tolerance: float = 0.002, timeout_s: float = 30.0,
-                 forecast: PassiveForecast | None = None, hinge: np.ndarray | None = None):
+                 forecast: JointRateForecast | None = None, hinge: np.ndarray | None = None):
         """forecast, hinge: the passive joints' rates for each command, on a door hinged at `hinge` (in T),
         for the joints without a torque sensor (see Pull)."""
         if (forecast is None) != (hinge is None):
@@ -215,7 +215,7 @@ class Pull:
                  kin: ArmKinematics, target: float, hinge_g: np.ndarray, samples: Samples | None = None,
                  every: int = 5, overtime_s: float = 5.0, all_active: "AllActiveIK | None" = None,
                  tolerance: float = math.radians(0.5), settle_s: float = 0.3, stop_accel: float = 0.08,
-                 refit: "HingeRefit | None" = None, forecast: PassiveForecast | None = None,
+                 refit: "HingeRefit | None" = None, forecast: JointRateForecast | None = None,
                  forecast_sensorless_only: bool = False):
         """refit: the door angle from a hinge refined to the pull's own knob points (hinge_refit.py)
         once it has them, else from the believed hinge (`door`). forecast: the passive joints' rates

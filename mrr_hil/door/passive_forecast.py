@@ -62,35 +62,69 @@ class BelievedArm:
         return q1, q5, math.hypot(j5x, j5y)
 
 
-class PassiveForecast:
-    """J1's and J5's rates (rad/s) over the next `ahead_s` if the base follows its command (v, w).
+class JointRateForecast:
+    """J1's and J5's rates (rad/s) over the next `ahead_s` if the base follows its command (v, w): the
+    difference of the arm's model at the pose now and at the pose the command reaches, so the model's
+    offsets from the measured arm cancel. Subclasses give the model (`_q1_q5`)."""
 
-    The difference of the believed arm at the pose now and at the pose the command reaches: the same
-    model at both ends, so its offsets from the measured arm cancel."""
-
-    def __init__(self, geometry: OpeningGeometry, phi0: float, ahead_s: float, n_joints: int = 5, every: int = 1):
+    def __init__(self, ahead_s: float, n_joints: int = 5, every: int = 1):
         """every: work the rates out on every `every`-th call, and give the last ones in between (the
         base's command changes by its acceleration limits; ~15 us a forecast on the loop's thread)."""
         if not ahead_s > 0:
             raise ValueError(f"ahead_s must be positive, got {ahead_s}")
         if every < 1:
             raise ValueError(f"every must be at least 1, got {every}")
-        self._now, self._then = BelievedArm(geometry, phi0), BelievedArm(geometry, phi0)
         self.ahead_s, self.n, self.every = ahead_s, n_joints, every
         self._calls = 0
         self._last: list[float] = [0.0] * n_joints
 
+    def _q1_q5(self, x: float, y: float, yaw: float, later: bool) -> tuple[float, float]:
+        raise NotImplementedError
+
     def rates(self, x: float, y: float, yaw: float, v: float, w: float) -> list[float]:
-        """Per joint (J1..Jn): J1's and J5's forecast rates, 0 for the rest."""
+        """Per joint (J1..Jn): J1's and J5's forecast rates, 0 for the rest; the base at (x, y, yaw)."""
         self._calls += 1
         if (self._calls - 1) % self.every:
             return self._last
         dt = self.ahead_s
-        q1a, q5a, _ = self._now.at(x, y, yaw)
+        q1a, q5a = self._q1_q5(x, y, yaw, False)
         yaw_mid = yaw + 0.5 * w * dt
-        q1b, q5b, _ = self._then.at(x + v * dt * math.cos(yaw_mid), y + v * dt * math.sin(yaw_mid), yaw + w * dt)
+        q1b, q5b = self._q1_q5(x + v * dt * math.cos(yaw_mid), y + v * dt * math.sin(yaw_mid), yaw + w * dt, True)
         out = [0.0] * self.n
         out[0] = wrap_angle(q1b - q1a) / dt
         out[self.n - 1] = wrap_angle(q5b - q5a) / dt
         self._last = out
         return out
+
+
+class PassiveForecast(JointRateForecast):
+    """The forecast on a door that turns: the believed door (BelievedArm), base poses in G."""
+
+    def __init__(self, geometry: OpeningGeometry, phi0: float, ahead_s: float, n_joints: int = 5, every: int = 1):
+        super().__init__(ahead_s, n_joints, every)
+        self._now, self._then = BelievedArm(geometry, phi0), BelievedArm(geometry, phi0)
+
+    def _q1_q5(self, x: float, y: float, yaw: float, later: bool) -> tuple[float, float]:
+        q1, q5, _ = (self._then if later else self._now).at(x, y, yaw)
+        return q1, q5
+
+
+class RestingDoorForecast(JointRateForecast):
+    """The forecast while the door stays put (the alignment): J5's axis and the gripper stay where the
+    grasp holds them, measured, so no error of the believed hinge enters it (on the believed door,
+    20 mm off, the alignment's peak was 2.00 N against 1.32 N without a forecast). The base alone
+    turns J1 (the rod from J1 to J5) and J5 (the gripper against the rod): q5 = gripper yaw - yaw - q1.
+
+    j1_xy: J1's axis in the base frame O; j5_xy: J5's axis in the frame the poses are in (m)."""
+
+    def __init__(self, j1_xy: tuple[float, float], j5_xy: tuple[float, float], ahead_s: float,
+                 n_joints: int = 5, every: int = 1):
+        super().__init__(ahead_s, n_joints, every)
+        self._j1 = (float(j1_xy[0]), float(j1_xy[1]))
+        self._j5 = (float(j5_xy[0]), float(j5_xy[1]))
+
+    def _q1_q5(self, x: float, y: float, yaw: float, later: bool) -> tuple[float, float]:
+        c, s = math.cos(yaw), math.sin(yaw)
+        jx, jy = x + c * self._j1[0] - s * self._j1[1], y + s * self._j1[0] + c * self._j1[1]
+        q1 = wrap_angle(math.atan2(self._j5[1] - jy, self._j5[0] - jx) - yaw)
+        return q1, wrap_angle(-yaw - q1)          # the gripper's yaw (fixed) left out: it cancels in the rate

@@ -52,7 +52,7 @@ from mrr_hil.door.opening_controllers import (
     AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
 )
 from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, door_directions, plan_opening
-from mrr_hil.door.passive_forecast import PassiveForecast
+from mrr_hil.door.passive_forecast import PassiveForecast, RestingDoorForecast
 from mrr_hil.robot.angles import wrap_angle
 
 ALL = range(5)
@@ -579,12 +579,10 @@ class OpenDoor:
         door = DoorTracker(hinge, est.closed_bearing, self.door.sign)
 
         def follower(traj, target_angle: float, overtime_s: float, refit: HingeRefit | None = None,
-                     forecast_sensorless_only: bool = False) -> Pull:
-            all_active = forecast = None
+                     forecast=None, forecast_sensorless_only: bool = False) -> Pull:
+            all_active = None
             if self.req.strategy == "all-active":
-                all_active = AllActiveIK(self.kin, g, phi0, est.knob_height)
-            else:
-                forecast = PassiveForecast(g, phi0, FORECAST_AHEAD_S, every=FORECAST_EVERY)
+                all_active, forecast = AllActiveIK(self.kin, g, phi0, est.knob_height), None
             return Pull(traj, TrackingController(traj, self.limits), door, self.kin, target_angle, hinge,
                         samples=self.samples, all_active=all_active, overtime_s=overtime_s, refit=refit,
                         forecast=forecast, forecast_sensorless_only=forecast_sensorless_only)
@@ -595,9 +593,22 @@ class OpenDoor:
         # The passive joints anticipate the forecast in the alignment, where the door stays put and the base
         # alone turns them (J1's reversals at the turns' ends); in the pull only those without a torque
         # sensor do: with one, the trend already knows, and the forecast added to it raised the pull's peaks.
-        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S)
+        align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S,
+                                                          forecast=self._resting_forecast(hinge))
         return align, follower(pull_traj, target, PULL_OVERTIME_S, HingeRefit(hinge, est.radius, self.door.sign),
+                               forecast=PassiveForecast(g, phi0, FORECAST_AHEAD_S, every=FORECAST_EVERY),
                                forecast_sensorless_only=True)
+
+    def _resting_forecast(self, hinge: np.ndarray) -> RestingDoorForecast:
+        """The alignment's forecast: J5's axis where the grasp holds it now (from the encoders and the
+        odometry, in G: the follower's poses are about the believed hinge)."""
+        pose = base_pose(self.loop)
+        chain = self.kin.chain(self.loop.q)
+        j1, j5 = chain.origins[0], chain.origins[-1]
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        j5_t = (pose[0] + c * j5[0] - s * j5[1], pose[1] + s * j5[0] + c * j5[1])
+        return RestingDoorForecast((j1[0], j1[1]), (j5_t[0] - hinge[0], j5_t[1] - hinge[1]), FORECAST_AHEAD_S,
+                                   every=FORECAST_EVERY)
 
     async def _all_active(self) -> None:
         if self.req.strategy == "all-active" and any(m is not HostMode.ACTIVE for m in self.loop.snapshot().modes):
