@@ -461,7 +461,7 @@ class OpenDoor:
         self._enter("estimate")
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
-        forecast, hinge = self._prior_forecast()
+        forecast, hinge = self._prior_forecast() if self._sensorless_passive() else (None, None)
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, min(ESTIMATION_ACCEL, self.robot.base.max_accel),
                               self.kin, samples, forecast=forecast, hinge=hinge)
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
@@ -595,9 +595,15 @@ class OpenDoor:
         # sensor do: with one, the trend already knows, and the forecast added to it raised the pull's peaks.
         align = None if align_traj is None else follower(align_traj, math.inf, ALIGN_OVERTIME_S,
                                                           forecast=self._resting_forecast(hinge))
+        pull_forecast = (PassiveForecast(g, phi0, FORECAST_AHEAD_S, every=FORECAST_EVERY)
+                         if self._sensorless_passive() else None)
         return align, follower(pull_traj, target, PULL_OVERTIME_S, HingeRefit(hinge, est.radius, self.door.sign),
-                               forecast=PassiveForecast(g, phi0, FORECAST_AHEAD_S, every=FORECAST_EVERY),
-                               forecast_sensorless_only=True)
+                               forecast=pull_forecast, forecast_sensorless_only=True)
+
+    def _sensorless_passive(self) -> bool:
+        """Whether a passive joint's module has no link-side torque sensor (the forecast is for those)."""
+        sensors = self.robot.link_torque_sensors
+        return not all(sensors[j] for j in PASSIVE_JOINTS)
 
     def _resting_forecast(self, hinge: np.ndarray) -> RestingDoorForecast:
         """The alignment's forecast: J5's axis where the grasp holds it now (from the encoders and the
