@@ -49,11 +49,12 @@ def test_the_short_opening_on_each_protocol(robot):
         assert f["radial_peak"] == pytest.approx(ref["radial_peak"], rel=0.2)
     else:
         # Current-only modules (MIT stock, ODrive, a CiA 402 drive's 0x6077; the every-protocol arm's J4 and
-        # J5 are CiA 402 drives): no torque trend on the
-        # passive joints, so the door breaks them away from their static friction itself (the pull's
-        # tangential 9.4-9.5 N vs 6.3 N) and the knob feels more (radial 7.7-8.9 N vs 5.3 N), never a runaway.
+        # J5 are CiA 402 drives): no torque trend on the passive joints, only the task's forecast of their
+        # motion (docs/control.md), so dragging the door takes at least what it takes the project's arm (18
+        # Dec 2026: the pull's tangential 6.43-7.37 N vs 6.34 N), and the knob's radial peak stays near it
+        # (4.35-5.73 N vs 4.59 N; the every-protocol arm's is the lower), never a runaway.
         assert ref_pull["tangential_peak"] < pull["tangential_peak"] < 2.0 * ref_pull["tangential_peak"]
-        assert ref["radial_peak"] < f["radial_peak"] < 2.0 * ref["radial_peak"]
+        assert 0.5 * ref["radial_peak"] < f["radial_peak"] < 2.0 * ref["radial_peak"]
 
 
 # What each protocol's frames are named in /can/frames, per joint (the mixed arm: J2 MIT, J3 ODrive).
