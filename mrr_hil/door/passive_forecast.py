@@ -1,13 +1,14 @@
-"""Where the believed door takes the passive joints: the rates the base's command will give J1 and J5.
+"""Where the base's command takes the passive joints: the rates it will give J1 and J5.
 
 A passive joint's friction compensation (eq. 32) follows its velocity, so a joint at rest gets none
 and is broken away by the grasp, and a joint that reverses gets it a cycle late. The host knows more
-than the joint does: it commands the base, and the estimated door says how the held arm, a rod of
-length d15 from J1 to J5 pinned to the leaf's circle (planning.py), must turn for that command. This
-module gives those rates for the passive law to anticipate (mode_laws.PassiveLaw, `anticipation`).
+than the joint does: it commands the base, and the held arm, a rod of length d15 from J1 to J5
+(planning.py), must turn with that command, about J5 where the grasp holds it while the door is at
+rest (RestingDoorForecast), or with the believed leaf while it turns (PassiveForecast). These rates
+are for the passive law to anticipate (mode_laws.PassiveLaw, `anticipation`).
 
-Plain floats (math, not numpy): it runs on the control loop's thread every cycle of the alignment
-and the pull, on 2-vectors where numpy's per-call cost is most of the work.
+Plain floats (math, not numpy): it runs on the control loop's thread (every 5th cycle of the task's
+drives), on 2-vectors where numpy's per-call cost is most of the work.
 """
 from __future__ import annotations
 
