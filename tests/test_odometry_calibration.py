@@ -158,15 +158,16 @@ def test_factors_refused_beyond_a_scale_error():
 
 @pytest.fixture(scope="module")
 def openings():
-    """The default scenario to 20 deg, calibrated and not (lockstep, through the bus)."""
+    """The default scenario to 20 deg, calibrated and not (lockstep, through the bus); "untwisted": calibrated,
+    the grasp's twist measured but not taken out of the estimate."""
     from mrr_hil.door.sequence import OpenDoorRequest
     from mrr_hil.service.open_door_command import run_once
     from sim.scenario import load_scenario
     runs = {}
-    for calibrate in (True, False):
-        out = run_once(load_scenario(), OpenDoorRequest(target_angle_deg=20.0, calibrate_odometry=calibrate))
+    for key, kw in ((True, {}), (False, {"calibrate_odometry": False}), ("untwisted", {"correct_grasp_twist": False})):
+        out = run_once(load_scenario(), OpenDoorRequest(target_angle_deg=20.0, **kw))
         out.pop("_recording", None)
-        runs[calibrate] = out
+        runs[key] = out
     return runs
 
 
@@ -189,7 +190,7 @@ def test_the_task_finds_the_scenarios_scale_errors(openings):
 def test_the_radius_comes_out_right_once_the_odometry_is_calibrated(openings):
     """The default scenario's 13 mm radius error was the odometry's 1 % distance scale (docs/planning.md)."""
     errors = {}
-    for calibrate, out in openings.items():
+    for calibrate, out in ((k, openings[k]) for k in (True, False)):
         e, t = out["estimate"], out["truth"]
         errors[calibrate] = (e["radius_m"] - t["radius_m"], e["radius_std_m"])
     err, std = errors[True]
@@ -197,3 +198,23 @@ def test_the_radius_comes_out_right_once_the_odometry_is_calibrated(openings):
     assert abs(err) <= 2 * std and std < 0.004, errors      # and the estimate knows its error
     assert abs(errors[False][0]) > 0.008, errors            # without: the scale's error
     assert "odometry" not in openings[False]
+
+
+def test_the_grasps_twist_taken_out_of_the_estimate(openings):
+    """The radius came out ~3 mm long on the default door: the grasp's torque about the vertical grows over
+    the backing and twists the gripper against the knob (docs/planning.md). Its stiffness is measured in
+    the calibration, its torque observed from the joints' sensors; the same run without the correction
+    keeps the bias. Both runs are the same to the fit (the tare and the measurement are made either way)."""
+    on, off = openings[True], openings["untwisted"]
+    tw = on["grasp_twist"]
+    assert tw["applied"] and off["grasp_twist"]["applied"] is False
+    assert 60.0 < tw["stiffness_nm_per_rad"] < 160.0 and tw["stiffness_std_nm_per_rad"] < 0.15 * tw["stiffness_nm_per_rad"]
+    assert tw["n_samples"] > 500
+    assert on["odometry"] == off["odometry"]                       # the same run up to the fit
+    err_on = on["estimate"]["radius_m"] - on["truth"]["radius_m"]
+    err_off = off["estimate"]["radius_m"] - off["truth"]["radius_m"]
+    assert err_off > 0.0025 and abs(err_on) < 0.0015, (err_on, err_off)
+    # the correction is the twist's trend over the tool's rotation, of the radius
+    trend = tw["estimation"]["twist_per_tool_yaw"]
+    assert trend < 0 and (err_on - err_off) == pytest.approx(trend * on["truth"]["radius_m"], rel=0.3)
+    assert abs(err_on) <= 2 * on["estimate"]["radius_std_m"]

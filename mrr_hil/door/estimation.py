@@ -253,7 +253,7 @@ def _covariance(J: np.ndarray, sigma2: float) -> np.ndarray:
 def _geometric_covariance(xy: np.ndarray, centre: np.ndarray, radius: float,
                           residuals: np.ndarray) -> np.ndarray:
     J = _geometric_jacobian(xy, centre)
-    return _covariance(J, _noise_variance(residuals, 3, _correlation_time(residuals)))
+    return _covariance(J, _noise_variance(residuals, 3, correlation_time(residuals)))
 
 
 def _geometric(xy: np.ndarray, start: tuple[np.ndarray, float] | None = None
@@ -292,7 +292,7 @@ def _pose(xy: np.ndarray, yaw: np.ndarray, odometry: "OdometryTrack | None" = No
     radius = float(np.hypot(*v))
     res2 = (rhs - A @ theta).reshape(n, 2)
     # Noise per coordinate from 2N equations and 4 unknowns, times the samples' correlation time.
-    sigma2 = _noise_variance(res2.reshape(-1), 4, _correlation_time(res2))
+    sigma2 = _noise_variance(res2.reshape(-1), 4, correlation_time(res2))
     cov4 = _covariance(A, sigma2)
     if odometry is not None:
         cov4 = cov4 + _pose_odometry_covariance(xy, psi, v, A, odometry)
@@ -334,7 +334,7 @@ def _pose_odometry_covariance(xy: np.ndarray, psi: np.ndarray, v: np.ndarray, A:
     return C
 
 
-def _correlation_time(residuals: np.ndarray) -> float:
+def correlation_time(residuals: np.ndarray) -> float:
     """Integrated autocorrelation time of time-ordered residuals (N, k), >= 1.
 
     Samples taken every few milliseconds from a moving arm are not independent: vibration,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -197,8 +198,13 @@ class OdometryCalibration:
     door. Finishes with an OdometryCalibrationResult, the loop's odometry corrected by it."""
 
     def __init__(self, kin: ArmKinematics, spec: OdometrySpec, max_accel: float, max_yaw_accel: float,
-                 turns: bool = True):
+                 turns: bool = True, grasp_torque_z: Callable[[Any], float] | None = None):
+        """grasp_torque_z(loop): the grasp's torque about the vertical; with it, every cycle of the straight
+        legs and their rests is kept as (the gripper's yaw in the world, that torque, the base's yaw):
+        `twist_samples`, for the grasp's stiffness (mrr_hil.door.grasp_twist)."""
         self.kin, self.spec = kin, spec
+        self.grasp_torque_z = grasp_torque_z
+        self._twist: list[tuple[float, float, float]] = []
         accel, yaw_accel = min(CALIBRATION_ACCEL, max_accel), min(CALIBRATION_YAW_ACCEL, max_yaw_accel)
         # Toward the door first: the arm folds (backing away first stretches it toward its elbow's
         # singularity, where a passive arm stops following: the opening pose is near full reach).
@@ -221,6 +227,8 @@ class OdometryCalibration:
     def update(self, loop, t: float):
         if self._t_start is None:
             self._t_start = t
+        if self.grasp_torque_z is not None and len(self.rests) < 3:
+            self._sample_twist(loop)
         k = len(self.rests)
         if k == len(self._moving_s):            # resting: wait for the arm to come to rest, then measure
             return self._rest(loop, t)
@@ -231,6 +239,20 @@ class OdometryCalibration:
         if done is not None:
             self._moving_s.append(t - self._leg_t0)
         return None
+
+    def _sample_twist(self, loop) -> None:
+        pose = base_pose(loop)
+        if pose is None:
+            return
+        _, r = self.kin.tcp_pose(loop.q)
+        yaw = float(pose[2])
+        self._twist.append((math.atan2(r[1, 0], r[0, 0]) + yaw, self.grasp_torque_z(loop), yaw))
+
+    def twist_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(gripper yaw in the world, the grasp's torque about the vertical, the base's yaw), one per cycle of
+        the straight legs and their rests (empty without grasp_torque_z)."""
+        a = np.array(self._twist, float).reshape(-1, 3)
+        return a[:, 0], a[:, 1], a[:, 2]
 
     def _measure(self, loop, t: float) -> Rest:
         p, r = self.kin.tcp_pose(loop.q)

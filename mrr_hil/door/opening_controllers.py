@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -47,15 +48,18 @@ class Samples:
     times: list = field(default_factory=list)
     steady: list = field(default_factory=list)     # taken while the base moved at a constant command
     poses: list = field(default_factory=list)      # the odometry pose each was put on (NaNs: not given)
+    torques_z: list = field(default_factory=list)  # the grasp's observed torque about the vertical (N m; NaN: none)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def add(self, p: np.ndarray, yaw: float, t: float, steady: bool = True, pose: np.ndarray | None = None) -> None:
+    def add(self, p: np.ndarray, yaw: float, t: float, steady: bool = True, pose: np.ndarray | None = None,
+            torque_z: float = math.nan) -> None:
         with self.lock:
             self.points.append(p)
             self.yaws.append(yaw)
             self.times.append(t)
             self.steady.append(steady)
             self.poses.append(_NO_POSE if pose is None else pose)
+            self.torques_z.append(torque_z)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         with self.lock:
@@ -69,6 +73,11 @@ class Samples:
         """(poses (N, 3), times (N,)) of the samples."""
         with self.lock:
             return np.array(self.poses, float).reshape(-1, 3), np.array(self.times, float)
+
+    def grasp_torques_z(self) -> np.ndarray:
+        """The grasp's torque about the vertical at each sample (N m; NaN where none was observed)."""
+        with self.lock:
+            return np.array(self.torques_z, float)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -97,14 +106,17 @@ class DriveStraight:
 
     def __init__(self, distance: float, speed: float, accel: float, kin: ArmKinematics | None = None,
                  samples: Samples | None = None, tolerance: float = 0.002, timeout_s: float = 30.0,
-                 forecast: JointRateForecast | None = None, hinge: np.ndarray | None = None):
+                 forecast: JointRateForecast | None = None, hinge: np.ndarray | None = None,
+                 grasp_torque_z: Callable[[Any], float] | None = None):
         """forecast, hinge: the passive joints' rates for each command, on a door hinged at `hinge` (in T),
-        for the joints without a torque sensor (see Pull)."""
+        for the joints without a torque sensor (see Pull). grasp_torque_z(loop): the grasp's torque about
+        the vertical, recorded with each sample (mrr_hil.door.grasp_twist)."""
         if (forecast is None) != (hinge is None):
             raise ValueError("a forecast needs the hinge it is about, and a hinge a forecast")
         self.distance, self.speed, self.accel = distance, abs(speed), accel
         self.kin, self.samples = kin, samples
         self.forecast, self.hinge = forecast, hinge
+        self.grasp_torque_z = grasp_torque_z
         self._sampled: object = None        # the odometry frame the last sample was taken with
         self.tolerance, self.timeout_s = tolerance, timeout_s
         self._start: np.ndarray | None = None
@@ -121,7 +133,8 @@ class DriveStraight:
             self._sampled = loop.base
             # the command in force since the last cycle: steady at the cruise speed, not ramping to or from it
             self.samples.add(*tool_pose(self.kin, loop.q, pose), t, steady=abs(self._v) >= self.speed * (1 - 1e-9),
-                             pose=pose)
+                             pose=pose,
+                             torque_z=math.nan if self.grasp_torque_z is None else self.grasp_torque_z(loop))
         heading = np.array([math.cos(self._start[2]), math.sin(self._start[2])])
         travelled = float(heading @ (pose[:2] - self._start[:2]))
         remaining = self.distance - travelled

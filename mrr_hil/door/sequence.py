@@ -41,6 +41,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from firmware_interface.types import GripperAction
 from mrr_hil.door.base_trajectory import BaseLimits, TrackingController, align_and_pull_trajectories
 from mrr_hil.door.estimation import DoorEstimate, OdometryTrack, fit_door
+from mrr_hil.door.grasp_twist import (MIN_VERTICAL_OBSERVABILITY, STRAIGHT_YAW_TOLERANCE, Average,
+                                      GraspTorqueObserver, GraspTwistError, TwistCalibration, fit_twist_stiffness,
+                                      knob_yaws)
+from mrr_hil.robot.dynamics import ArmDynamics
 from mrr_hil.door.hinge_refit import HingeRefit
 from mrr_hil.control.friction_identification import (FrictionIdentification, FrictionIdentificationError,
                                                      FrictionSweepConfig, identify_friction)
@@ -71,6 +75,7 @@ GRASP_CLOSE_TIMEOUT_S = 5.0     # s: 20 mm across (the most the fingers take) at
 REACH_SETTLED_TOL = 0.006       # m: the knob reached, once the arm is at rest this near (the fingers centre it)
 SETTLED_SPEED = 0.005           # rad/s, every joint slower than this for SETTLED_S: the arm has come to rest
 SETTLED_S = 0.25
+TARE_CYCLES = 50                # the joints' torques at the knob averaged over this many cycles (the grasp's zero)
 HOLD_STILL_SPEED = 0.01         # rad/s: the hold is done once every joint is slower than this ...
 HOLD_STILL_CYCLES = 25          # ... for this many cycles in a row (50 ms at 500 Hz)
 LEVEL_TOLERANCE = 0.035         # rad: |q2 + q3 + q4| within this (2 deg), the gripper is level and J5 upright
@@ -123,6 +128,11 @@ class OpenDoorRequest(BaseModel):
         True, description="with the knob grasped and the door still latched, drive the base 5 cm toward the door and "
                           "back and turn it 0.1 rad each way, the arm passive, and scale the odometry by what the arm's "
                           "encoders measured of that motion (~7 s of robot time; docs/planning.md)")
+    correct_grasp_twist: bool = Field(
+        True, description="take the estimation's knob yaw as the tool's less the grasp's twist: its torque about the "
+                          "vertical observed from the joints' torque sensors against a tare taken before the fingers "
+                          "close, over its stiffness measured in the odometry's calibration (docs/planning.md); needs "
+                          "calibrate_odometry and an arm whose five modules all sense their link torque")
     identify_friction: bool = Field(
         False, description="first identify J1, J4 and J5's friction (eq. 2) by a sweep of each, before the approach, "
                            "and compensate that in the passive joints (~30 s of robot time; the result is kept as "
@@ -160,6 +170,7 @@ class OpenDoorResult:
     message: str = ""
     friction: dict | None = None       # the identification made first (identify_friction), its account
     odometry: dict | None = None       # the odometry's calibration (calibrate_odometry), its account
+    grasp_twist: dict | None = None    # the grasp's stiffness and the estimate's correction (correct_grasp_twist)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -209,6 +220,9 @@ class OpenDoor:
         self._pull: Pull | None = None
         self.friction: FrictionIdentification | None = None
         self.odometry: OdometryCalibrationResult | None = None
+        self.torque_observer: GraspTorqueObserver | None = None    # tared at the knob before the fingers close
+        self.twist: TwistCalibration | None = None
+        self.twist_info: dict[str, Any] | None = None
         self._weight = dict(_WEIGHT)
         if request.identify_friction:
             self._weight = {k: (IDENTIFY_WEIGHT if k == "identify-friction" else w * (1 - IDENTIFY_WEIGHT))
@@ -316,7 +330,7 @@ class OpenDoor:
                               estimate_dict(self.estimate), self.plan_info, self.phases,
                               f"door at {math.degrees(final):.1f} deg ({self._pull.finished_by})",
                               None if self.friction is None else self.friction.info(),
-                              None if self.odometry is None else self.odometry.to_dict())
+                              None if self.odometry is None else self.odometry.to_dict(), self.twist_info)
 
     async def _make_safe(self, reason: str) -> None:
         """Base stopped, every joint holding where it is; braked if holding cannot be had."""
@@ -434,24 +448,63 @@ class OpenDoor:
         # (weightless, friction compensated) follows them; an arm held in place would be pulled against
         # its own position loops, and would keep that load through the grasp. Then J2, J3 take hold
         # where the fingers put them.
+        if all(self.robot.link_torque_sensors):
+            await self._tare_torques()
+        else:
+            self.twist_info = {"applied": False, "reason": "a module without a link-side torque sensor: the grasp's "
+                                                           "torque is not observed (a current-only module's torque is "
+                                                           "the motor's, its friction in it: no tare removes that)"}
         await self._switch({j: HostMode.PASSIVE for j in ALL}, what="arm passive")
         await self._await(self.loop.gripper(GripperAction.CLOSE, speed=GRASP_CLOSE_SPEED), "close the gripper")
         await self._wait(lambda lp: _base_status(lp, "gripper_closed"), GRASP_CLOSE_TIMEOUT_S,
                          "the gripper closing on the knob")
         if self.req.calibrate_odometry:
             await self._calibrate_odometry()
+        elif self.torque_observer is not None:
+            self.twist_info = {"applied": False, "reason": "the grasp's stiffness is measured in the odometry's "
+                                                           "calibration (calibrate_odometry is off)"}
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         self._report(0.5, "turning the knob")
         await self._await(self.loop.gripper(GripperAction.TURN_KNOB, self.robot.gripper.knob_turn_angle),
                           "turn the knob")
         await self._wait(lambda lp: _base_status(lp, "knob_turned"), 5.0, "the knob turning")
 
+    async def _tare_torques(self) -> None:
+        """The joints' torques at the knob, the fingers still open and the arm at rest: what carrying the
+        arm alone takes, the zero of the grasp's wrench (GraspTorqueObserver)."""
+        n = len(self.loop.q)
+        mean = await self._await(self.loop.run_controller(
+            Average(lambda lp: np.concatenate((lp.q, lp.tau_meas)), TARE_CYCLES)), "tare the joint torques")
+        self.torque_observer = GraspTorqueObserver(self.kin, ArmDynamics(self.robot), mean[:n], mean[n:])
+
+    def _fit_twist(self, cal: OdometryCalibration) -> None:
+        """The grasp's stiffness about the vertical from the calibration's straight legs (grasp_twist)."""
+        observability = self.torque_observer.vertical_observability(self.loop.snapshot().q)
+        if observability < MIN_VERTICAL_OBSERVABILITY:
+            self.twist_info = {"applied": False, "reason": f"the torque sensors do not see the vertical torque in this "
+                                                           f"pose (observability {observability:.2f})"}
+            return
+        yaws, torques, base_yaws = cal.twist_samples()
+        straight = np.abs(base_yaws - base_yaws[0]) < STRAIGHT_YAW_TOLERANCE if len(base_yaws) else base_yaws > 0
+        try:
+            self.twist = fit_twist_stiffness(yaws[straight], torques[straight])
+        except GraspTwistError as exc:
+            self.twist_info = {"applied": False, "reason": str(exc)}
+            return
+        self.twist_info = {"applied": self.req.correct_grasp_twist, **self.twist.to_dict()}
+        if not self.req.correct_grasp_twist:
+            self.twist_info["reason"] = "measured, not applied: correct_grasp_twist is off"
+
     async def _calibrate_odometry(self) -> None:
         """The latched door holds the knob still: the passive arm's encoders measure the base's motion."""
         self._report(0.3, "calibrating the odometry against the latched door")
         b = self.robot.base
-        cal = OdometryCalibration(self.kin, b.odometry, b.max_accel, b.max_yaw_accel)
+        obs = self.torque_observer
+        cal = OdometryCalibration(self.kin, b.odometry, b.max_accel, b.max_yaw_accel,
+                                  grasp_torque_z=None if obs is None else (lambda lp: obs.torque_z(lp.q, lp.tau_meas)))
         self.odometry = res = await self._await(self.loop.run_controller(cal), "calibrate the odometry")
+        if obs is not None:
+            self._fit_twist(cal)
         self.phases[-1].detail = (f"odometry x{res.factors.speed:.4f} +-{100 * res.speed_std:.2f} % (speed), "
                                   f"x{res.factors.yaw_rate:.4f} +-{100 * res.yaw_rate_std:.2f} % (yaw)"
                                   + (f", {res.unsettled_rests} rests with the arm not settled" if res.unsettled_rests
@@ -462,12 +515,18 @@ class OpenDoor:
         await self._switch(GRASP_MODES, what="hold J2, J3; J1, J4, J5 passive")
         samples = Samples()
         forecast, hinge = self._prior_forecast() if self._sensorless_passive() else (None, None)
+        obs = self.torque_observer if self.twist is not None else None
         drive = DriveStraight(-ESTIMATION_BACKUP, ESTIMATION_SPEED, min(ESTIMATION_ACCEL, self.robot.base.max_accel),
-                              self.kin, samples, forecast=forecast, hinge=hinge)
+                              self.kin, samples, forecast=forecast, hinge=hinge,
+                              grasp_torque_z=None if obs is None else (lambda lp: obs.torque_z(lp.q, lp.tau_meas)))
         await self._await(self.loop.run_controller(drive), "back the base while the door follows")
         # the door is off its latch by now
         await self._await(self.loop.gripper(GripperAction.RELEASE_KNOB), "release the knob")
         points, yaws = samples.arrays()
+        if obs is not None:
+            knob = self._untwisted(yaws, samples)
+            if self.req.correct_grasp_twist:
+                yaws = knob
         try:
             # The pose fit (the knob's travel over the tool's rotation), on the samples where the base backed
             # at its cruise speed: the grasp twists the tool against the leaf as the door starts and stops.
@@ -482,6 +541,8 @@ class OpenDoor:
                                   yaw_rate_scale_std=odo.yaw_rate_scale_std if cal is None else cal.yaw_rate_std,
                                   speed_noise_std=odo.speed_noise_std, yaw_rate_noise_std=odo.yaw_rate_noise_std)
             est = fit_door(points, yaws, method=ESTIMATION_METHOD, fit_mask=samples.steady_mask(), odometry=track)
+            if obs is not None and self.req.correct_grasp_twist:
+                est = self._with_stiffness_error(est)
         except ValueError as exc:
             raise SequenceError("estimate", f"the door could not be estimated: {exc}") from exc
         if self.req.side != est.side:
@@ -494,6 +555,24 @@ class OpenDoor:
         self.door_angle = self.door.angle(points[-1])
         self._report(1.0, f"r = {est.radius:.3f} m, h = {est.knob_height:.3f} m ({est.method}, "
                           f"{math.degrees(est.arc):.1f} deg arc)")
+
+    def _untwisted(self, yaws: np.ndarray, samples: Samples) -> np.ndarray:
+        """The knob's yaws: the tool's less the grasp's twist (mrr_hil.door.grasp_twist)."""
+        tz = samples.grasp_torques_z()
+        knob = knob_yaws(yaws, tz, self.twist.stiffness)
+        steady = samples.steady_mask()
+        sel = steady if steady.sum() >= 2 else np.ones(len(yaws), bool)
+        # The twist's trend over the tool's rotation: the fraction the radius would have come out long.
+        slope = float(np.polyfit(yaws[sel] - yaws[sel][0], (yaws - knob)[sel], 1)[0]) if sel.sum() >= 2 else 0.0
+        self.twist_info["estimation"] = {"torque_z_nm": [float(np.min(tz)), float(np.max(tz))],
+                                         "twist_per_tool_yaw": slope}
+        return knob
+
+    def _with_stiffness_error(self, est: DoorEstimate) -> DoorEstimate:
+        """The radius' sigma with the stiffness' own: the correction is twist_per_tool_yaw of the radius,
+        known to the stiffness' relative sigma."""
+        share = abs(self.twist_info["estimation"]["twist_per_tool_yaw"]) * self.twist.stiffness_std / self.twist.stiffness
+        return dataclasses.replace(est, radius_std=math.hypot(est.radius_std, share * est.radius))
 
     def _prior_forecast(self) -> tuple[PassiveForecast, np.ndarray]:
         """The passive joints' forecast before the door is known, and its hinge in T: a door of

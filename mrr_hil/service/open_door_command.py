@@ -128,13 +128,15 @@ def run_once(scenario, request: OpenDoorRequest, progress=None, rate_hz: float |
         out.update(success=result.success, final_door_angle_deg=result.final_door_angle_deg,
                    message=result.message, plan={k: v for k, v in result.plan.items()
                                                  if not isinstance(v, list)},
-                   phases=[{"name": p.name, "start_s": p.started_loop_s, "end_s": p.ended_loop_s}
-                           for p in result.phases])
+                   phases=[{"name": p.name, "start_s": p.started_loop_s, "end_s": p.ended_loop_s,
+                            **({"detail": p.detail} if p.detail else {})} for p in result.phases])
         est = result.estimate
         if result.friction is not None:
             out["friction"] = result.friction
         if result.odometry is not None:
             out["odometry"] = result.odometry
+        if result.grasp_twist is not None:
+            out["grasp_twist"] = result.grasp_twist
     except SequenceError as exc:
         out.update(success=False, final_door_angle_deg=None, message=str(exc), failed_phase=exc.phase)
         est = None
@@ -206,6 +208,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-calibrate-odometry", dest="calibrate_odometry", action="store_false",
                    help="skip the odometry's calibration against the latched door (the door estimate then carries "
                         "the odometry's scale errors: ~1 %% of the radius a per cent)")
+    p.add_argument("--no-twist-correction", dest="correct_grasp_twist", action="store_false",
+                   help="measure the grasp's twist but leave it in the door estimate (its radius then ~2 mm long: "
+                        "docs/planning.md)")
     p.add_argument("--mcap", type=Path, metavar="FILE", help="write the run's MCAP recording (joint states every "
                    "cycle, base, phases, estimate, grasp wrench, CAN frames: open it in Foxglove)")
 
@@ -221,7 +226,8 @@ def main(args: argparse.Namespace) -> int:
         scenario = scenario.model_copy(update={"seed": args.seed})
     request = OpenDoorRequest(side=args.side or scenario.door.side, target_angle_deg=args.target_angle,
                               strategy=args.strategy, planner=args.planner, hinge_error_mm=args.hinge_error_mm,
-                              identify_friction=args.identify_friction, calibrate_odometry=args.calibrate_odometry)
+                              identify_friction=args.identify_friction, calibrate_odometry=args.calibrate_odometry,
+                              correct_grasp_twist=args.correct_grasp_twist)
     last = [None]
 
     def progress(p: Progress) -> None:
@@ -265,6 +271,16 @@ def main(args: argparse.Namespace) -> int:
             print(f"  odometry calibrated: speed x{o['speed_factor']:.4f} +-{o['speed_factor_std']:.4f} (true "
                   f"{ot['speed_factor']:.4f}), yaw rate x{o['yaw_rate_factor']:.4f} +-{o['yaw_rate_factor_std']:.4f} "
                   f"(true {ot['yaw_rate_factor']:.4f})")
+        tw = out.get("grasp_twist")
+        if tw:
+            if "stiffness_nm_per_rad" in tw:
+                trend = (tw.get("estimation") or {}).get("twist_per_tool_yaw")
+                print(f"  grasp twist: stiffness {tw['stiffness_nm_per_rad']:.0f} +-{tw['stiffness_std_nm_per_rad']:.0f} "
+                      f"N m/rad about the vertical" + ("" if trend is None else
+                      f", the radius {-100 * trend:+.2f} % long without it") +
+                      ("" if tw["applied"] else f" (not applied: {tw.get('reason', '')})"))
+            else:
+                print(f"  grasp twist not corrected: {tw.get('reason', '')}")
         for phase, fp in out["grasp_force_by_phase_n"].items():
             print(f"    {phase:<9} radial peak {fp['radial_peak']:6.2f} N (rms {fp['radial_rms']:.2f})")
         for fig in [*out.get("figures", []), *([out["mcap"]] if args.mcap else [])]:

@@ -85,6 +85,11 @@ def _columns() -> list[Column]:
         Column("odometry_yaw_rate_factor_error", f, "the yaw-rate factor in force at the end over the true one, - 1"),
         Column("odometry_speed_factor_std", f, "calibrate_odometry: the calibration's own 1-sigma of the speed "
                                                "factor; null otherwise"),
+        Column("grasp_twist_applied", b, "the estimate's knob yaw had the grasp's twist taken out (null: not measured)"),
+        Column("grasp_stiffness_nm_per_rad", f, "the grasp's stiffness about the vertical, measured in the odometry's "
+                                                "calibration (N m/rad); null if not measured"),
+        Column("twist_per_tool_yaw", f, "the grasp twist's trend over the estimation's tool rotation: the fraction "
+                                        "the radius comes out long without the correction (negative: long)"),
     ]
     for prefix, phase in FORCE_PHASES.items():
         where = ("the whole grasp (the gripper closing on the knob to the end)" if phase is None else
@@ -197,6 +202,10 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
         row[f"odometry_{key}_factor_error"] = factors[f"{key}_factor"] / true_factors[f"{key}_factor"] - 1.0
     if out.get("odometry"):
         row["odometry_speed_factor_std"] = out["odometry"]["speed_factor_std"]
+    twist = out.get("grasp_twist") or {}
+    if "stiffness_nm_per_rad" in twist:
+        row.update(grasp_twist_applied=bool(twist["applied"]), grasp_stiffness_nm_per_rad=twist["stiffness_nm_per_rad"],
+                   twist_per_tool_yaw=(twist.get("estimation") or {}).get("twist_per_tool_yaw"))
     by_phase = out.get("grasp_force_by_phase_n", {})
     for prefix, phase in FORCE_PHASES.items():
         figures = out["grasp_force_n"] if phase is None else by_phase.get(phase)

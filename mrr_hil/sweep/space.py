@@ -85,6 +85,8 @@ class SweepSpace(BaseModel):
                                                        "friction drawn off the model's")
     calibrate_odometry: bool = Field(True, description="each task first calibrates its base's odometry against "
                                                        "the latched door, as open-door does by default")
+    correct_grasp_twist: bool = Field(True, description="each task takes the grasp's twist out of its estimate, as "
+                                                        "open-door does by default (false: measured, not applied)")
     odometry_scale_std: Range = Field(
         default_factory=lambda: _robot_odometry()[:2],
         description="each door's base: its odometry's speed and yaw-rate scale errors drawn from N(0, these) "
@@ -166,6 +168,7 @@ class SweepSpace(BaseModel):
         return OpenDoorRequest(side=side, target_angle_deg=self.target_angle_deg, strategy=self.strategy,
                                planner=self.planner, identify_friction=self.identify_friction,
                                calibrate_odometry=self.calibrate_odometry,
+                               correct_grasp_twist=self.correct_grasp_twist,
                                hinge_error_mm=self.hinge_error(seed) if hinge_error_mm is None else hinge_error_mm)
 
     def identity(self) -> dict[str, Any]:
