@@ -97,6 +97,34 @@ def test_legs_that_disagree_are_refused_as_a_knob_that_moved():
         factors_from_legs(rests, samples, OdometrySpec(), 0.002, (1.6, 1.6, 0.9, 0.9))
 
 
+def test_the_factors_sigma_counts_the_arms_correlated_lag():
+    """The passive arm lags the base by its friction, more as the base speeds up: runs of one sign along a
+    leg. White least squares reads them as independent: on AR(1) residuals (0.9 a frame, 80 frames a leg)
+    its sigma covers a third of the errors within 2 sigma; with the residuals' correlation time, 80 %
+    (the correlation time of 80 residuals of a fit is itself read short)."""
+    from mrr_hil.door.odometry_calibration import _fit
+    rng = np.random.default_rng(7)
+    x = np.linspace(0.0, 0.05, 80)
+    covered, white_covered, ratios = 0, 0, []
+    for _ in range(300):
+        legs = []
+        for sign in (1.0, -1.0):
+            e = np.zeros(x.size)
+            for i in range(1, x.size):               # AR(1), correlation 0.9 a frame: the arm's lag
+                e[i] = 0.9 * e[i - 1] + rng.normal(0.0, 4e-5)
+            legs.append(list(zip(sign * x, 0.99 * sign * x + e)))
+        factor, std = _fit(legs)
+        # the same residuals read as white: the sigma without the correlation time
+        resid = np.concatenate([np.array(ys) - np.mean(ys) - factor * (np.array(xs) - np.mean(xs))
+                                for xs, ys in (zip(*leg) for leg in legs)])
+        white = math.sqrt(float(resid @ resid) / (resid.size - 3) / (2 * float(((x - x.mean()) ** 2).sum())))
+        covered += abs(factor - 0.99) <= 2 * std
+        white_covered += abs(factor - 0.99) <= 2 * white
+        ratios.append(std / white)
+    assert covered / 300 > 0.75 and white_covered / 300 < 0.45, (covered, white_covered)
+    assert np.median(ratios) > 2.0
+
+
 def test_a_factor_beyond_a_scale_error_is_refused():
     rests, samples = _calibration_run(1.3, 1.0)
     with pytest.raises(OdometryCalibrationError, match="speed factor came out 1.29"):

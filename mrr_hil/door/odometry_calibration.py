@@ -23,6 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mrr_hil.control.odometry_correction import MAX_FACTOR_ERROR, OdometryFactors
+from mrr_hil.door.estimation import correlation_time
 from mrr_hil.door.opening_controllers import TimedMove, base_pose
 from mrr_hil.robot.angles import wrap_angle
 from mrr_hil.robot.kinematics import ArmKinematics
@@ -110,7 +111,10 @@ def _fit(legs: list[list[tuple[float, float]]]) -> tuple[float, float]:
 
     Least squares of the arm's measure on the odometry's, pooled over the legs, each with an intercept of
     its own: the rest a leg starts from is read by the odometry to its resolution (1 mm and 0.1 mrad in
-    the base's frame), an offset the factor then ignores."""
+    the base's frame), an offset the factor then ignores. The sigma counts the residuals' correlation
+    along each leg (the passive arm lags the base by its friction, more as the base speeds up and less as
+    it slows: runs of one sign that white least squares reads as independent; over 100 doors its
+    errors came out 1.2-1.3 sigma without it)."""
     sxy = sxx = 0.0
     n = 0
     for leg in legs:
@@ -122,12 +126,15 @@ def _fit(legs: list[list[tuple[float, float]]]) -> tuple[float, float]:
     if sxx <= 0.0:
         raise OdometryCalibrationError("the calibration's legs did not move the base")
     factor = sxy / sxx
-    ss = 0.0
+    ss = tau_n = 0.0
     for leg in legs:
         xs, ys = zip(*leg)
         mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
-        ss += sum((y - my - factor * (x - mx)) ** 2 for x, y in leg)
-    return factor, math.sqrt(ss / max(1, n - len(legs) - 1) / sxx)
+        resid = np.array([y - my - factor * (x - mx) for x, y in leg])
+        ss += float(resid @ resid)
+        tau_n += correlation_time(resid) * len(leg)
+    tau = tau_n / n
+    return factor, math.sqrt(ss / max(1, n - len(legs) - 1) * tau / sxx)
 
 
 def _pair_factor(kind: str, rests: list[Rest], samples: list[list[Rest]], noise_std: float, period: float,
