@@ -155,6 +155,12 @@ def test_a_second_call_with_the_same_output_skips_the_seeds_already_done(local_s
         assert r["est_radius_std_m"] > 0 and r["sim_time_s"] > 5.0 and r["pull_radial_peak_n"] is None
     # Four different doors.
     assert len({r["radius_m"] for r in rows}) == 4
+    # The estimate knows its error on each (issue 12: within 2 sigma in 90 % of doors, 3 in 98 %), and the
+    # grasp's twist is measured and taken out where the calibration's legs turned the gripper enough.
+    assert all(r["radius_error_sigmas"] <= 3.0 for r in rows), [r["radius_error_sigmas"] for r in rows]
+    twisted = [r for r in rows if r["grasp_stiffness_nm_per_rad"] is not None]
+    assert len(twisted) >= 3 and all(r["grasp_twist_applied"] for r in twisted)
+    assert all(60.0 < r["grasp_stiffness_nm_per_rad"] < 160.0 and r["twist_per_tool_yaw"] < 0 for r in twisted)
 
 
 @pytest.mark.slow

@@ -61,7 +61,8 @@ class GraspTwistError(RuntimeError):
 class GraspTorqueObserver:
     """The wrench on the knob from the joints' link-side torques, against a tare with the gripper open.
 
-    Every method runs on the loop's thread (it owns its own dynamics model)."""
+    Every method runs on the loop's thread (it owns its own dynamics model, whose MuJoCo Jacobian costs
+    4 us where the kinematics' numpy chain costs 180: the calibration calls it every cycle)."""
 
     def __init__(self, kin: ArmKinematics, dyn: ArmDynamics, q_ref: Sequence[float], tau_ref: Sequence[float]):
         self.kin, self.dyn = kin, dyn
@@ -75,8 +76,10 @@ class GraspTorqueObserver:
         q = np.asarray(q, float)
         # Static balance of the arm: tau = g(q) - J^T W_arm; the tare's W_arm is zero.
         rhs = (self.dyn.gravity(q) - self._g_ref) - (np.asarray(tau, float) - self.tau_ref)
-        w_arm = np.linalg.lstsq(self.kin.jacobian(q).T, rhs, rcond=None)[0]
-        return -w_arm
+        # The least-norm W of J^T W = rhs (five equations, six unknowns): J (J^T J)^-1 rhs, J^T J being
+        # the arm's 5 x 5 (full rank away from singular poses) -- a fifth of lstsq's SVD.
+        J = self.dyn.tcp_jacobian(q)
+        return -(J @ np.linalg.solve(J.T @ J, rhs))
 
     def torque_z(self, q: Sequence[float], tau: Sequence[float]) -> float:
         """The torque about the vertical the gripper exerts on the knob (N m)."""
@@ -85,7 +88,7 @@ class GraspTorqueObserver:
     def vertical_observability(self, q: Sequence[float]) -> float:
         """1 - the vertical torque's share of the wrench direction the five torques do not see (1: fully
         observed; 0: that direction is the vertical torque itself)."""
-        _, _, vt = np.linalg.svd(self.kin.jacobian(np.asarray(q, float)).T)
+        _, _, vt = np.linalg.svd(self.dyn.tcp_jacobian(np.asarray(q, float)).T)
         return 1.0 - abs(float(vt[-1][5]))
 
 

@@ -146,6 +146,7 @@ class Progress:
     door_angle_deg: float | None = None
     estimate: dict | None = None
     message: str = ""
+    grasp_twist: dict | None = None    # OpenDoorResult.grasp_twist as it stands (a later failure keeps it here)
 
 
 @dataclass
@@ -276,7 +277,7 @@ class OpenDoor:
         frac = min(1.0, done + weight.get(self.phase, 0.0) * max(0.0, min(1.0, within)))
         est = None if self.estimate is None else estimate_dict(self.estimate)
         angle = None if self.door_angle is None else math.degrees(self.door_angle)
-        self.on_progress(Progress(self.phase, frac, angle, est, message))
+        self.on_progress(Progress(self.phase, frac, angle, est, message, self.twist_info))
 
     async def _switch(self, targets: dict[int, HostMode], goals: dict[int, float] | None = None,
                       duration: float | None = None, what: str = "mode switch"):

@@ -165,10 +165,13 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
     # The estimate as the task reported it in its progress: run_once drops it when a later phase fails,
     # and a door that fails at its plan still says how well it was estimated.
     reported: dict[str, Any] = {}
+    reported_twist: dict[str, Any] = {}
 
     def progress(p) -> None:
         if p.estimate:
             reported.update(p.estimate)
+        if p.grasp_twist:
+            reported_twist.update(p.grasp_twist)
 
     wall0 = time.perf_counter()
     try:
@@ -202,7 +205,7 @@ def run_seed(space: SweepSpace, seed: int) -> dict[str, Any]:
         row[f"odometry_{key}_factor_error"] = factors[f"{key}_factor"] / true_factors[f"{key}_factor"] - 1.0
     if out.get("odometry"):
         row["odometry_speed_factor_std"] = out["odometry"]["speed_factor_std"]
-    twist = out.get("grasp_twist") or {}
+    twist = out.get("grasp_twist") or reported_twist
     if "stiffness_nm_per_rad" in twist:
         row.update(grasp_twist_applied=bool(twist["applied"]), grasp_stiffness_nm_per_rad=twist["stiffness_nm_per_rad"],
                    twist_per_tool_yaw=(twist.get("estimation") or {}).get("twist_per_tool_yaw"))
