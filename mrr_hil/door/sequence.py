@@ -70,8 +70,11 @@ PRE_GRASP_BACKOFF = 0.06        # m, the gripper stops this short of the knob fi
 # starts from rest at their speed, and J5's rotor (I_m gamma^2 = 0.06 kg m^2) seen through the
 # gripper's 0.12 m is ~4 kg at the fingers: at the gripper's own 20 mm/s the grasp took 3-4 N to
 # start it, the largest force of the whole grasp on most random doors; at 5 mm/s, 1-2 N.
-GRASP_CLOSE_SPEED = 0.005       # m/s
-GRASP_CLOSE_TIMEOUT_S = 5.0     # s: 20 mm across (the most the fingers take) at that speed, and a margin
+#: m/s: how fast the closing fingers centre the knob across them, dragging the passive arm along
+#: (5 mm/s halved the gripper's own speed's grasp force; 2.5 mm/s took a third off again on the doors
+#: whose grasp phase peaked above 1.5 N, at ~1 s more a grasp).
+GRASP_CLOSE_SPEED = 0.0025
+GRASP_CLOSE_TIMEOUT_S = 10.0    # s: 20 mm across (the most the fingers take) at that speed, and a margin
 REACH_SETTLED_TOL = 0.006       # m: the knob reached, once the arm is at rest this near (the fingers centre it)
 SETTLED_SPEED = 0.005           # rad/s, every joint slower than this for SETTLED_S: the arm has come to rest
 SETTLED_S = 0.25
