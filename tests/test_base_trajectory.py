@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrr_hil.door.base_trajectory import (BaseLimits, TrackingController, align_and_pull_trajectories,
+from mrr_hil.door.base_trajectory import (BaseLimits, BaseTrajectory, TrackingController, _turn_part,
+                                     align_and_pull_trajectories,
                                      time_parametrise, tracking_error, trajectory_from_plan)
 from mrr_hil.door.planning import OpeningGeometry, j5_position, plan_opening
 from mrr_hil.robot.robot_description import load_robot
@@ -146,6 +147,24 @@ def test_tracker_leaves_small_errors_alone_while_the_reference_rests():
     assert w < 0 and v == 0.0
     v, w = ctl(np.array([-0.5 + 0.02, 0.0, 0.0]), end + 1.0)
     assert v < 0
+
+
+def test_tracker_leaves_small_along_track_errors_alone_in_a_turn_in_place():
+    """A turn in place (v_r = 0, w_r != 0) drives no nudges along the heading for errors within the
+    tolerance: with J2 and J3 held and J4, J5 sticking, each nudge pushes the arm into the knob."""
+    tr = BaseTrajectory(*_turn_part(0.0, 0.0, 0.0, 1.0, LIMITS, 0.01))
+    t_mid = 0.5 * tr.duration
+    ref, v_r, w_r = tr.sample(t_mid)
+    assert v_r == 0.0 and abs(w_r) > 0.1
+    ctl = TrackingController(tr, LIMITS)
+    ctl(np.array([0.0, 0.0, ref[2]]), t_mid - 0.5)
+    ctl(np.array([0.0, 0.0, ref[2]]), t_mid - 0.25)
+    v, w = ctl(np.array([-0.003, 0.0, ref[2]]), t_mid)          # 3 mm short along the heading
+    assert v == 0.0 and w == pytest.approx(w_r, abs=0.05)
+    v, w = ctl(np.array([0.0, 0.0, ref[2] - 0.01]), t_mid + 0.01)  # 10 mrad behind: the heading is corrected
+    assert w > w_r
+    v, w = ctl(np.array([-0.02, 0.0, ref[2]]), t_mid + 0.02)       # 20 mm short: corrected
+    assert v > 0.0
 
 
 # The ideal plant the tracking tests close the loop on (exact arc integration per step).

@@ -375,11 +375,14 @@ class TrackingController:
         ref, v_r, w_r = self.trajectory.sample(t)
         e_x, e_y, e_th = tracking_error(pose, ref)
         k_x, k_y, k_th, k_th0 = self.gains
-        if v_r == 0.0 and w_r == 0.0:
-            # The reference is at rest (between pieces, at the end): correct only errors beyond
-            # the tolerances. Nudging the base back and forth about its goal would swing the
-            # passive J1 about zero velocity, and each reversal passes its stiction to the arm.
-            if abs(e_th) < self.rest_tolerance[1]:
+        if v_r == 0.0:
+            # The reference does not drive (at rest, or turning in place): correct only errors
+            # beyond the tolerances. Nudging the base back and forth about its goal would swing the
+            # passive J1 about zero velocity, and each reversal passes its stiction to the arm; a
+            # nudge along the heading in a turn pushes the held arm's rod into the knob while J4
+            # and J5 stick (the alignment's peak at 20 mm: 1.94 N with it, 1.34 N without). The
+            # heading is left alone only at rest: in a turn it is what the turn is for.
+            if w_r == 0.0 and abs(e_th) < self.rest_tolerance[1]:
                 e_th = 0.0
             if abs(e_x) < self.rest_tolerance[0]:
                 e_x = 0.0
