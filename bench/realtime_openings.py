@@ -1,13 +1,14 @@
 """Openings in a row through the HTTP API, in real time, the emulated robot in its own process.
 
     .venv/bin/python bench/realtime_openings.py                   # 5 at 500 Hz, then 5 at 1 kHz on CAN FD
-    .venv/bin/python bench/realtime_openings.py --mode 500 --n 1  # what CI runs (tests/test_realtime_openings.py)
+    .venv/bin/python bench/realtime_openings.py --mode 500 --n 1 --body '{"target_angle_deg": 45, "calibrate_odometry": false}'
+                                                                  # what CI runs (tests/test_realtime_openings.py)
     .venv/bin/python bench/realtime_openings.py --json
 
 For each mode the service is started as `make run` starts it (its own process: `python -m mrr_hil
 serve`, sim realtime, a temporary data dir, MRR_HIL_API_TOKEN set, a free port), and then, --n times:
 POST /sim/reset (the door closed and the robot at its start again; not before the first), POST
-/tasks/open-door {}, GET /tasks/{id} until it ends, and GET /health (the loop's timing over the task's
+/tasks/open-door {} (or --body's JSON), GET /tasks/{id} until it ends, and GET /health (the loop's timing over the task's
 cycles and the robot process' ground truth) and GET /joints (module faults).  Per opening it prints
 the outcome, the message, the true door angle (the plant's) and the host's estimate, the duration,
 the loop's lateness p50/p99/max and overruns over the opening, the module faults and whether the
@@ -174,12 +175,14 @@ def mcap_summary(client, url: str, tid: str) -> dict:
             "counts": {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}}
 
 
-def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = True, keep: Path | None = None) -> dict:
+def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = True, keep: Path | None = None,
+             body: dict | None = None) -> dict:
+    """n openings on one service in `mode`; body: the POST /tasks/open-door request (None: {}, the default task)."""
     import httpx
     tmp = tempfile.TemporaryDirectory(prefix=f"mrr-rt-{mode}-")
     data = Path(tmp.name)
     svc = Service(mode, data, extra)
-    out: dict = {"mode": mode, "args": MODES[mode] + (extra or []), "openings": []}
+    out: dict = {"mode": mode, "args": MODES[mode] + (extra or []), "body": body or {}, "openings": []}
     try:
         with httpx.Client(timeout=30.0) as c:
             h = svc.wait_ready(c)
@@ -196,7 +199,7 @@ def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = 
                         out["openings"].append({"outcome": "reset failed", "message": r.text[:300]})
                         break
                     _wait_healthy(c, svc.url)
-                row = one_opening(c, svc.url)
+                row = one_opening(c, svc.url, body=body)
                 out["openings"].append(row)
                 if verbose:
                     print(f"[{mode}] {i + 1}/{n} " + _line(row), file=sys.stderr, flush=True)
@@ -231,14 +234,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=5, help="openings per mode (default 5)")
     ap.add_argument("--mode", action="append", choices=sorted(MODES), help="500 and/or 1000fd (default both)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--body", type=json.loads, default=None,
+                    help="the open-door request as JSON (default {}: the whole default opening)")
     ap.add_argument("serve_args", nargs="*", help="extra `mrr-hil serve` options (after --)")
     a = ap.parse_args(argv)
-    results = [run_mode(m, a.n, a.serve_args, verbose=not a.json) for m in (a.mode or ["500", "1000fd"])]
+    if a.body is not None and not isinstance(a.body, dict):
+        ap.error(f"--body must be a JSON object, got {a.body!r}")
+    results = [run_mode(m, a.n, a.serve_args, verbose=not a.json, body=a.body) for m in (a.mode or ["500", "1000fd"])]
     if a.json:
         print(json.dumps(results, indent=1))
     else:
         for r in results:
-            print(f"== {r['mode']} ({' '.join(r['args'])}), bus {r.get('bus')}: {r['succeeded']}/{len(r['openings'])} "
+            print(f"== {r['mode']} ({' '.join(r['args'])}), body {json.dumps(r['body'])}, bus {r.get('bus')}: "
+                  f"{r['succeeded']}/{len(r['openings'])} "
                   f"succeeded" + (f"; error: {r['error']}" if r.get("error") else ""))
             for i, o in enumerate(r["openings"]):
                 print(f"  {i + 1}. " + _line(o))

@@ -1,5 +1,7 @@
 """One opening in real time through the HTTP API, the service as `make run` starts it and the emulated
-robot in its own process (bench/realtime_openings.py; `--n 5` at both rates is the full figure)."""
+robot in its own process (bench/realtime_openings.py; `--n 5` at both rates, the default task, is the
+full figure). Here the short form: to 45 deg without the odometry's calibration, every phase of the
+task in ~half the default opening's 51 s (the calibration has its lockstep tests)."""
 from __future__ import annotations
 
 import importlib.util
@@ -23,6 +25,7 @@ pytestmark = [pytest.mark.timeout(400), pytest.mark.realtime]
 # trips after 6 periods without a new frame, 12 ms; the robot answering 2 ms before its stall began.
 STALL_EXCUSES_MS = 10.0
 ATTEMPTS = 3
+SHORT = {"target_angle_deg": 45.0, "calibrate_odometry": False}
 
 
 def machine_stalled(o: dict) -> bool:
@@ -41,7 +44,7 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
     # failure fails the test at once.
     excused = []
     for _ in range(ATTEMPTS):
-        out = run_mode("500", 1, verbose=False)
+        out = run_mode("500", 1, verbose=False, body=SHORT)
         assert out.get("error") is None, out
         assert out["bus"].startswith(("unixdgram:", "socketcan:vcan0")), out["bus"]
         (o,) = out["openings"]
@@ -53,7 +56,7 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
                     f"process was stalled (by {excused} ms): this machine cannot keep it in real time now")
     assert not o["module_faults"] and not o["stale_trip"], o
     assert o["outcome"] == "succeeded", o
-    assert o["door_true_deg"] is not None and abs(o["door_true_deg"] - 90.0) < 5.0, o
+    assert o["door_true_deg"] is not None and abs(o["door_true_deg"] - SHORT["target_angle_deg"]) < 5.0, o
     # Its MCAP recording: one joint-state message per control cycle (the recorder starts a few cycles
     # before the task's own window), and the ground truth asked of the robot's process.
     counts = o["mcap"]["counts"]
