@@ -17,7 +17,8 @@ Each field is a fraction of the model's range: x_int = (x - x_min) (2^bits - 1) 
 value outside its range (FrameError: never a saturated command), except where the gain that
 multiplies it is zero and the value is then meaningless to the motor (clamped: see
 `MitCodec.command`).  The firmware's own float_to_uint truncates; this codec rounds on the host
-side and truncates on the emulated module's side, as the firmware does.
+side and truncates on the emulated module's side, as the firmware does, and reads the module's
+truncated reply at the centre of each integer's bin (`from_uint_truncated`), not its lower edge.
 """
 from __future__ import annotations
 
@@ -91,7 +92,19 @@ def to_uint_truncated(x: float, lo: float, hi: float, bits: int) -> int:
 
 
 def from_uint(v: int, lo: float, hi: float, bits: int) -> float:
+    """A field the host rounded (a command): the integer's own value, its nearest."""
     return v * (hi - lo) / ((1 << bits) - 1) + lo
+
+
+def from_uint_truncated(v: int, lo: float, hi: float, bits: int) -> float:
+    """A field the module truncated (the reply): the centre of the values that truncate to it.
+
+    The usual uint_to_float gives the bin's lower edge, so every reading is half a step low: at rest a
+    velocity of +-4 rad/s in 12 bits reads -0.98 mrad/s, never 0, and a passive joint's friction
+    compensation (its smooth sign) leans one way the whole time it stands still."""
+    top = (1 << bits) - 1
+    x = lo + (v + 0.5) * ((hi - lo) / top)
+    return hi if x > hi else x          # the top integer is hi itself, truncated from nothing above it
 
 
 def special(kind: int) -> bytes:
@@ -194,5 +207,5 @@ class MitCodec:
         p = (data[1] << 8) | data[2]
         v = (data[3] << 4) | (data[4] >> 4)
         t = ((data[4] & 0xF) << 8) | data[5]
-        return MitReply(data[0], from_uint(p, r.p_min, r.p_max, 16), from_uint(v, r.v_min, r.v_max, 12),
-                        from_uint(t, r.t_min, r.t_max, 12))
+        return MitReply(data[0], from_uint_truncated(p, r.p_min, r.p_max, 16),
+                        from_uint_truncated(v, r.v_min, r.v_max, 12), from_uint_truncated(t, r.t_min, r.t_max, 12))

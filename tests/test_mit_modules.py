@@ -50,6 +50,28 @@ def test_reply_is_six_bytes_with_the_motor_id_first_and_truncates_like_the_firmw
         c.decode_reply(bytes(5))
 
 
+def test_the_host_reads_a_truncated_reply_at_its_bins_centre_without_bias():
+    """The firmware truncates, so an integer stands for the values from it to the next: read at the lower
+    edge (uint_to_float), a joint at rest reported -0.98 mrad/s (+-4 rad/s in 12 bits), never 0."""
+    import numpy as np
+    ranges = MitRanges(-3.2, 3.2, -4.0, 4.0, 0.0, 500.0, 0.0, 5.0, -10.0, 10.0)
+    c = MitCodec(1, 0x10, ranges)
+    r = c.decode_reply(c.reply(0.0, 0.0, 0.0).data)
+    assert (r.position, r.velocity, r.torque) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    steps = {"position": 6.4 / 65535, "velocity": 8.0 / 4095, "torque": 20.0 / 4095}
+    rng = np.random.default_rng(0)
+    truth = {"position": rng.uniform(-3.2, 3.2, 4000), "velocity": rng.uniform(-4.0, 4.0, 4000),
+             "torque": rng.uniform(-10.0, 10.0, 4000)}
+    read = [c.decode_reply(c.reply(p, v, t).data) for p, v, t in zip(*truth.values())]
+    for name, step in steps.items():
+        err = np.array([getattr(x, name) for x in read]) - truth[name]
+        assert np.abs(err).max() <= 0.5 * step * (1 + 1e-6), name          # within half a step
+        assert abs(err.mean()) < 0.05 * step, name                          # and no bias (it was -step / 2)
+    # The ends: the range's top integer is the top of the range, not beyond it.
+    top = c.decode_reply(c.reply(3.2, 4.0, 10.0).data)
+    assert (top.position, top.velocity, top.torque) == (3.2, 4.0, 10.0)
+
+
 def test_host_refuses_out_of_range_values_and_a_command_that_reads_as_a_mode_frame():
     c = MitCodec(1, 0, AK)
     with pytest.raises(FrameError, match="torque"):
