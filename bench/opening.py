@@ -2,6 +2,7 @@
 
     python bench/opening.py forces [--errors 0 5 20 50] [--jobs 2] [--json]
     python bench/opening.py robustness [--n 100] [--jobs 2] [--side left|right] [--json] [mrr-hil sweep options]
+    python bench/opening.py protocols [--robots mrr mit-ts ...] [--seeds 0 1 2 3 4 5] [--jobs 2] [--json]
 
 forces: the default scenario at each believed-hinge error, with the passive
 method and the all-active baseline side by side in one run: peak and RMS
@@ -12,6 +13,12 @@ random doors: radius 0.70-0.95 m, knob height 0.85-1.10 m, base start error up
 to 5 cm and 5 deg, joint friction +-30%), passive method; results in
 robustness-<side>-<first>-<last>.parquet (resumable), the share that opens to
 90 +- 2 deg, force and estimate-error percentiles, failures by cause, figures.
+protocols: each shipped robot description (which protocol each joint's module
+speaks) on the default door and on the sweep's random doors of --seeds (the
+robustness space, friction identified first, as the sweep's figures are): the
+whole-grasp radial peak, per door and as a median, against the mrr arm's.
+One door's peak reshuffles with any change before the pull; the median over
+several doors is the figure to compare protocols by (issue 17's 10 %).
 Each run is a lockstep simulation through the CAN protocol (mrr-hil open-door).
 """
 from __future__ import annotations
@@ -25,6 +32,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from mrr_hil.service.open_door_command import run_once  # noqa: E402
 from mrr_hil.door.sequence import OpenDoorRequest  # noqa: E402
@@ -83,6 +91,67 @@ def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
               f"{p['true_door_angle_deg']:.1f} / {a['true_door_angle_deg']:.1f} |")
 
 
+from loop import PROTOCOL_ROBOTS  # noqa: E402  (bench/loop.py: the shipped robot of each protocol)
+
+ROBOTS = {**PROTOCOL_ROBOTS, "every": "robot-every-protocol.toml"}
+
+
+def _protocol_run(name: str, seed: int | None) -> dict:
+    """One opening of robot `name`: the default door (seed None) or the robustness space's door `seed`."""
+    from importlib import resources
+    from mrr_hil.sweep.space import SweepSpace
+    robot = Path(str(resources.files("mrr_hil.data").joinpath(ROBOTS[name])))
+    if seed is None:
+        scenario = load_scenario()
+        request = OpenDoorRequest(side=scenario.door.side)
+    else:
+        space = SweepSpace(identify_friction=True)
+        scenario, request = space.scenario(seed), space.request(seed)
+    out = run_once(scenario, request, robot=robot)
+    return {"robot": name, "file": ROBOTS[name], "seed": seed, "success": out["success"], "message": out["message"],
+            "true_door_angle_deg": out["true_door_angle_deg"], "radial_peak": out["grasp_force_n"]["radial_peak"],
+            "phase_radial_peak": {ph: v["radial_peak"] for ph, v in out["grasp_force_by_phase_n"].items()}}
+
+
+def protocols(names: list[str], seeds: list[int], jobs: int, as_json: bool) -> int:
+    """The default door and the seeds' doors on each robot; the table against the mrr arm."""
+    import statistics
+    if "mrr" not in names:
+        names = ["mrr", *names]
+    doors: list[int | None] = [None, *seeds]
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = {(n, d): pool.submit(_protocol_run, n, d) for n in names for d in doors}
+        rows = []
+        for (n, d), fut in futures.items():
+            r = fut.result()
+            rows.append(r)
+            print(f"  {n:<7} {'default' if d is None else f'seed {d}':<8} {'ok    ' if r['success'] else 'FAILED'} "
+                  f"whole-grasp radial peak {r['radial_peak']:5.2f} N  door {r['true_door_angle_deg']:5.1f} deg  "
+                  f"by phase (N): {_phase_peaks(r)}", file=sys.stderr, flush=True)
+    if as_json:
+        print(json.dumps(rows))
+        return 0 if all(r["success"] for r in rows) else 1
+
+    def peaks(n: str) -> tuple[float, list[float]]:
+        mine = [r for r in rows if r["robot"] == n]
+        return (next(r["radial_peak"] for r in mine if r["seed"] is None),
+                [r["radial_peak"] for r in mine if r["seed"] is not None])
+
+    ref_default, ref_seeds = peaks("mrr")
+    ref_median = statistics.median(ref_seeds) if ref_seeds else math.nan
+    print(f"The whole-grasp radial peak by robot (the default door; the doors of seeds {seeds}, friction identified):")
+    print("| robot | default door (N) | vs mrr | seeds: median (N) | min-max (N) | vs mrr | opened |")
+    print("|---|---:|---:|---:|---|---:|---:|")
+    for n in names:
+        default, mine = peaks(n)
+        med = statistics.median(mine) if mine else math.nan
+        opened = sum(r["success"] for r in rows if r["robot"] == n)
+        spread = f"{min(mine):.2f}-{max(mine):.2f}" if mine else "-"
+        print(f"| `{ROBOTS[n]}` | {default:.2f} | {100 * (default / ref_default - 1):+.1f} % | {med:.2f} | {spread} | "
+              f"{100 * (med / ref_median - 1):+.1f} % | {opened}/{len(doors)} |")
+    return 0 if all(r["success"] for r in rows) else 1
+
+
 def robustness(n: int, first_seed: int, jobs: int | None, side: str | None, as_json: bool,
                sweep_args: list[str]) -> int:
     """`mrr-hil sweep` over the robustness space (its defaults); further sweep options pass through."""
@@ -108,7 +177,17 @@ def main() -> None:
     r.add_argument("--json", action="store_true")
     r.add_argument("--jobs", type=int, help="runs in parallel (processes; default: the machine's cores)")
     r.add_argument("--side", choices=["left", "right"], help="every door this side (default: the scenario's)")
+    pr = sub.add_parser("protocols", help="each shipped robot's opening against the mrr arm's, over several doors")
+    pr.add_argument("--robots", nargs="+", choices=sorted(ROBOTS), default=list(ROBOTS))
+    pr.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4, 5],
+                    help="the robustness space's doors besides the default one (none: the default door only)")
+    pr.add_argument("--json", action="store_true")
+    pr.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     a, rest = ap.parse_known_args()
+    if a.what == "protocols":
+        if rest:
+            ap.error(f"unrecognized arguments: {' '.join(rest)}")
+        sys.exit(protocols(a.robots, a.seeds, a.jobs, a.json))
     if a.what == "forces":
         if rest:
             ap.error(f"unrecognized arguments: {' '.join(rest)}")
