@@ -151,7 +151,14 @@ def test_a_stall_of_the_robots_process_is_sat_out_not_run_through_faster(virtual
         for b in buses:
             b.shutdown()
     s = emu.stats
-    assert s.pauses >= 1 and 0.045 < s.paused_s < 0.075 and s.max_lag_s > 0.05
+    assert s.pauses >= 1 and s.max_lag_s > 0.05
+    # Every stall sat out is on record, with what it cost beyond the catch-up. A shared machine adds
+    # stalls of its own (13 pauses, 76 ms sat out, in one CI run): the injected one is the longest.
+    kept = sum(behind - emu.max_catch_up_s for _, behind in s.stalls)
+    if s.pauses <= emu.stalls_kept:
+        assert len(s.stalls) == s.pauses and s.paused_s == pytest.approx(kept, abs=1e-9), s.stalls
+    else:                                   # only the last stalls_kept are kept
+        assert len(s.stalls) == emu.stalls_kept and s.paused_s >= kept - 1e-9, s.stalls
     # the stall as the host's staleness can be told it: its end and length on the machine's clock
     end, length = max(s.stalls, key=lambda st: st[1])
     assert 0.055 < length < 0.075 and abs((end - length) - stalled[0]) < 0.005, (s.stalls, stalled)
