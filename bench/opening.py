@@ -62,16 +62,22 @@ def _phase_peaks(r: dict) -> str:
     return " ".join(f"{ph} {r['phase_radial_peak'][ph]:.2f}" for ph in GRASP_PHASES if ph in r["phase_radial_peak"])
 
 
-def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
+def _in_pool(jobs: int, fn, calls: list[tuple], line) -> list[dict]:
+    """fn(*args) for each of calls, `jobs` processes at a time; each row printed (line(row)) to stderr
+    as it comes, in the calls' order."""
     rows = []
     with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_forces_run, e, s) for e in errors for s in ("passive", "all-active")]
-        for fut in futures:
-            r = fut.result()
-            rows.append(r)
-            print(f"  {r['hinge_error_mm']:5.1f} mm {r['strategy']:<10} whole-grasp radial peak "
-                  f"{r['radial_peak']:8.2f} N  rms {r['radial_rms']:7.2f} N  door {r['true_door_angle_deg']:5.1f} deg"
-                  f"  ({r['wall_s']:.0f} s)\n      by phase (N): {_phase_peaks(r)}", file=sys.stderr, flush=True)
+        for fut in [pool.submit(fn, *args) for args in calls]:
+            rows.append(fut.result())
+            print(line(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
+def forces(errors: list[float], as_json: bool, jobs: int = 1) -> None:
+    rows = _in_pool(jobs, _forces_run, [(e, s) for e in errors for s in ("passive", "all-active")], lambda r: (
+        f"  {r['hinge_error_mm']:5.1f} mm {r['strategy']:<10} whole-grasp radial peak "
+        f"{r['radial_peak']:8.2f} N  rms {r['radial_rms']:7.2f} N  door {r['true_door_angle_deg']:5.1f} deg"
+        f"  ({r['wall_s']:.0f} s)\n      by phase (N): {_phase_peaks(r)}"))
     if as_json:
         print(json.dumps(rows))
         return
@@ -119,15 +125,12 @@ def protocols(names: list[str], seeds: list[int], jobs: int, as_json: bool) -> i
     if "mrr" not in names:
         names = ["mrr", *names]
     doors: list[int | None] = [None, *seeds]
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = {(n, d): pool.submit(_protocol_run, n, d) for n in names for d in doors}
-        rows = []
-        for (n, d), fut in futures.items():
-            r = fut.result()
-            rows.append(r)
-            print(f"  {n:<7} {'default' if d is None else f'seed {d}':<8} {'ok    ' if r['success'] else 'FAILED'} "
-                  f"whole-grasp radial peak {r['radial_peak']:5.2f} N  door {r['true_door_angle_deg']:5.1f} deg  "
-                  f"by phase (N): {_phase_peaks(r)}", file=sys.stderr, flush=True)
+    def line(r: dict) -> str:
+        door = "default" if r["seed"] is None else f"seed {r['seed']}"
+        return (f"  {r['robot']:<7} {door:<8} {'ok    ' if r['success'] else 'FAILED'} whole-grasp radial peak "
+                f"{r['radial_peak']:5.2f} N  door {r['true_door_angle_deg']:5.1f} deg  by phase (N): {_phase_peaks(r)}")
+
+    rows = _in_pool(jobs, _protocol_run, [(n, d) for n in names for d in doors], line)
     if as_json:
         print(json.dumps(rows))
         return 0 if all(r["success"] for r in rows) else 1
@@ -146,9 +149,10 @@ def protocols(names: list[str], seeds: list[int], jobs: int, as_json: bool) -> i
         default, mine = peaks(n)
         med = statistics.median(mine) if mine else math.nan
         opened = sum(r["success"] for r in rows if r["robot"] == n)
-        spread = f"{min(mine):.2f}-{max(mine):.2f}" if mine else "-"
-        print(f"| `{ROBOTS[n]}` | {default:.2f} | {100 * (default / ref_default - 1):+.1f} % | {med:.2f} | {spread} | "
-              f"{100 * (med / ref_median - 1):+.1f} % | {opened}/{len(doors)} |")
+        spread, vs = ((f"{min(mine):.2f}-{max(mine):.2f}", f"{100 * (med / ref_median - 1):+.1f} %") if mine
+                      else ("-", "-"))
+        print(f"| `{ROBOTS[n]}` | {default:.2f} | {100 * (default / ref_default - 1):+.1f} % | "
+              f"{med if mine else '-':{'.2f' if mine else ''}} | {spread} | {vs} | {opened}/{len(doors)} |")
     return 0 if all(r["success"] for r in rows) else 1
 
 
