@@ -345,8 +345,9 @@ class TrackingController:
     (the |v_r| and the sign of v_r k_y e_y make it the forward law for the
     base turned by pi when v_r < 0; k_th0 keeps the heading during turns in
     place, when v_r = 0 and the usual law has no heading feedback). While the
-    reference is at rest, along-track and heading errors within rest_tolerance
-    (m, rad) are left alone. The output is saturated to the speed limits and
+    reference does not drive (v_r = 0), along-track errors within rest_tolerance
+    (m) are left alone, and heading errors within it (rad) while it is at rest
+    too (w_r = 0). The output is saturated to the speed limits and
     rate-limited to the acceleration limits.
     """
 
