@@ -282,7 +282,11 @@ def _child(conn) -> None:
             if kind == "stop":
                 stopped = True
                 break
-            conn.send(req.ask(kind))
+            answer = req.ask(kind)
+            try:
+                conn.send(answer)
+            except OSError:
+                break               # the host died while we answered it (its recorder asks at 50 Hz)
         if not stopped and params.get("report_path"):
             _write_report(params["report_path"], after_host_report(emu))
     finally:
@@ -310,6 +314,11 @@ class RobotProcess:
                        "base_divider": base_divider, "realtime_priority": realtime_priority, "cpus": cpus,
                        "report_path": None}
         self.report_path = report_path
+        self._proc = None
+        self._conn = None
+        self._lock = threading.Lock()
+        self.info: dict[str, Any] = {}
+        self.final: dict[str, Any] | None = None
 
     @property
     def report_path(self) -> Path | None:
@@ -319,12 +328,9 @@ class RobotProcess:
 
     @report_path.setter
     def report_path(self, path: str | Path | None) -> None:
+        if getattr(self, "_proc", None) is not None:
+            raise RobotProcessError("the report path is sent at start: set it before start()")
         self.params["report_path"] = None if path is None else str(path)
-        self._proc = None
-        self._conn = None
-        self._lock = threading.Lock()
-        self.info: dict[str, Any] = {}
-        self.final: dict[str, Any] | None = None
 
     @property
     def pid(self) -> int | None:

@@ -125,7 +125,7 @@ def test_kill_9_mid_motion_leaves_the_robot_braked_and_reported(tmp_path):
     report_file = data / ROBOT_AFTER_HOST_FILE
     deadline = time.monotonic() + 20
     while not report_file.exists():
-        assert time.monotonic() < deadline, "the orphaned robot wrote no report"
+        assert time.monotonic() < deadline, f"the orphaned robot wrote no report; stderr:\n{err.read_text()[-4000:]}"
         time.sleep(0.05)
     report = json.loads(report_file.read_text())
     print(json.dumps({k: report[k] for k in ("safe", "safe_after_ms", "watchdog_s", "sim_time_watched_s")}))

@@ -1,6 +1,7 @@
 """The emulated robot in real time as a process of its own (sim.robot_process, System sim=realtime)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -10,9 +11,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from firmware_interface.bus import BusConfig
 from mrr_hil.service.system import SimMode, System, SystemSettings
+from sim.robot_process import RobotProcessError
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -75,3 +78,43 @@ def test_the_robot_dies_with_its_host(virtual_channel):
         assert _gone(robot)
     finally:
         host.kill()
+
+
+HOST_DIES_ASKING = textwrap.dedent("""
+    import os, signal, sys
+    from firmware_interface.bus import BusConfig
+    from mrr_hil.service.system import System, SystemSettings
+    s = System(SystemSettings(bus=BusConfig(channel=sys.argv[1]), robot_transport="unix"))
+    s.robot_process.report_path = sys.argv[2]
+    s.start()
+    print(s.robot_process.pid, flush=True)
+    s.robot_process._conn.send("truth")       # a request in flight (the recorder asks at 50 Hz) ...
+    os.kill(os.getpid(), signal.SIGKILL)      # ... and the host dies before reading its answer
+""")
+
+
+def test_the_orphaned_robot_reports_even_when_the_host_dies_asking(virtual_channel, tmp_path):
+    report = tmp_path / "robot-after-host.json"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    host = subprocess.Popen([sys.executable, "-c", HOST_DIES_ASKING, virtual_channel, str(report)],
+                            stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        robot = int(host.stdout.readline())
+        host.wait(10)
+        assert _gone(robot)
+    finally:
+        host.kill()
+    assert report.exists(), "the robot's answer to its dead host failed and it wrote no report"
+    assert json.loads(report.read_text())["pid"] == robot
+
+
+def test_the_report_path_cannot_change_under_a_running_robot(virtual_channel):
+    system = System(SystemSettings(sim=SimMode.REALTIME, bus=BusConfig(channel=virtual_channel),
+                                   robot_transport="unix"))
+    system.start()
+    try:
+        with pytest.raises(RobotProcessError, match="before start"):
+            system.robot_process.report_path = "/tmp/elsewhere.json"
+        assert system.robot_process.alive
+    finally:
+        system.stop()
