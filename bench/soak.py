@@ -70,8 +70,8 @@ def settled_usage(pid: int, tasks_dir: Path, timeout: float = 15.0) -> dict[str,
 
 
 def scan_asc(path: str | Path) -> int:
-    """The frames of an ASC log counted line by line, without python-can's parser (~20 us a line, against its
-    ~300): every line read, the header and the closing `End TriggerBlock` required (a task whose writer
+    """The frames of an ASC log counted line by line, without python-can's parser (~0.4 us a line, against its
+    ~5 us, 18 Dec 2026): every line read, the header and the closing `End TriggerBlock` required (a task whose writer
     was never stopped leaves none). ValueError where the file is not a whole log."""
     lines = Path(path).read_text().splitlines()
     begin = next((i for i, line in enumerate(lines[:8]) if line.startswith("Begin Triggerblock")), None)
@@ -88,7 +88,8 @@ def check_records(client, url: str, data_dir: Path, ids: list[str], parsed: int 
 
     `parsed`: how many of the tasks' CAN logs (the last ones) python-can's LogReader parses to their last
     frame (None: all); the others are scanned line by line (scan_asc): python-can's ASC reader takes
-    ~20 s for a short opening's 60,000 frames here, more than the opening."""
+    ~0.6 s for a short opening's 120,000 frames here (18 Dec 2026; ~20 s on an earlier python-can and a slow
+    machine), the scan ~0.04 s."""
     import can
     listed = client.get(f"{url}/tasks", params={"limit": 1000}, headers=AUTH).json()["tasks"]
     by_id = {t["id"]: t for t in listed}
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=5, help="openings before memory, files and threads must be flat")
     ap.add_argument("--max-rss-growth-mb", type=float, default=20.0, help="allowed resident-memory growth after warm-up")
     ap.add_argument("--parse-logs", type=int, default=None, metavar="N",
-                    help="parse only the last N tasks' CAN logs with python-can's reader (~20 s each for a short "
+                    help="parse only the last N tasks' CAN logs with python-can's reader (~0.6 s each for a short "
                          "opening), scan the others line by line (default: parse all)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)

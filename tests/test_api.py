@@ -140,9 +140,17 @@ SHORT_OPENING = {"target_angle_deg": 30.0, "planner": "shortest"}
 
 def test_open_door_end_to_end(server):
     c = server.client
+    # Between tasks the lockstep loop keeps to real time: no more cycles than periods of wall time.
+    loop = server.service.system.loop
+    assert loop.pacer.idle_paced
+    k0, w0 = loop.snapshot().cycle, time.monotonic()
+    time.sleep(0.3)
+    assert loop.snapshot().cycle - k0 <= (time.monotonic() - w0) / loop.period + 2
     t = server.start_task(SHORT_OPENING, **{"Idempotency-Key": "open-1"})
     tid = t["id"]
     assert t["status"] in ("queued", "running") and t["url"] == f"/tasks/{tid}"
+    server.wait(tid, moving)
+    assert not loop.pacer.idle_paced or done(c.get(f"/tasks/{tid}").json())     # flat out for the task
 
     # While it runs: one motion task at a time, naming the running one.
     r = c.post("/tasks/open-door", json={"side": "left"}, headers=AUTH)
@@ -166,6 +174,7 @@ def test_open_door_end_to_end(server):
     t = server.wait(tid, done, timeout=300)      # a hang's guard: a loaded CI machine runs lockstep slowly
     assert t["status"] == "succeeded", t["errors"]
     assert t["progress"] == 1.0
+    assert loop.pacer.idle_paced                 # and back to real time after it
     assert t["door_angle_deg"] == pytest.approx(30.0, abs=2.0)
     assert {"radius_m", "knob_height_m"} <= set(t["estimate"])
     names = [p["phase"] for p in t["phases"]]

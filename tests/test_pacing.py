@@ -297,3 +297,41 @@ def test_the_mcap_builder_does_not_run_real_time(tmp_path):
     _in_fifo_thread(child)
     assert seen == {"builder": os.SCHED_OTHER}
     assert (tmp_path / "recording.mcap").exists()
+
+
+def test_a_free_running_pacer_paced_while_idle_keeps_to_one_period_a_cycle(monkeypatch):
+    now = [100.0]
+    slept = []
+
+    async def fake_sleep(s):
+        slept.append(s)
+        now[0] += s
+
+    monkeypatch.setattr(asyncio, "sleep", fake_sleep)
+    p = FreeRunningPacer(0.002, clock=lambda: now[0])
+    p.start()
+
+    async def cycles(n, cost):
+        for _ in range(n):
+            await p.wait()
+            now[0] += cost                          # the cycle's own work
+            p.end_cycle()
+
+    asyncio.run(cycles(5, 0.0005))
+    assert slept == [0] * 5 and now[0] == pytest.approx(100.0025)     # flat out: no wall-clock waits
+    p.pace_idle(True)
+    assert p.idle_paced
+    t0 = now[0]
+    asyncio.run(cycles(100, 0.0005))
+    # one period a cycle: the 100th cycle's work starts 99 periods after the first's
+    assert now[0] - t0 == pytest.approx(99 * 0.002 + 0.0005)
+    assert p.time == pytest.approx(105 * 0.002)     # the logical clock is the cycles', as ever
+    # a cycle slower than a period is not followed by a burst of catch-up cycles
+    asyncio.run(cycles(1, 0.010))
+    slept.clear()
+    asyncio.run(cycles(3, 0.0005))
+    assert min(slept) >= 0.0 and sum(slept) == pytest.approx(2 * 0.0015)
+    p.pace_idle(False)
+    slept.clear()
+    asyncio.run(cycles(3, 0.0005))
+    assert slept == [0] * 3

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.timeout(600)
 def test_three_short_openings_in_one_service_leave_nothing_behind():
     # the `shortest` planner: no turns in place before the pull (half the simulated time of the
     # default `arc`); what is watched here is the service's files, threads and memory, not the path
-    # python-can parses the last task's CAN log whole (~20 s here), the others' lines are scanned and counted
+    # python-can parses the last task's CAN log whole, the others' lines are scanned and counted
     # 20 deg: the estimation's arc ends near 15 (a 15 deg target could be passed before the plan)
     r = soak.soak(3, {"target_angle_deg": 20.0, "planner": "shortest"}, warmup=1, verbose=False, parsed=1)
     # Each sample waits for the ended task's files (its MCAP file is built after it ends); two samples

@@ -438,6 +438,15 @@ class ControlLoop:
     def clear_safe_stop(self) -> concurrent.futures.Future:
         return self.submit(ClearSafeStop())
 
+    def pace_idle(self, on: bool) -> bool:
+        """A free-running (lockstep) loop: at real time while nobody waits on it (on), flat out (off).
+        False for a loop the wall clock paces anyway (nothing to change)."""
+        pace = getattr(self.pacer, "pace_idle", None)
+        if pace is None:
+            return False
+        pace(on)
+        return True
+
     def snapshot(self) -> LoopSnapshot:
         return self._snapshot
 

@@ -312,17 +312,47 @@ class PlainAsyncioPacer(RealtimePacer):
 
 
 class FreeRunningPacer(Pacer):
-    """No wall clock: each cycle starts when the previous has finished."""
+    """No wall clock: each cycle starts when the previous has finished.
 
-    def __init__(self, period: float):
+    `pace_idle(True)` paces it at one period of wall time a cycle (plain asyncio sleeps, nothing
+    measured) until `pace_idle(False)`: a lockstep service between tasks, where running flat out
+    would only take a core from the rest of the process (a task's recordings being built) for
+    simulated time nobody waits for.  The cycles, and so what the loop does in them, are the same."""
+
+    def __init__(self, period: float, clock: Callable[[], float] = time.perf_counter):
         self.period = float(period)
         self.k = 0
+        self.clock = clock
+        self._paced_from: tuple[int, float] | None = None     # (cycle, wall time) of the idle pacing's start
+
+    @property
+    def idle_paced(self) -> bool:
+        return self._paced_from is not None
+
+    def pace_idle(self, on: bool) -> None:
+        """Pace the loop at real time (on) or let it run flat out (off); either from the next cycle."""
+        if on and self._paced_from is None:
+            self._paced_from = (self.k, self.clock())
+        elif not on:
+            self._paced_from = None
 
     def start(self, k0: int = 0) -> None:
         self.k = int(k0)
+        if self._paced_from is not None:
+            self._paced_from = (self.k, self.clock())
 
     async def wait(self) -> float:
-        await asyncio.sleep(0)
+        paced = self._paced_from
+        if paced is None:
+            await asyncio.sleep(0)
+            return 0.0
+        k0, t0 = paced
+        due = t0 + (self.k - k0) * self.period
+        now = self.clock()
+        if due < now - self.period:        # fallen behind (a slow cycle): no burst to catch up
+            self._paced_from = (self.k, now)
+            due = now
+        await asyncio.sleep(max(0.0, due - now))
         return 0.0
 
     def end_cycle(self) -> None:

@@ -138,6 +138,8 @@ class Service:
         self.metrics_registry.register(ServiceCollector(self))
         self.last_task: dict[str, Any] | None = None    # the last motion task's loop timing (and sim truth)
         self.live = None                                # the live Foxglove server (--foxglove-port), if on
+        self._idle_paced = False                        # a lockstep loop, at real time between tasks
+        self._flat_out_tasks = 0
 
     # Life cycle ---------------------------------------------------------------------
     def build(self) -> "Service":
@@ -157,6 +159,7 @@ class Service:
         import mrr_hil.door.sequence  # noqa: F401
         self.build()
         self.system.start()
+        self._idle_paced = self.system.loop.pace_idle(True)
         await self._restore_friction()
         self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
         self.http_realtime = self._http_sched is not None
@@ -279,8 +282,24 @@ class Service:
                            "clears it once the cause is gone", error="safe-stopped")
         if self._manual_ops:
             raise TaskBusy("a joint mode change is in progress; retry when it is done")
-        task, created = self.tasks.submit(record, request, runner, idempotency_key)
+        task, created = self.tasks.submit(record, request, self._flat_out(runner), idempotency_key)
         return self.tasks.view(task), created
+
+    def _flat_out(self, runner):
+        """A lockstep loop runs flat out while a motion task waits on it, at real time otherwise
+        (ControlLoop.pace_idle): between tasks the simulated robot only holds still, and a free-running
+        loop took half the CPU from the ended task's MCAP build (8 s for a short opening, 1.5 s paced)."""
+        async def run(task, report):
+            loop = self._sys().loop
+            self._flat_out_tasks += 1
+            loop.pace_idle(False)
+            try:
+                return await runner(task, report)
+            finally:
+                self._flat_out_tasks -= 1
+                if self._flat_out_tasks == 0 and self._idle_paced:
+                    loop.pace_idle(True)
+        return run
 
     async def _open_door(self, task: OpenDoorRecord, report: Callable[[ProgressReport], None]) -> Outcome:
         sys_ = self._sys()
