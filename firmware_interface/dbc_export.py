@@ -42,6 +42,15 @@ def _scaled(name: str, start: int, bits: int, lo: float, hi: float, unit: str, *
                   minimum=lo, maximum=hi, unit=unit, **kw)
 
 
+def _truncated(name: str, start: int, bits: int, lo: float, hi: float, unit: str, **kw) -> Signal:
+    """A reply field the firmware truncated (float_to_uint): each integer read at its bin's centre, as
+    the host reads it (mit_protocol.from_uint_truncated), not at the lower edge, half a step low. The
+    top integer, the host's `hi`, reads half a step above it here: a DBC has one linear scale."""
+    scale = (hi - lo) / ((1 << bits) - 1)
+    return Signal(name, start, bits, "big_endian", False, conversion=BaseConversion.factory(scale, lo + scale / 2),
+                  minimum=lo, maximum=hi, unit=unit, **kw)
+
+
 def mit_database(nodes: Sequence[MitNode]) -> Database:
     """A command message per module (its CAN id) and one reply message per master id, multiplexed by
     the motor id in its first byte.  Big-endian fields, as the firmware packs them."""
@@ -61,9 +70,9 @@ def mit_database(nodes: Sequence[MitNode]) -> Database:
             if n.master_id != master:
                 continue
             r, mux = n.ranges, dict(multiplexer_ids=[n.can_id], multiplexer_signal="Motor_ID")
-            sigs += [_scaled(f"{n.name}_Position", 15, 16, r.p_min, r.p_max, "rad", **mux),
-                     _scaled(f"{n.name}_Velocity", 31, 12, r.v_min, r.v_max, "rad/s", **mux),
-                     _scaled(f"{n.name}_Torque", 35, 12, r.t_min, r.t_max, "N.m", **mux)]
+            sigs += [_truncated(f"{n.name}_Position", 15, 16, r.p_min, r.p_max, "rad", **mux),
+                     _truncated(f"{n.name}_Velocity", 31, 12, r.v_min, r.v_max, "rad/s", **mux),
+                     _truncated(f"{n.name}_Torque", 35, 12, r.t_min, r.t_max, "N.m", **mux)]
         messages.append(Message(master, f"MIT_Reply_0x{master:03X}", 6, sigs,
                                 comment="every MIT module's answer to each frame it receives"))
     return Database(messages)

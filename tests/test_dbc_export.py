@@ -50,3 +50,25 @@ def test_a_runs_frames_decode_with_the_dbc(robot, dbc, virtual_channel):
         assert h.loop.snapshot().modes == (HostMode.POST_ACTIVE,) * 5
     finally:
         h.close()
+
+
+def test_mit_replies_decode_with_the_dbc_as_the_host_reads_them():
+    # The firmware truncates each reply field; the host reads an integer at its bin's centre
+    # (from_uint_truncated), and so must a candump log decoded with the DBC (not half a step low).
+    import random
+
+    from firmware_interface.mit_protocol import from_uint_truncated, pack_reply
+    robot = load_robot(shipped_robot("robot-mit.toml"))
+    db = cantools.database.load_string(_shipped("mit_mode.dbc"), "dbc")
+    rng = random.Random(7)
+    for j, can_id in zip(robot.joints, robot.protocol_node_ids):
+        m, r = j.module, j.module.ranges()
+        for _ in range(200):
+            p, v, t = rng.randrange(0, 0xFFFF), rng.randrange(0, 0xFFF), rng.randrange(0, 0xFFF)   # not the top
+            d = db.decode_message(m.master_id, pack_reply(can_id, p, v, t))
+            assert d[f"{j.name}_Position"] == pytest.approx(from_uint_truncated(p, r.p_min, r.p_max, 16), abs=1e-9)
+            assert d[f"{j.name}_Velocity"] == pytest.approx(from_uint_truncated(v, r.v_min, r.v_max, 12), abs=1e-9)
+            assert d[f"{j.name}_Torque"] == pytest.approx(from_uint_truncated(t, r.t_min, r.t_max, 12), abs=1e-9)
+        mid_v = (1 << 11) - 1        # the integer a velocity of 0 truncates to: at rest it reads within 1 mrad/s
+        d = db.decode_message(m.master_id, pack_reply(can_id, 0x8000, mid_v, 0x800))
+        assert abs(d[f"{j.name}_Velocity"]) < 1e-6
