@@ -288,7 +288,7 @@ class Service:
     def _flat_out(self, runner):
         """A lockstep loop runs flat out while a motion task waits on it, at real time otherwise
         (ControlLoop.pace_idle): between tasks the simulated robot only holds still, and a free-running
-        loop took half the CPU from the ended task's MCAP build (8 s for a short opening, 1.5 s paced)."""
+        loop took half the GIL from the ended task's MCAP build (8.7 s for a short opening, 2.0 s paced)."""
         async def run(task, report):
             loop = self._sys().loop
             self._flat_out_tasks += 1
