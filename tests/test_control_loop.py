@@ -579,3 +579,35 @@ def test_an_encoder_jump_is_judged_over_the_periods_since_the_last_reading():
     loop._ingest(reading(2, 5.0 * limit + 3.0 * limit), 11)   # three periods' worth in one: a glitch
     assert loop.feedback_jumps == 1
     assert loop.safe_stop_reason.startswith("J1 encoder implausible") and "over 1 period)" in loop.safe_stop_reason
+
+
+def test_stale_feedback_from_every_joint_at_once_says_the_bus_or_robot_went_silent():
+    fake = FakeArm()
+    loop = make_loop(fake, stale_feedback_cycles=5)
+
+    async def scenario():
+        await enable(loop)
+        await cycles(loop, 20)
+        fake.frozen.add(2)
+        await cycles(loop, 1)
+        fake.frozen.update({0, 1, 3, 4})            # one cycle later, everyone else too
+        await cycles(loop, 6)
+        snap = loop.snapshot()
+        assert snap.safe_stopped
+        reason = snap.safe_stop_reason
+        assert reason.startswith("J3 feedback stale: no new feedback frame for 6 cycles (limit 5)"), reason
+        assert "every other joint silent too (5 cycles): the whole bus or the robot stopped" in reason, reason
+
+    asyncio.run(scenario())
+    # and one module alone is named alone (test_stale_feedback_trips_safe_stop's case)
+    fake2 = FakeArm()
+    loop2 = make_loop(fake2, stale_feedback_cycles=5)
+
+    async def one():
+        await enable(loop2)
+        await cycles(loop2, 20)
+        fake2.frozen.add(2)
+        await cycles(loop2, 7)
+        assert "whole bus" not in loop2.snapshot().safe_stop_reason
+
+    asyncio.run(one())

@@ -882,7 +882,8 @@ class ControlLoop:
                 limit = self._fb_limit if self._have_fb[i] else lc.startup_grace_cycles
                 if self._age[i] > limit:
                     what = "no new feedback frame" if self._have_fb[i] else "no feedback ever received"
-                    return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})"
+                    return f"J{i + 1} feedback stale: {what} for {self._age[i]} cycles (limit {limit})" + \
+                        self._all_silent(i)
         if lc.require_base:
             limit = lc.stale_base_cycles if self._have_base else lc.startup_grace_cycles
             if self._base_age > limit:
@@ -894,6 +895,16 @@ class ControlLoop:
                 return (f"J{i + 1} heartbeat lost: none for {self._hb_age[i]} cycles (limit {self._hb_limit}); "
                         f"its mode and faults are unknown")
         return None
+
+    def _all_silent(self, tripped: int) -> str:
+        """What to add to a joint's staleness when every other joint has been as silent (within a cycle):
+        then it is the bus or the robot as a whole, not that module, and the operator should look there."""
+        others = [i for i in range(self.n) if i != tripped]
+        if not others or any(self._age[i] < self._fb_limit for i in others):
+            return ""
+        ages = [self._age[i] for i in others]
+        span = f"{min(ages)}" if min(ages) == max(ages) else f"{min(ages)}-{max(ages)}"
+        return f"; every other joint silent too ({span} cycles): the whole bus or the robot stopped, not one module"
 
     def _check_staleness(self) -> None:
         if self.safe_stop_reason is None:
