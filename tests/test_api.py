@@ -455,3 +455,13 @@ def test_token_generated_once_with_mode_0600(tmp_path):
     f = tmp_path / "tok"
     f.write_text("from-file\n")
     assert resolve_token(ServiceSettings(data_dir=tmp_path, api_token_file=f)).value == "from-file"
+
+
+def test_sim_reset_gives_a_fresh_robot_and_keeps_the_idle_pacing(server):
+    old = server.service.system
+    r = server.client.post("/sim/reset", headers=AUTH)
+    assert r.status_code == 200 and r.json()["reset"] is True, r.text
+    new = server.service.system
+    assert new is not old and not old.loop.snapshot().running
+    assert new.loop.pacer.idle_paced                  # a fresh loop, at real time until a task comes
+    assert server.client.get("/health").json()["loop"]["running"]

@@ -118,3 +118,28 @@ def test_the_report_path_cannot_change_under_a_running_robot(virtual_channel):
         assert system.robot_process.alive
     finally:
         system.stop()
+
+
+def test_a_reset_service_keeps_the_robots_after_host_report_path(tmp_path):
+    # POST /sim/reset builds a fresh System: its robot process must still know where to write its report
+    # if the host dies (the report path was only set at the service's first start).
+    import asyncio
+
+    from mrr_hil.service.service import ROBOT_AFTER_HOST_FILE, Service
+    from mrr_hil.service.settings import ServiceSettings
+    svc = Service(ServiceSettings(sim="realtime", data_dir=tmp_path, channel=f"reset-{os.getpid()}",
+                                  api_token="t", realtime_priority=None, http_realtime_priority=None))
+
+    async def main():
+        await svc.start()
+        try:
+            want = tmp_path / ROBOT_AFTER_HOST_FILE
+            assert svc.system.robot_process.report_path == want
+            first = svc.system.robot_process.pid
+            await svc.reset_sim()
+            assert svc.system.robot_process.pid != first and svc.system.robot_process.alive
+            assert svc.system.robot_process.report_path == want
+        finally:
+            await svc.stop()
+
+    asyncio.run(main())

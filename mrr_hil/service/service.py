@@ -150,6 +150,11 @@ class Service:
             self.system.robot_process.report_path = self.data_dir / ROBOT_AFTER_HOST_FILE
         return self
 
+    def _started(self) -> None:
+        """What a freshly started System needs from the service: a lockstep loop at real time while no
+        task runs (Service._flat_out)."""
+        self._idle_paced = self.system.loop.pace_idle(True)
+
     async def start(self) -> "Service":
         self.interrupted_at_start = self.tasks.recover()
         self.robot_after_last_host = read_robot_report(self.data_dir / ROBOT_AFTER_HOST_FILE)
@@ -159,7 +164,7 @@ class Service:
         import mrr_hil.door.sequence  # noqa: F401
         self.build()
         self.system.start()
-        self._idle_paced = self.system.loop.pace_idle(True)
+        self._started()
         await self._restore_friction()
         self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
         self.http_realtime = self._http_sched is not None
@@ -213,7 +218,9 @@ class Service:
         try:
             await asyncio.to_thread(sys_.stop)
             self.system = System(self.settings.system_settings())
+            self.build()        # as at start: the real-time robot's after-host report path too
             await asyncio.to_thread(self.system.start)
+            self._started()
             await self._restore_friction()
         finally:
             self.started_at = time.time()
