@@ -581,7 +581,8 @@ def test_an_encoder_jump_is_judged_over_the_periods_since_the_last_reading():
     assert loop.safe_stop_reason.startswith("J1 encoder implausible") and "over 1 period)" in loop.safe_stop_reason
 
 
-def test_stale_feedback_from_every_joint_at_once_says_the_bus_or_robot_went_silent():
+@pytest.mark.parametrize("others_too", [True, False])
+def test_stale_feedback_from_every_joint_at_once_says_the_bus_or_robot_went_silent(others_too):
     fake = FakeArm()
     loop = make_loop(fake, stale_feedback_cycles=5)
 
@@ -590,24 +591,14 @@ def test_stale_feedback_from_every_joint_at_once_says_the_bus_or_robot_went_sile
         await cycles(loop, 20)
         fake.frozen.add(2)
         await cycles(loop, 1)
-        fake.frozen.update({0, 1, 3, 4})            # one cycle later, everyone else too
+        if others_too:
+            fake.frozen.update({0, 1, 3, 4})        # one cycle later, everyone else too
         await cycles(loop, 6)
-        snap = loop.snapshot()
-        assert snap.safe_stopped
-        reason = snap.safe_stop_reason
-        assert reason.startswith("J3 feedback stale: no new feedback frame for 6 cycles (limit 5)"), reason
-        assert "every other joint silent too (5 cycles): the whole bus or the robot stopped" in reason, reason
 
     asyncio.run(scenario())
-    # and one module alone is named alone (test_stale_feedback_trips_safe_stop's case)
-    fake2 = FakeArm()
-    loop2 = make_loop(fake2, stale_feedback_cycles=5)
-
-    async def one():
-        await enable(loop2)
-        await cycles(loop2, 20)
-        fake2.frozen.add(2)
-        await cycles(loop2, 7)
-        assert "whole bus" not in loop2.snapshot().safe_stop_reason
-
-    asyncio.run(one())
+    snap = loop.snapshot()
+    assert snap.safe_stopped
+    reason = snap.safe_stop_reason
+    assert reason.startswith("J3 feedback stale: no new feedback frame for 6 cycles (limit 5)"), reason
+    bus = "; every other joint silent too (5 cycles): the whole bus or the robot stopped, not one module"
+    assert reason.endswith(bus) if others_too else "whole bus" not in reason, reason
