@@ -302,12 +302,15 @@ def make_hardware(kind: str, robot: RobotDescription, rate_hz: float):
 # The loop configurations the bench can compare side by side (--variants); "built" is the
 # loop as built (LoopThread's defaults, SCHED_FIFO --rt-priority), the others switch one
 # mechanism off or on.  Figures: docs/control.md, "Timing".
-ORIGINAL = {"gc_mode": "default", "switch_interval": None, "cpu": None, "realtime_priority": None}
+ORIGINAL = {"gc_mode": "default", "switch_interval": None, "cpu": None, "realtime_priority": None,
+            "cpu_latency_us": None}
+BUILT_CPU_LATENCY_US = 0        # the service's default (ServiceSettings.cpu_latency_us)
 VARIANTS: dict[str, dict] = {
-    "built": {},                                              # LoopThread defaults + --rt-priority
+    "built": {},                                              # LoopThread defaults + --rt-priority + the PM QoS request
     "orig": dict(ORIGINAL),                                   # before this work: none of the below
     "fifo-only": {**ORIGINAL, "realtime_priority": 50},       # only SCHED_FIFO
     "built-no-fifo": {"realtime_priority": None},
+    "built-no-latency": {"cpu_latency_us": None},             # the CPUs' own idle policy (halt in a VM)
     "built-no-gc": {"gc_mode": "default"},                    # the automatic collector
     "built-freeze": {"gc_mode": "freeze"},                    # automatic collector, start-up frozen
     "built-no-switch": {"switch_interval": None},             # CPython's 5 ms GIL switch interval
@@ -364,6 +367,7 @@ def run_once(robot, rate_hz: float, seconds: float, hardware: str, plain: bool, 
     spin_us = v.pop("spin_us", spin_us)
     if rt_priority is not None:
         v.setdefault("realtime_priority", rt_priority)
+    v.setdefault("cpu_latency_us", BUILT_CPU_LATENCY_US)
     cfg = ControlConfig(loop=LoopConfig(rate_hz=rate_hz, pacing="realtime", spin_us=spin_us,
                                         realtime_priority=v.get("realtime_priority"),
                                         stats_window=int(seconds * rate_hz) + 4096,
@@ -434,6 +438,7 @@ def run_once(robot, rate_hz: float, seconds: float, hardware: str, plain: bool, 
             "safe_stop": safe_stop,
             "max_feedback_age": getattr(hw, "max_feedback_age", None), "realtime": thread.realtime_set,
             "timer_slack": thread.timer_slack_set, "affinity": thread.affinity_set,
+            "cpu_latency": None if thread.cpu_latency is None else thread.cpu_latency.status(),
             "idle_gc": None if thread.collector is None else thread.collector.collections}
 
 
@@ -465,7 +470,7 @@ def merge(runs: list[dict]) -> dict:
         "errors": sum(r["errors"] for r in runs),
         "safe_stops": [r["safe_stop"] for r in runs if r["safe_stop"]],
         "sched_fifo": runs[0]["realtime"], "timer_slack_set": runs[0]["timer_slack"],
-        "affinity_set": runs[0]["affinity"],
+        "affinity_set": runs[0]["affinity"], "cpu_latency": runs[0].get("cpu_latency"),
     }
 
 

@@ -189,9 +189,10 @@ def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = 
             out["bus"] = h.get("bus")
             rp = h.get("robot_process") or {}
             out["robot_pid"], out["robot_realtime_set"] = rp.get("pid"), rp.get("realtime_set")
+            out["cpu_latency"] = (h.get("loop") or {}).get("cpu_latency")     # the PM QoS request (docs/sim.md)
             if verbose:
-                print(f"[{mode}] service up on {svc.url}, bus {out['bus']}, robot process {out['robot_pid']}",
-                      file=sys.stderr, flush=True)
+                print(f"[{mode}] service up on {svc.url}, bus {out['bus']}, robot process {out['robot_pid']}, "
+                      f"CPU wake-up latency {_latency_text(out['cpu_latency'])}", file=sys.stderr, flush=True)
             for i in range(n):
                 if i > 0:
                     r = c.post(f"{svc.url}/sim/reset", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=120.0)
@@ -212,6 +213,14 @@ def run_mode(mode: str, n: int, extra: list[str] | None = None, verbose: bool = 
         tmp.cleanup()
     out["succeeded"] = sum(o.get("outcome") == "succeeded" for o in out["openings"])
     return out
+
+
+def _latency_text(req: dict | None) -> str:
+    if req is None:
+        return "not asked for (the machine's idle policy)"
+    if req.get("held"):
+        return f"<= {req.get('requested_us')} us (held)"
+    return f"<= {req.get('requested_us')} us NOT held: {req.get('error')}"
 
 
 def _line(o: dict) -> str:
@@ -245,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(results, indent=1))
     else:
         for r in results:
-            print(f"== {r['mode']} ({' '.join(r['args'])}), body {json.dumps(r['body'])}, bus {r.get('bus')}: "
+            print(f"== {r['mode']} ({' '.join(r['args'])}), body {json.dumps(r['body'])}, bus {r.get('bus')}, "
+                  f"CPU wake-up latency {_latency_text(r.get('cpu_latency'))}: "
                   f"{r['succeeded']}/{len(r['openings'])} "
                   f"succeeded" + (f"; error: {r['error']}" if r.get("error") else ""))
             for i, o in enumerate(r["openings"]):

@@ -2,12 +2,14 @@
 import asyncio
 import gc
 import os
+import struct
 import sys
 
 import numpy as np
 import pytest
 
-from mrr_hil.control.pacing import (CycleStats, FreeRunningPacer, IdleCollector, LoopThread, RealtimePacer, make_pacer,
+from mrr_hil.control.pacing import (CpuWakeupLatency, CycleStats, FreeRunningPacer, IdleCollector, LoopThread,
+                                    RealtimePacer, make_pacer,
                             precise_event_loop, set_thread_affinity, summarize, thread_idle_hook)
 
 
@@ -335,3 +337,62 @@ def test_a_free_running_pacer_paced_while_idle_keeps_to_one_period_a_cycle(monke
     slept.clear()
     asyncio.run(cycles(3, 0.0005))
     assert slept == [0] * 3
+
+
+def test_a_cpu_wakeup_latency_request_writes_its_bound_and_holds_the_file_open(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    req = CpuWakeupLatency(0, path=str(dev))
+    assert not req.held and req.acquire() and req.held and req.acquire()      # a second acquire: the same one
+    assert struct.unpack("=i", dev.read_bytes()) == (0,)          # the kernel's binary form: one native int32
+    fd = req._fd
+    os.fstat(fd)                                                  # open: the kernel keeps the request
+    req.release()
+    assert not req.held
+    with pytest.raises(OSError):
+        os.fstat(fd)                                              # closed: the request is over
+    assert req.status() == {"requested_us": 0, "held": False, "error": None}
+    with pytest.raises(ValueError, match="max_us"):
+        CpuWakeupLatency(-1)
+
+
+def test_a_cpu_wakeup_latency_request_that_cannot_be_made_says_why(tmp_path):
+    req = CpuWakeupLatency(0, path=str(tmp_path / "missing"))
+    assert req.acquire() is False and not req.held
+    assert "missing" in req.error and req.status()["held"] is False
+    req.release()                                                 # nothing to release: no error
+
+
+def test_the_loop_thread_holds_the_request_while_it_runs(tmp_path, monkeypatch):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(CpuWakeupLatency, "PATH", str(dev))
+    th = LoopThread("t", cpu_latency_us=5, gc_mode="default", switch_interval=None)
+    seen = {}
+
+    async def main():
+        seen["held"] = th.cpu_latency.held
+        while True:
+            await asyncio.sleep(0.001)
+
+    th.run(main)
+    asyncio.run_coroutine_threadsafe(asyncio.sleep(0), th.loop).result(2.0)
+    th.stop()
+    assert seen["held"] and struct.unpack("=i", dev.read_bytes()) == (5,)
+    assert not th.cpu_latency.held                                # released with the loop
+    assert LoopThread("t").cpu_latency is None                    # not asked for: the machine's policy
+
+
+def test_the_kernel_applies_the_request_while_it_is_held():
+    path = CpuWakeupLatency.PATH
+    if not os.access(path, os.W_OK):
+        pytest.skip(f"{path} is not writable here (not root, or no PM QoS)")
+
+    def current() -> int:
+        with open(path, "rb") as f:
+            return struct.unpack("=i", f.read(4))[0]
+
+    before = current()              # the machine's bound, or another holder's
+    with CpuWakeupLatency(0) as req:
+        assert req.held and current() == 0
+    assert current() == before      # ours ended with the file

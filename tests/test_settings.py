@@ -103,9 +103,10 @@ def test_the_runtime_settings_share_the_service_defaults():
     svc, sys_ = ServiceSettings(), SystemSettings()
     shared = (set(SystemSettings.model_fields) & set(FIELDS)) - {"bus"}
     assert {"sim", "scenario", "robot", "rate_hz", "realtime_priority"} <= shared
-    for name in shared - {"realtime_priority"}:        # off in a bare System on purpose (system.py says why)
+    for name in shared - {"realtime_priority", "cpu_latency_us"}:   # off in a bare System on purpose (system.py)
         assert getattr(sys_, name) == getattr(svc, name), name
     assert sys_.realtime_priority is None and svc.realtime_priority == 50
+    assert sys_.cpu_latency_us is None and svc.cpu_latency_us == 0
     bus = BusConfig()
     assert (svc.bus, svc.channel, svc.fd, svc.bitrate) == (bus.interface, bus.channel, bus.fd, bus.bitrate)
     built = ServiceSettings(rate_hz=250, realtime_priority=60, sim="lockstep", channel="c").system_settings()
@@ -122,3 +123,13 @@ def test_bus_load_takes_the_same_defaults():
 def test_docs_api_md_names_every_setting():
     text = (Path(__file__).parents[1] / "docs" / "api.md").read_text()
     assert not [env_var(name) for name in FIELDS if f"`{env_var(name)}`" not in text]
+
+
+@pytest.mark.parametrize("name", ["realtime_priority", "http_realtime_priority", "cpu_latency_us"])
+def test_none_turns_an_optional_real_time_setting_off_from_the_command_line_and_the_environment(name, monkeypatch):
+    assert getattr(ServiceSettings(), name) is not None           # on by default
+    assert getattr(ServiceSettings.from_args(_serve_args(cli_flag(name), "none")), name) is None
+    monkeypatch.setenv(env_var(name), "None")
+    assert getattr(ServiceSettings(), name) is None
+    with pytest.raises(ValueError, match=name):
+        ServiceSettings.from_args(_serve_args(cli_flag(name), "fast"))

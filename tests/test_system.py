@@ -53,3 +53,16 @@ def test_realtime_priority_only_where_the_loop_keeps_the_wall_clock(virtual_chan
     assert prio(SimMode.REALTIME) == 50
     assert prio(SimMode.NONE) == 50
     assert prio(SimMode.LOCKSTEP) is None       # free-running: it would take a core at SCHED_FIFO
+
+
+def test_the_cpu_wakeup_latency_request_only_where_the_loop_keeps_the_wall_clock(virtual_channel):
+    def latency(sim: SimMode):
+        system = System(SystemSettings(sim=sim, bus=BusConfig(channel=virtual_channel), cpu_latency_us=0))
+        try:
+            return system.loop.cfg.loop.cpu_latency_us
+        finally:
+            system.stop()
+
+    assert latency(SimMode.REALTIME) == 0
+    assert latency(SimMode.NONE) == 0
+    assert latency(SimMode.LOCKSTEP) is None    # no deadline to wake for: the machine's idle policy stays

@@ -108,6 +108,9 @@ class LoopConfig(_Cfg):
     spin_us: float = Field(250.0, ge=0, le=2000)      # busy-wait before each deadline
     timer_slack_ns: int | None = Field(1000, ge=1)    # prctl(PR_SET_TIMERSLACK) for the loop thread
     realtime_priority: int | None = Field(None, ge=1, le=99)  # SCHED_FIFO if permitted
+    # PM QoS while the loop runs (pacing.CpuWakeupLatency): the CPUs kept out of idle states slower to
+    # leave than this (us; 0: polling idle); None: the machine's own idle policy
+    cpu_latency_us: int | None = Field(None, ge=0, le=100000)
     stale_feedback_cycles: int = Field(5, ge=1)       # fault if no new feedback for more cycles
     # ... and for no less time than this. In cycles alone, 1 kHz was twice as strict in time as 500 Hz
     # (5 ms against 10): this 2-vCPU VM loses a vCPU to its host for milliseconds now and then (steal

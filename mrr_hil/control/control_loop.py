@@ -466,7 +466,7 @@ class ControlLoop:
         """Run the loop on a dedicated thread with its own precise event loop."""
         lc = self.cfg.loop
         self._thread = LoopThread("mrr-control", precise=True, timer_slack_ns=lc.timer_slack_ns,
-                                  realtime_priority=lc.realtime_priority)
+                                  realtime_priority=lc.realtime_priority, cpu_latency_us=lc.cpu_latency_us)
         self._thread.run(self.run)
         return self._thread
 

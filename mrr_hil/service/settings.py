@@ -91,8 +91,14 @@ class ServiceSettings(BaseSettings):
     rate_hz: float = Field(500.0, ge=10, le=4000, description="control rate, Hz")
     realtime_priority: int | None = Field(50, ge=11, le=98, description="SCHED_FIFO priority of the control loop's "
                                           "thread where permitted (root or CAP_SYS_NICE; silently normal "
-                                          "scheduling elsewhere; not in lockstep); the embedded robot's thread "
-                                          "gets 10 less.  Keeps the HTTP side from delaying the loop")
+                                          "scheduling elsewhere; not in lockstep; none: normal scheduling); the embedded "
+                                          "robot's thread gets 10 less.  Keeps the HTTP side from delaying the loop")
+    cpu_latency_us: int | None = Field(0, ge=0, le=100000, description="while the loop runs real time: the "
+                                       "longest CPU wake-up from idle allowed (us), held as a PM QoS request on "
+                                       "/dev/cpu_dma_latency where permitted (root) by the loop's thread (the request is "
+                                       "the whole machine's: the embedded robot's process wakes by it too); 0 keeps "
+                                       "idle CPUs polling instead of halting (in a VM a halted vCPU wakes late: "
+                                       "docs/sim.md). Off in lockstep; none: the machine's own idle policy")
     http_realtime_priority: int | None = Field(30, ge=1, le=97, description="SCHED_FIFO priority of the HTTP "
                                                "server's thread (the event loop that answers requests, POST /estop "
                                                "among them) where permitted, while the loop runs real time at its "
@@ -142,6 +148,13 @@ class ServiceSettings(BaseSettings):
     def _loopback(cls, v: str) -> str:
         from mrr_hil.recording.live_foxglove import check_loopback
         return check_loopback(v)
+
+    @field_validator("realtime_priority", "http_realtime_priority", "cpu_latency_us", mode="before")
+    @classmethod
+    def _none_turns_off(cls, v: Any) -> Any:
+        # The command line and the environment give strings: `none` turns these off (a TOML file can
+        # only leave a key out, which keeps the default)
+        return None if isinstance(v, str) and v.strip().lower() == "none" else v
 
     @field_validator("bus")
     @classmethod

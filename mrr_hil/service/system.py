@@ -122,6 +122,7 @@ class SystemSettings(BaseModel):
     # Off unless asked for, unlike the service's 50: a System built directly (tests, scripts) keeps normal
     # scheduling; SCHED_FIFO is the service's choice, not the runtime's.  Its bounds are the service's.
     realtime_priority: int | None = field_of(ServiceSettings, "realtime_priority", default=None)
+    cpu_latency_us: int | None = field_of(ServiceSettings, "cpu_latency_us", default=None)
     robot_transport: Literal["auto", "vcan", "unix"] = Field(
         "auto", description="sim=realtime with an in-process bus (virtual): the bus between the host and the "
                             "robot's process; auto: vcan0 where it is up, else the Unix-domain datagram bus")
@@ -174,6 +175,8 @@ class System:
         if s.realtime_priority is not None and not lockstep:
             # (a free-running lockstep loop at SCHED_FIFO would take a whole core from everything else)
             loop_update["realtime_priority"] = s.realtime_priority
+        if s.cpu_latency_us is not None and not lockstep:
+            loop_update["cpu_latency_us"] = s.cpu_latency_us
         # (sim=realtime: the robot is its own process, as separate as real modules: the real robot's
         # staleness limits hold for it too.)
         loop_cfg = base_cfg.loop.model_copy(update=loop_update)
