@@ -21,6 +21,7 @@ Environment: ``MRR_HIL_REQUIRE_VCAN=1`` (not running is an error),
 ``MRR_HIL_VCAN_KERNEL_ARGS`` (extra guest kernel command-line arguments).
 ``MRR_HIL_VCAN_NICE`` (the guest's niceness, default 0).
 ``MRR_HIL_VCAN_KERNEL_REFRESH=1`` (ask apt for the current kernel even when one is cached).
+``MRR_HIL_VCAN_CPU_LATENCY_US`` (the PM QoS bound held while the suite runs, default 0; ``none``: not held).
 """
 
 from __future__ import annotations
@@ -354,9 +355,38 @@ def run_guest(extra: list[str]) -> int:
     return rc
 
 
+@contextlib.contextmanager
+def cpu_wakeup_latency():
+    """The host's CPUs kept out of idle halt while the suite runs (mrr_hil.control.pacing.CpuWakeupLatency).
+
+    The suite's lockstep tests hand every SYNC between two processes (in the guest: two guest vCPUs,
+    each a QEMU thread here); each hand-off that finds a CPU idle waits for it to wake, and on this
+    VM a halted vCPU wakes when the VM's host gives it back. 18 Dec 2026, the guest's opening alone:
+    118 s without the request, 84 s with it (docs/sim.md). ``MRR_HIL_VCAN_CPU_LATENCY_US=none``: not."""
+    want = os.environ.get("MRR_HIL_VCAN_CPU_LATENCY_US", "0").strip().lower()
+    if want == "none":
+        yield
+        return
+    from mrr_hil.control.pacing import CpuWakeupLatency
+    req = CpuWakeupLatency(int(want))
+    if req.acquire():
+        log(f"CPU wake-up latency held at <= {req.max_us} us while the suite runs")
+    else:
+        log(f"CPU wake-up latency not held ({req.error}): the machine's idle policy")
+    try:
+        yield
+    finally:
+        req.release()
+
+
 def main(argv: list[str] | None = None) -> int:
     extra = list(sys.argv[1:] if argv is None else argv)
     os.chdir(REPO)
+    with cpu_wakeup_latency():
+        return _run(extra)
+
+
+def _run(extra: list[str]) -> int:
     if native_vcan() and os.environ.get("MRR_HIL_VCAN_FORCE_GUEST") != "1":
         return run_native(extra)
     try:
