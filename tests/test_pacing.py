@@ -383,7 +383,7 @@ def test_the_loop_thread_holds_the_request_while_it_runs(tmp_path, monkeypatch):
     assert LoopThread("t").cpu_latency is None                    # not asked for: the machine's policy
 
 
-def test_the_kernel_applies_the_request_while_it_is_held():
+def test_the_kernel_applies_the_request_while_it_is_held(cpu_wakeup_latency):
     path = CpuWakeupLatency.PATH
     if not os.access(path, os.W_OK):
         pytest.skip(f"{path} is not writable here (not root, or no PM QoS)")
@@ -392,7 +392,14 @@ def test_the_kernel_applies_the_request_while_it_is_held():
         with open(path, "rb") as f:
             return struct.unpack("=i", f.read(4))[0]
 
-    before = current()              # the machine's bound, or another holder's
-    with CpuWakeupLatency(0) as req:
-        assert req.held and current() == 0
-    assert current() == before      # ours ended with the file
+    session = cpu_wakeup_latency            # the session's own request (conftest.py): out of the way
+    if session is not None:
+        session.release()
+    try:
+        before = current()                  # the machine's bound, or another process' request
+        with CpuWakeupLatency(0) as req:
+            assert req.held and current() == 0
+        assert current() == before          # ours ended with the file
+    finally:
+        if session is not None:
+            session.acquire()

@@ -231,7 +231,10 @@ def boot_and_test(kernel: guest_image.Kernel, initrd: Path, results_root: Path, 
 
 def _boot(kernel: guest_image.Kernel, initrd: Path, results: Path, extra: list[str]) -> int:
     cmd = pytest_cmd(guest_python(), extra)
-    env = {"PYTHONPATH": guest_pythonpath(),
+    # The guest's tests leave its idle policy alone (tests/conftest.py would hold the request there too):
+    # measured, a polling guest under TCG spends its emulated cycles spinning (its opening 88-92 s
+    # against 84 s with the request held on this side only)
+    env = {"PYTHONPATH": guest_pythonpath(), "MRR_HIL_TEST_CPU_LATENCY_US": "none",
            **{k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}}
     (results / "job.sh").write_text("".join(f"export {k}={shlex.quote(v)}\n" for k, v in env.items())
                                     + shlex.join(cmd) + "\n")
