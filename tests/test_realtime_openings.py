@@ -5,6 +5,7 @@ task in ~half the default opening's 51 s (the calibration has its lockstep tests
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,10 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
         out = run_mode("500", 1, verbose=False, body=SHORT)
         assert out.get("error") is None, out
         assert out["bus"].startswith(("unixdgram:", "socketcan:vcan0")), out["bus"]
+        # The service as `make run` starts it holds the CPU wake-up latency request where it may
+        # (docs/sim.md): /health says so
+        if os.access("/dev/cpu_dma_latency", os.W_OK):
+            assert out["cpu_latency"] == {"requested_us": 0, "held": True, "error": None}, out["cpu_latency"]
         (o,) = out["openings"]
         if not machine_stalled(o):
             break
