@@ -1,4 +1,6 @@
 """How System assembles the host, the bus and (optionally) the emulated robot."""
+import pytest
+
 from firmware_interface.bus import BusConfig
 from mrr_hil.service.system import SimMode, System, SystemSettings
 
@@ -42,27 +44,16 @@ def test_a_real_robot_keeps_the_tight_staleness_limit(virtual_channel):
     assert _stale_limits(virtual_channel, SimMode.NONE) == (5, 25)
 
 
-def test_realtime_priority_only_where_the_loop_keeps_the_wall_clock(virtual_channel):
-    def prio(sim: SimMode):
-        system = System(SystemSettings(sim=sim, bus=BusConfig(channel=virtual_channel), realtime_priority=50))
+# SCHED_FIFO: free-running, the loop would take a core; the wake-up latency request: no deadline to wake for
+@pytest.mark.parametrize("setting, value", [("realtime_priority", 50), ("cpu_latency_us", 0)])
+def test_the_real_time_settings_only_where_the_loop_keeps_the_wall_clock(virtual_channel, setting, value):
+    def applied(sim: SimMode):
+        system = System(SystemSettings(sim=sim, bus=BusConfig(channel=virtual_channel), **{setting: value}))
         try:
-            return system.loop.cfg.loop.realtime_priority
+            return getattr(system.loop.cfg.loop, setting)
         finally:
             system.stop()
 
-    assert prio(SimMode.REALTIME) == 50
-    assert prio(SimMode.NONE) == 50
-    assert prio(SimMode.LOCKSTEP) is None       # free-running: it would take a core at SCHED_FIFO
-
-
-def test_the_cpu_wakeup_latency_request_only_where_the_loop_keeps_the_wall_clock(virtual_channel):
-    def latency(sim: SimMode):
-        system = System(SystemSettings(sim=sim, bus=BusConfig(channel=virtual_channel), cpu_latency_us=0))
-        try:
-            return system.loop.cfg.loop.cpu_latency_us
-        finally:
-            system.stop()
-
-    assert latency(SimMode.REALTIME) == 0
-    assert latency(SimMode.NONE) == 0
-    assert latency(SimMode.LOCKSTEP) is None    # no deadline to wake for: the machine's idle policy stays
+    assert applied(SimMode.REALTIME) == value
+    assert applied(SimMode.NONE) == value
+    assert applied(SimMode.LOCKSTEP) is None
