@@ -34,7 +34,7 @@ test-unit: $(STAMP)
 	$(PY) -m pytest -q -m "not vcan and not realtime" --durations=15
 
 test-realtime: $(STAMP)
-	$(PY) -m pytest -q -m realtime
+	$(PY) -m pytest -q -m realtime --durations=6
 
 test-vcan: $(STAMP)
 	$(PY) -m tools.vcan.run_suite $(VCAN_ARGS)

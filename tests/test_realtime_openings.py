@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import warnings
 from pathlib import Path
 
 import pytest
@@ -56,6 +57,9 @@ def test_one_realtime_opening_through_the_api_succeeds_without_a_fault_or_stale_
         if not machine_stalled(o):
             break
         excused.append(o["robot_stall_before_trip_ms"])
+        # Said in the run's summary, not only in a failure: how often CI's machine needs the retry
+        warnings.warn(f"real-time opening {len(excused)} of {ATTEMPTS}: a stale trip with the robot's process "
+                      f"stalled {o['robot_stall_before_trip_ms']} ms just before it (the machine's): opened again")
     else:
         pytest.skip(f"{ATTEMPTS} openings safe-stopped on stale feedback, each while the emulated robot's "
                     f"process was stalled (by {excused} ms): this machine cannot keep it in real time now")
