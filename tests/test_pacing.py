@@ -403,3 +403,29 @@ def test_the_kernel_applies_the_request_while_it_is_held(cpu_wakeup_latency):
     finally:
         if session is not None:
             session.acquire()
+
+
+def test_the_service_says_whether_it_holds_the_request(tmp_path, caplog):
+    from types import SimpleNamespace
+
+    from mrr_hil.service.service import _say_cpu_latency
+
+    def system(req):
+        return SimpleNamespace(loop=SimpleNamespace(_thread=SimpleNamespace(cpu_latency=req)))
+
+    missing = CpuWakeupLatency(0, path=str(tmp_path / "missing"))
+    missing.acquire()
+    with caplog.at_level("INFO", logger="mrr_hil.service.service"):
+        _say_cpu_latency(system(missing))
+        _say_cpu_latency(system(None))                        # not asked for: nothing to say
+    (rec,) = caplog.records
+    assert rec.levelname == "WARNING" and "not held" in rec.getMessage() and "missing" in rec.getMessage()
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    held = CpuWakeupLatency(0, path=str(dev))
+    held.acquire()
+    caplog.clear()
+    with caplog.at_level("INFO", logger="mrr_hil.service.service"):
+        _say_cpu_latency(system(held))
+    held.release()
+    assert [r.levelname for r in caplog.records] == ["INFO"] and "held at <= 0 us" in caplog.records[0].getMessage()

@@ -168,6 +168,7 @@ class Service:
         await self._restore_friction()
         self._http_sched = _raise_http_thread(self.settings.http_realtime_priority, self.system)
         self.http_realtime = self._http_sched is not None
+        _say_cpu_latency(self.system)
         self.started_at = time.time()
         self._sampler = asyncio.get_running_loop().create_task(self._sample_rates(), name="bus-rates")
         if self.settings.foxglove_port is not None:
@@ -653,6 +654,18 @@ class Service:
 
 
 _FAULTS = [f for f in Fault if f]
+
+
+def _say_cpu_latency(system: System) -> None:
+    """Log whether the loop holds its CPU wake-up latency request (docs/sim.md); /health says it too."""
+    req = getattr(getattr(system.loop, "_thread", None), "cpu_latency", None)
+    if req is None:
+        return
+    if req.held:
+        log.info("CPU wake-up latency held at <= %d us while the loop runs", req.max_us)
+    else:
+        log.warning("CPU wake-up latency request not held (%s): a real-time loop on a VM may then wake "
+                    "milliseconds late; --cpu-latency-us none silences this", req.error)
 
 
 def _raise_http_thread(priority: int | None, system: System) -> tuple[int, int] | None:
