@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_interface.types import BaseOdometry
+from firmware_interface.types import BaseCommand, BaseOdometry
 from mrr_hil.control.odometry_correction import OdometryCorrection, OdometryFactors
 from mrr_hil.door.odometry_calibration import (OdometryCalibrationError, Rest, base_motion, factors_from_legs)
 from mrr_hil.door.opening_controllers import TimedMove
@@ -246,3 +246,79 @@ def test_the_grasps_twist_taken_out_of_the_estimate(openings):
     trend = tw["estimation"]["twist_per_tool_yaw"]
     assert trend < 0 and (err_on - err_off) == pytest.approx(trend * on["truth"]["radius_m"], rel=0.3)
     assert abs(err_on) <= 2 * on["estimate"]["radius_std_m"]
+
+
+class _HeldArmLoop:
+    """What OdometryCalibration reads of the loop and sends it, for an arm standing still on the knob: the
+    base's odometry integrates its command, each cycle a new frame; the forecasts it is given are kept."""
+
+    period = 0.002
+
+    def __init__(self, q):
+        self.q, self.qd = np.asarray(q, float), np.zeros(5)
+        self.base_cmd = BaseCommand(0.0, 0.0, True)
+        self.base = BaseOdometry(0.0, 0.0, 0.0)
+        self.odometry_factors = OdometryFactors(1.0, 1.0)
+        self.forecasts: list = []
+
+    def command_base(self, speed: float, yaw_rate: float) -> None:
+        self.base_cmd = BaseCommand(speed, yaw_rate, True)
+
+    def expect_passive_rates(self, rates, sensorless_only: bool = False) -> None:
+        self.forecasts.append((self.base_cmd.speed, self.base_cmd.yaw_rate, rates, sensorless_only))
+
+    def step(self) -> None:
+        b, c = self.base, self.base_cmd
+        yaw = b.yaw + c.yaw_rate * self.period
+        self.base = BaseOdometry(b.x + c.speed * self.period * math.cos(yaw), b.y + c.speed * self.period * math.sin(yaw), yaw)
+
+
+def test_the_legs_forecast_the_arms_motion_for_the_joints_without_a_torque_sensor():
+    """With a forecast (an arm with a current-only module), every cycle of a leg tells the loop the rates its
+    command gives the held arm, for the sensorless joints only; the leg's end and the rests tell it none.
+    J2 and J3 fold toward the door and stretch back: the reverse leg's rates are the first one's, reversed."""
+    from mrr_hil.door.odometry_calibration import OdometryCalibration
+    from mrr_hil.door.passive_forecast import HeldGripperForecast
+    from mrr_hil.robot.dynamics import ArmDynamics
+    from mrr_hil.robot.kinematics import ArmKinematics
+    from mrr_hil.robot.robot_description import load_robot
+    robot = load_robot()
+    kin = ArmKinematics(robot)
+    q = np.array([0.1, 0.55, -0.95, 0.4, -0.1])
+    cal = OdometryCalibration(kin, robot.base.odometry, robot.base.max_accel, robot.base.max_yaw_accel,
+                              forecast=HeldGripperForecast(ArmDynamics(robot)))
+    loop = _HeldArmLoop(q)
+    t = 0.0
+    while len(cal.rests) < 3:           # the first rest, the leg toward the door, its rest, the leg back
+        assert cal.update(loop, t) is None
+        loop.step()
+        t += loop.period
+        assert t < 10.0
+    moving = [(v, rates) for v, w, rates, sensorless in loop.forecasts if rates is not None]
+    assert all(sensorless for _, _, rates, sensorless in loop.forecasts if rates is not None)
+    assert sum(v != 0.0 for v, _ in moving) > 500         # ~1 s a leg at 500 Hz
+    want = HeldGripperForecast(ArmDynamics(robot))
+    for v, rates in moving:
+        assert rates == pytest.approx(want.rates(q, v, 0.0))
+        assert (rates[1] != 0.0 and rates[2] != 0.0) if v else rates == [0.0] * 5
+    moving = [(v, rates) for v, rates in moving if v]
+    assert {math.copysign(1.0, rates[1]) for v, rates in moving if v > 0} == {math.copysign(1.0, moving[0][1][1])}
+    assert {math.copysign(1.0, rates[1]) for v, rates in moving if v < 0} == {-math.copysign(1.0, moving[0][1][1])}
+    # Each leg's end clears it (the rests send nothing more).
+    ends = [k for k, (_, _, rates, _) in enumerate(loop.forecasts) if rates is None]
+    assert len(ends) == 2 and loop.forecasts[-1][2] is None
+
+
+def test_without_a_forecast_the_calibration_leaves_the_passive_law_alone():
+    from mrr_hil.door.odometry_calibration import OdometryCalibration
+    from mrr_hil.robot.kinematics import ArmKinematics
+    from mrr_hil.robot.robot_description import load_robot
+    robot = load_robot()
+    cal = OdometryCalibration(ArmKinematics(robot), robot.base.odometry, robot.base.max_accel, robot.base.max_yaw_accel)
+    loop = _HeldArmLoop([0.1, 0.55, -0.95, 0.4, -0.1])
+    t = 0.0
+    while len(cal.rests) < 2:
+        cal.update(loop, t)
+        loop.step()
+        t += loop.period
+    assert loop.forecasts == []

@@ -38,6 +38,9 @@ def _opening(robot: str) -> dict:
 def test_the_short_opening_on_each_protocol(robot):
     mrr, out = _opening("robot.toml"), _opening(robot)
     assert mrr["success"] and out["success"], out["message"]
+    # The odometry's legs move the whole passive arm: its current-only modules are told which way ahead
+    # of the motion (passive_forecast.HeldGripperForecast); the mrr arm's link torque sensors need no forecast.
+    assert out["odometry"]["forecast"] and not mrr["odometry"]["forecast"]
     assert out["true_door_angle_deg"] == pytest.approx(20.0, abs=1.0)
     f, ref = out["grasp_force_n"], mrr["grasp_force_n"]
     # The pull's tangential force is what dragging the door and the passive joints takes.

@@ -104,3 +104,47 @@ def test_the_resting_forecast_keeps_j5_and_the_gripper_where_the_grasp_holds_the
         j5_after, grip_after = in_world(q + dt * np.array(rates), after)
         assert np.linalg.norm(j5_after - j5) < 1e-6, (q1, v, w)
         assert abs(wrap_angle(grip_after - grip)) < 1e-6, (q1, v, w)
+
+
+def test_the_held_gripper_forecast_keeps_the_gripper_where_the_knob_holds_it():
+    """The whole arm passive on a knob that stays put (the odometry's calibration): turned by the forecast
+    rates while the base follows its command for 1 ms, the gripper keeps its place and its heading in the
+    world (to first order), whichever way the base drives or turns; the arm folds and stretches for it
+    (J2, J3 move, not only J1 and J5)."""
+    from mrr_hil.door.passive_forecast import HeldGripperForecast
+    from mrr_hil.robot.dynamics import ArmDynamics
+    from mrr_hil.robot.kinematics import ArmKinematics
+    kin = ArmKinematics(ROBOT)
+
+    def in_world(q, pose):
+        p, r = kin.tcp_pose(q)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        return (np.array([pose[0] + c * p[0] - s * p[1], pose[1] + s * p[0] + c * p[1], p[2]]),
+                pose[2] + math.atan2(r[1, 0], r[0, 0]), math.asin(-r[2, 0]))
+
+    q = np.array([0.1, 0.55, -0.95, 0.4, -0.1])        # reaching forward and down, as at a knob
+    dt = 1e-3
+    for v, w in ((0.025, 0.0), (-0.025, 0.0), (0.0, 0.05), (0.0, -0.05), (0.02, 0.03)):
+        rates = HeldGripperForecast(ArmDynamics(ROBOT)).rates(q, v, w)
+        p0, yaw0, pitch0 = in_world(q, (0.0, 0.0, 0.0))
+        p1, yaw1, pitch1 = in_world(q + dt * np.array(rates), (v * dt, 0.0, w * dt))
+        assert np.linalg.norm(p1 - p0) < 2e-3 * dt * (abs(v) + abs(w)), (v, w, p1 - p0)
+        assert abs(wrap_angle(yaw1 - yaw0)) < 2e-3 * dt * (abs(v) + abs(w)) and abs(pitch1 - pitch0) < 1e-7
+        if v:       # driving toward the knob folds the arm, backing away stretches it
+            assert abs(rates[1]) > 1e-3 and abs(rates[2]) > 1e-3
+    assert HeldGripperForecast(ArmDynamics(ROBOT)).rates(q, 0.0, 0.0) == [0.0] * 5
+
+
+def test_the_held_gripper_forecast_every_nth_call_and_afresh_on_a_new_leg():
+    from mrr_hil.door.passive_forecast import HeldGripperForecast
+    from mrr_hil.robot.dynamics import ArmDynamics
+    from mrr_hil.robot.kinematics import ArmKinematics
+    q = np.array([0.1, 0.55, -0.95, 0.4, -0.1])
+    f = HeldGripperForecast(ArmDynamics(ROBOT), every=3)
+    first = f.rates(q, 0.025, 0.0)
+    assert f.rates(q, -0.025, 0.0) == first                  # in between: the last rates
+    f.restart()                                              # a new leg: worked out at once
+    back = f.rates(q, -0.025, 0.0)
+    assert back == pytest.approx([-r for r in first])
+    with pytest.raises(ValueError, match="every"):
+        HeldGripperForecast(ArmDynamics(ROBOT), every=0)

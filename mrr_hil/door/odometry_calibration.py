@@ -25,6 +25,7 @@ import numpy as np
 from mrr_hil.control.odometry_correction import MAX_FACTOR_ERROR, OdometryFactors
 from mrr_hil.door.estimation import correlation_time
 from mrr_hil.door.opening_controllers import TimedMove, base_pose
+from mrr_hil.door.passive_forecast import HeldGripperForecast
 from mrr_hil.robot.angles import wrap_angle
 from mrr_hil.robot.kinematics import ArmKinematics
 from mrr_hil.robot.robot_description import OdometrySpec
@@ -72,13 +73,14 @@ class OdometryCalibrationResult:
     legs: list[dict] = field(default_factory=list)   # per leg: the arm's and the odometry's measure
     duration_s: float = 0.0
     unsettled_rests: int = 0                # rests measured with the arm still moving (REST_TIMEOUT_S)
+    forecast: bool = False                  # the legs forecast the sensorless joints' rates (HeldGripperForecast)
 
     def to_dict(self) -> dict:
         return {"speed_factor": self.factors.speed, "yaw_rate_factor": self.factors.yaw_rate,
                 "measured_speed_factor": self.measured.speed, "measured_yaw_rate_factor": self.measured.yaw_rate,
                 "speed_factor_std": self.speed_std, "yaw_rate_factor_std": self.yaw_rate_std,
                 "duration_s": self.duration_s, "unsettled_rests": self.unsettled_rests,
-                "legs": [dict(leg) for leg in self.legs]}
+                "forecast": self.forecast, "legs": [dict(leg) for leg in self.legs]}
 
 
 def base_motion(a: Rest, b: Rest, kind: str) -> tuple[np.ndarray, float, np.ndarray, float]:
@@ -205,11 +207,15 @@ class OdometryCalibration:
     door. Finishes with an OdometryCalibrationResult, the loop's odometry corrected by it."""
 
     def __init__(self, kin: ArmKinematics, spec: OdometrySpec, max_accel: float, max_yaw_accel: float,
-                 turns: bool = True, grasp_torque_z: Callable[[Any], float] | None = None):
+                 turns: bool = True, grasp_torque_z: Callable[[Any], float] | None = None,
+                 forecast: HeldGripperForecast | None = None):
         """grasp_torque_z(loop): the grasp's torque about the vertical; with it, every cycle of the straight
         legs and their rests is kept as (the gripper's yaw in the world, that torque, the base's yaw):
-        `twist_samples`, for the grasp's stiffness (mrr_hil.door.grasp_twist)."""
+        `twist_samples`, for the grasp's stiffness (mrr_hil.door.grasp_twist). forecast: the joints' rates
+        each leg's command gives them, for the friction compensation of the joints without a link-side
+        torque sensor to anticipate (ControlLoop.expect_passive_rates); none at the rests."""
         self.kin, self.spec = kin, spec
+        self.forecast = forecast
         self.grasp_torque_z = grasp_torque_z
         self._twist: list[tuple[float, float, float]] = []
         accel, yaw_accel = min(CALIBRATION_ACCEL, max_accel), min(CALIBRATION_YAW_ACCEL, max_yaw_accel)
@@ -245,6 +251,13 @@ class OdometryCalibration:
         done = self._legs[k - 1].update(loop, t)
         if done is not None:
             self._moving_s.append(t - self._leg_t0)
+        if self.forecast is not None:
+            if done is not None:
+                loop.expect_passive_rates(None)
+                self.forecast.restart()
+            else:
+                cmd = loop.base_cmd
+                loop.expect_passive_rates(self.forecast.rates(loop.q, cmd.speed, cmd.yaw_rate), sensorless_only=True)
         return None
 
     def _sample_twist(self, loop) -> None:
@@ -300,5 +313,5 @@ class OdometryCalibration:
         factors = loop.odometry_factors.compose(measured)
         loop.correct_odometry(factors)
         return OdometryCalibrationResult(measured, factors, speed_std, yaw_std, legs, t - self._t_start,
-                                         sum(not r.settled for r in self.rests))
+                                         sum(not r.settled for r in self.rests), self.forecast is not None)
 

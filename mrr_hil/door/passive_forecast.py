@@ -4,18 +4,24 @@ A passive joint's friction compensation (eq. 32) follows its velocity, so a join
 and is broken away by the grasp, and a joint that reverses gets it a cycle late. The host knows more
 than the joint does: it commands the base, and the held arm, a rod of length d15 from J1 to J5
 (planning.py), must turn with that command, about J5 where the grasp holds it while the door is at
-rest (RestingDoorForecast), or with the believed leaf while it turns (PassiveForecast). These rates
-are for the passive law to anticipate (mode_laws.PassiveLaw, `anticipation`).
+rest (RestingDoorForecast), or with the believed leaf while it turns (PassiveForecast); with the
+whole arm passive on a knob that stays put (the odometry's calibration on the latched door), every
+joint turns as the arm's Jacobian says (HeldGripperForecast). These rates are for the passive law to
+anticipate (mode_laws.PassiveLaw, `anticipation`).
 
 Plain floats (math, not numpy): it runs on the control loop's thread (every 5th cycle of the task's
-drives), on 2-vectors where numpy's per-call cost is most of the work.
+drives), on 2-vectors where numpy's per-call cost is most of the work; HeldGripperForecast's six by
+five least squares is numpy's.
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from mrr_hil.door.planning import OpeningGeometry
 from mrr_hil.robot.angles import wrap_angle
+from mrr_hil.robot.dynamics import ArmDynamics
 
 
 class BelievedArm:
@@ -129,3 +135,45 @@ class RestingDoorForecast(JointRateForecast):
         jx, jy = x + c * self._j1[0] - s * self._j1[1], y + s * self._j1[0] + c * self._j1[1]
         q1 = wrap_angle(math.atan2(self._j5[1] - jy, self._j5[0] - jx) - yaw)
         return q1, wrap_angle(-yaw - q1)          # the gripper's yaw (fixed) left out: it cancels in the rate
+
+
+class HeldGripperForecast:
+    """Every joint's rate (rad/s) while the gripper holds a knob that stays put in the world and the base
+    moves under it (the odometry's calibration: the door latched, the whole arm passive).
+
+    Seen from the base frame O, a base moving at v along its heading and turning at w moves a point fixed
+    in the world by -(v x + w z x p) and turns it by -w z. The rates that carry the gripper so solve
+    J(q) qd = that twist at the measured angles (J: the TCP's geometric Jacobian). Five joints, six rows:
+    J1 and J5 turn about the vertical and J2-J4 pitch, so the motion a planar base asks for (no roll) is
+    the arm's to give exactly; least squares takes what is left near a singularity. A current-only module
+    on J2 or J3 has no torque trend to find the grasp's pull while the calibration's legs fold and
+    stretch the arm: this is its direction ahead of the motion (on robot-mixed.toml a leg left J2, J3
+    stuck with 1.25 N on the knob without it)."""
+
+    def __init__(self, dynamics: ArmDynamics, every: int = 1):
+        """dynamics: the arm's MuJoCo model (its TCP Jacobian: ~8 us, against ~130 us for ArmKinematics'
+        in numpy), this forecast's own (ArmDynamics is not thread-safe; the loop's thread calls rates()).
+        every: work the rates out on every `every`-th call, and give the last ones in between."""
+        if every < 1:
+            raise ValueError(f"every must be at least 1, got {every}")
+        self.dyn, self.every = dynamics, every
+        self._calls = 0
+        self._last: list[float] = [0.0] * dynamics.n
+
+    def restart(self) -> None:
+        """The next call works the rates out afresh (a new leg: the last one's rates are not its)."""
+        self._calls = 0
+
+    def rates(self, q, v: float, w: float) -> list[float]:
+        """The joints' rates at angles q (rad) with the base commanded at v (m/s) and w (rad/s)."""
+        self._calls += 1
+        if (self._calls - 1) % self.every:
+            return self._last
+        if v == 0.0 and w == 0.0:
+            self._last = [0.0] * self.dyn.n
+            return self._last
+        p = self.dyn.tcp_position(q)
+        twist = np.array([-v + w * p[1], -w * p[0], 0.0, 0.0, 0.0, -w])
+        qd = np.linalg.lstsq(self.dyn.tcp_jacobian(q), twist, rcond=None)[0]
+        self._last = qd.tolist()
+        return self._last

@@ -56,7 +56,7 @@ from mrr_hil.door.opening_controllers import (
     AllActiveIK, DoorTracker, DriveStraight, Pull, Samples, base_pose, tool_pose,
 )
 from mrr_hil.door.planning import OpeningGeometry, PlanError, check_plan, door_directions, plan_opening
-from mrr_hil.door.passive_forecast import PassiveForecast, RestingDoorForecast
+from mrr_hil.door.passive_forecast import HeldGripperForecast, PassiveForecast, RestingDoorForecast
 from mrr_hil.robot.angles import wrap_angle
 
 ALL = range(5)
@@ -504,8 +504,12 @@ class OpenDoor:
         self._report(0.3, "calibrating the odometry against the latched door")
         b = self.robot.base
         obs = self.torque_observer
+        # The whole arm is passive here: a forecast wherever a module lacks a link-side torque sensor.
+        sensed = all(self.robot.link_torque_sensors)
+        forecast = None if sensed else HeldGripperForecast(ArmDynamics(self.robot), FORECAST_EVERY)
         cal = OdometryCalibration(self.kin, b.odometry, b.max_accel, b.max_yaw_accel,
-                                  grasp_torque_z=None if obs is None else (lambda lp: obs.torque_z(lp.q, lp.tau_meas)))
+                                  grasp_torque_z=None if obs is None else (lambda lp: obs.torque_z(lp.q, lp.tau_meas)),
+                                  forecast=forecast)
         self.odometry = res = await self._await(self.loop.run_controller(cal), "calibrate the odometry")
         if obs is not None:
             self._fit_twist(cal)
