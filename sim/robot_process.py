@@ -52,6 +52,8 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from mrr_hil.realtime import lock_memory
+
 READY_TIMEOUT_S = 60.0
 REQUEST_TIMEOUT_S = 2.0
 AFTER_HOST_S = 1.0          # watched after the host's death: 20 watchdog periods of 50 ms
@@ -120,16 +122,6 @@ def _write_report(path: str, report: dict[str, Any]) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)       # whole or absent: the next service never reads half a report
-
-
-def lock_memory() -> bool:
-    """mlockall(MCL_CURRENT | MCL_FUTURE) where permitted: a real-time process must not wait for the
-    kernel to page its code (libmujoco, numpy) back in after reclaim."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.mlockall(1 | 2) == 0
-    except (OSError, AttributeError):
-        return False
 
 
 class _Requests:

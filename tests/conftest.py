@@ -6,7 +6,7 @@ from pathlib import Path
 import can
 import pytest
 
-from mrr_hil.control.pacing import CpuWakeupLatency
+from mrr_hil.realtime import CpuWakeupLatency
 
 sys.path.insert(0, str(Path(__file__).parent))
 

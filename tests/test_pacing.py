@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from mrr_hil.control.pacing import (CpuWakeupLatency, CycleStats, FreeRunningPacer, IdleCollector, LoopThread,
-                                    RealtimePacer, make_pacer,
-                            precise_event_loop, set_thread_affinity, summarize, thread_idle_hook)
+from mrr_hil.control.pacing import (CycleStats, FreeRunningPacer, IdleCollector, LoopThread, RealtimePacer, make_pacer,
+                                    precise_event_loop, set_thread_affinity, summarize, thread_idle_hook)
+from mrr_hil.realtime import CpuWakeupLatency
 
 
 class FakeClock:

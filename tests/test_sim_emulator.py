@@ -1,4 +1,5 @@
 """The emulated robot on the bus: firmware in front of the MuJoCo plant."""
+import os
 import time
 
 import can
@@ -190,6 +191,46 @@ def test_mrr_hil_sim_runs_the_scenarios_faults(tmp_path, capsys):
     assert [(f["spec"]["kind"], f["state"]) for f in out["faults"]] == [("frame_flood", "scheduled")]
     assert out["rx_errors"] == 0
 
+
+
+def test_mrr_hil_sim_in_real_time_holds_the_cpu_wakeup_latency_request(tmp_path, capsys, monkeypatch):
+    """The robot run alone in real time (against someone else's host) asks the machine what the service's
+    robot process has: the PM QoS request while it serves (mrr_hil.realtime), and none with `none`."""
+    import json
+    import struct
+
+    from mrr_hil.realtime import CpuWakeupLatency
+    from mrr_hil.service.cli import main
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(CpuWakeupLatency, "PATH", str(dev))
+    args = ["sim", "--bus", "virtual", "--channel", f"sim-rt-{id(tmp_path)}", "--duration", "0.2", "--json",
+            "--rt-priority", "none"]      # no mlockall in the test's own process
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["cpu_latency"] == {"requested_us": 0, "held": True, "error": None}
+    assert struct.unpack("=i", dev.read_bytes()) == (0,)
+    assert out["realtime_set"] is False and out["memory_locked"] is False and out["sim_time_s"] > 0.1
+    assert main(args + ["--cpu-latency-us", "none"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["cpu_latency"] is None
+    monkeypatch.setattr(CpuWakeupLatency, "PATH", str(tmp_path / "missing"))
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out.strip().splitlines()[-1])["cpu_latency"]["held"] is False
+    assert "not held" in captured.err
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO and mlockall need root here")
+def test_mrr_hil_sim_in_real_time_runs_its_robot_as_the_services_robot_process():
+    """SCHED_FIFO on the emulator's thread and the process' memory locked, as sim.robot_process does."""
+    import json
+    import subprocess
+    import sys
+    run = subprocess.run([sys.executable, "-m", "mrr_hil", "sim", "--duration", "0.3", "--json",
+                          "--cpu-latency-us", "none"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["realtime_set"] is True and out["memory_locked"] is True and out["pauses"] == 0
 
 
 def test_the_modules_heartbeats_are_spread_over_their_period(virtual_channel):

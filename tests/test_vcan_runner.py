@@ -1,7 +1,7 @@
 """tools/vcan/run_suite.py's host side that runs without a guest: the CPU wake-up latency request."""
 import struct
 
-from mrr_hil.control.pacing import CpuWakeupLatency
+from mrr_hil.realtime import CpuWakeupLatency
 from tools.vcan import run_suite
 
 

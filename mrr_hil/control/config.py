@@ -108,7 +108,7 @@ class LoopConfig(_Cfg):
     spin_us: float = Field(250.0, ge=0, le=2000)      # busy-wait before each deadline
     timer_slack_ns: int | None = Field(1000, ge=1)    # prctl(PR_SET_TIMERSLACK) for the loop thread
     realtime_priority: int | None = Field(None, ge=1, le=99)  # SCHED_FIFO if permitted
-    # PM QoS while the loop runs (pacing.CpuWakeupLatency): the CPUs kept out of idle states slower to
+    # PM QoS while the loop runs (mrr_hil.realtime.CpuWakeupLatency): the CPUs kept out of idle states slower to
     # leave than this (us; 0: polling idle); None: the machine's own idle policy
     cpu_latency_us: int | None = Field(None, ge=0, le=100000)
     stale_feedback_cycles: int = Field(5, ge=1)       # fault if no new feedback for more cycles

@@ -30,7 +30,6 @@ import ctypes.util
 import gc
 import os
 import selectors
-import struct
 import sys
 import threading
 import time
@@ -38,6 +37,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+from mrr_hil.realtime import CpuWakeupLatency
 
 PR_SET_TIMERSLACK = 29
 
@@ -81,68 +82,6 @@ def set_thread_background(nice_increment: int = 0) -> bool:
         except (AttributeError, PermissionError, OSError):
             ok = False
     return ok
-
-
-class CpuWakeupLatency:
-    """A PM QoS request on /dev/cpu_dma_latency: while it is held, no CPU of the machine idles in a state
-    that takes longer than `max_us` to leave (0: the idle loop polls instead of halting).
-
-    Why: in a virtual machine an idle vCPU halts, and its host may then run something else on it; a
-    thread sleeping until its next deadline is woken only when the host gives the vCPU back.  Measured
-    on this project's 2-vCPU VM (cpuidle driver haltpoll, no polling before the halt), a SCHED_FIFO thread
-    sleeping 0.5 ms in select woke 61 us late at the median, 416 us at p99 and more than 1 ms late 56
-    times in 10 s; with the request held, 26 us, 89 us and 5 times.  The emulated robot alone, idle, sat
-    out 16 stalls of 4-7 ms in 15 s without it and 4 with it.  The cost: idle CPUs spin, so the machine
-    draws full power (cyclictest and tuned's latency-performance profile do the same).  The kernel keeps
-    the request only while the file stays open: `release()`, or the process' exit, ends it."""
-
-    PATH = "/dev/cpu_dma_latency"
-
-    def __init__(self, max_us: int = 0, path: str | None = None):
-        if max_us < 0:
-            raise ValueError(f"max_us must be >= 0, got {max_us}")
-        self.max_us = int(max_us)
-        self.path = path or self.PATH
-        self._fd: int | None = None
-        self.error: str | None = None
-
-    @property
-    def held(self) -> bool:
-        return self._fd is not None
-
-    def acquire(self) -> bool:
-        """Hold the request; False (with `error` saying why) where the file is missing or not writable."""
-        if self._fd is not None:
-            return True
-        try:
-            fd = os.open(self.path, os.O_WRONLY)
-        except OSError as exc:
-            self.error = f"{self.path}: {exc.strerror or exc}"
-            return False
-        try:
-            os.write(fd, struct.pack("=i", self.max_us))     # the binary form: a native 32-bit integer
-        except OSError as exc:
-            os.close(fd)
-            self.error = f"{self.path}: {exc.strerror or exc}"
-            return False
-        self._fd, self.error = fd, None
-        return True
-
-    def release(self) -> None:
-        if self._fd is not None:
-            fd, self._fd = self._fd, None
-            os.close(fd)
-
-    def __enter__(self) -> "CpuWakeupLatency":
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
-
-    def status(self) -> dict:
-        """What /health shows: asked for, held, and why not."""
-        return {"requested_us": self.max_us, "held": self.held, "error": self.error}
 
 
 def precise_event_loop() -> asyncio.AbstractEventLoop:

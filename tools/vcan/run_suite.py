@@ -360,7 +360,7 @@ def run_guest(extra: list[str]) -> int:
 
 @contextlib.contextmanager
 def cpu_wakeup_latency():
-    """The host's CPUs kept out of idle halt while the suite runs (mrr_hil.control.pacing.CpuWakeupLatency).
+    """The host's CPUs kept out of idle halt while the suite runs (mrr_hil.realtime.CpuWakeupLatency).
 
     The suite's lockstep tests hand every SYNC between two processes (in the guest: two guest vCPUs,
     each a QEMU thread here); each hand-off that finds a CPU idle waits for it to wake, and on this
@@ -370,7 +370,7 @@ def cpu_wakeup_latency():
     if want == "none":
         yield
         return
-    from mrr_hil.control.pacing import CpuWakeupLatency
+    from mrr_hil.realtime import CpuWakeupLatency
     req = CpuWakeupLatency(int(want))
     if req.acquire():
         log(f"CPU wake-up latency held at <= {req.max_us} us while the suite runs")
