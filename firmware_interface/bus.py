@@ -345,6 +345,9 @@ class BusOwner:
         self.clock = clock
         self.liveness_timeout = liveness_timeout
         self.counters = BusCounters()
+        # Frames sent and received (the counters' frames_in + frames_out) by data length, 0..64 bytes: the
+        # bus time they took, each at its own length (the service's measured load).
+        self.frames_by_length = [0] * 65
         self.last_error: str | None = None
         # Per-bus state the drivers of one protocol share (CiA 402: the one canopen Network of the bus).
         self.shared: dict[str, Any] = {}
@@ -402,6 +405,8 @@ class BusOwner:
         stamp = self.clock() if stamp is None else stamp
         c = self.counters
         c.frames_in += 1
+        n = len(msg.data)
+        self.frames_by_length[n] += 1
         for tap in self.taps:
             tap(msg)
         if msg.is_error_frame:
@@ -417,6 +422,7 @@ class BusOwner:
                 return
         if not self.kernel_filters and msg.arbitration_id >> NODE_SHIFT not in self._clients:
             c.frames_in -= 1        # what a kernel filter would have kept out
+            self.frames_by_length[n] -= 1
             c.filtered += 1
             return
         route = self._routes.get(msg.arbitration_id)
@@ -532,6 +538,7 @@ class BusOwner:
             return None if stamp else False
         sent = stamp() if stamp else True
         self.counters.frames_out += 1
+        self.frames_by_length[len(msg.data)] += 1
         if self.taps:
             msg.timestamp = time.time()
             msg.is_rx = False

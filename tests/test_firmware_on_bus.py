@@ -351,3 +351,41 @@ def test_dispatch_by_route_counts_and_delivers_as_the_first_decode():
     assert (j.counters.frames_in, j.counters.malformed) == (5, 1)
     assert set(host._routes) == {fb[0].arbitration_id, hb.arbitration_id, codec.sync(0, 0.001).arbitration_id}
     host.bus.shutdown()
+
+
+def test_the_owner_counts_its_frames_by_length_as_the_counters_count_them(virtual_channel):
+    """frames_by_length: every frame in and out at its data length (the service's measured bus load), a
+    frame the software filter drops not among them, as it is not among frames_in."""
+    from firmware_interface.types import JointCommand, JointFeedback
+    codec = Codec()
+    host_bus = can.Bus(interface="virtual", channel=virtual_channel)
+    other = can.Bus(interface="virtual", channel=virtual_channel)
+    try:
+        host = BusOwner(host_bus, codec)
+        fb = codec.feedback(1, JointFeedback(0.1, 0.0, 0.2, seq=1))
+        other.send(fb)
+        other.send(fb)
+        other.send(can.Message(arbitration_id=20 << 5 | 2, data=b"\0" * 5, is_extended_id=False))  # not ours
+        host.poll()
+        command, sync = codec.command(1, JointCommand(Mode.PASSIVE, 0.5)), codec.sync(0, 0.002)
+        host.send_cycle([command, sync])
+        want = [0] * 65
+        for m in (fb, fb, command, sync):
+            want[len(m.data)] += 1
+        assert host.frames_by_length == want
+        assert sum(want) == host.counters.frames_in + host.counters.frames_out == 4
+        assert host.counters.filtered == 1 and want[5] == 0
+    finally:
+        host_bus.shutdown()
+        other.shutdown()
+
+
+def test_the_services_measured_load_times_each_frame_at_its_length():
+    from firmware_interface.bus import BusConfig
+    from firmware_interface.bus_load import frame_time
+    from mrr_hil.service.service import frame_seconds
+    classic = frame_seconds(BusConfig(bitrate=1_000_000))
+    assert classic[7] == pytest.approx(frame_time(7, 1e6)) and classic[3] == pytest.approx(frame_time(3, 1e6))
+    assert classic[7] < classic[8] and classic[20] == classic[8]      # a classic bus: 8 bytes at most
+    fd = frame_seconds(BusConfig(bitrate=1_000_000, fd=True, data_bitrate=5_000_000))
+    assert fd[10] == pytest.approx(frame_time(12, 1e6, True, 5e6)) and fd[64] == pytest.approx(frame_time(64, 1e6, True, 5e6))

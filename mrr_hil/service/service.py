@@ -23,7 +23,8 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Histo
 from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
 
-from firmware_interface.bus_load import frame_time
+from firmware_interface.bus import BusConfig
+from firmware_interface.bus_load import fd_padded_len, frame_time
 from firmware_interface.types import Fault
 from mrr_hil.control.joint_modes import HostMode, ModeTransitionError
 from mrr_hil.service.records import RecordStore, TaskRecorder, _clean
@@ -39,6 +40,14 @@ from mrr_hil.service.telemetry_frame import telemetry_frame
 
 log = logging.getLogger("mrr_hil.service.service")
 
+
+
+def frame_seconds(bus: BusConfig, lengths: int = 65) -> list[float]:
+    """The bus time of one frame of each data length 0..lengths-1 (s; worst-case bit stuffing, as the
+    bus-load model counts it): on CAN FD padded to the next FD length, its data phase at the data bit
+    rate; a classic bus carries 8 bytes at most."""
+    return [frame_time(fd_padded_len(n), bus.bitrate, True, bus.data_bitrate) if bus.fd else
+            frame_time(min(n, 8), bus.bitrate) for n in range(lengths)]
 
 class ServiceError(TaskError):
     """A refusal by the service (error, actionable detail): a request it cannot carry out as asked."""
@@ -575,17 +584,17 @@ class Service:
     # Bus, health, metrics ---------------------------------------------------------------
     async def _sample_rates(self, period: float = 1.0) -> None:
         sys_ = self._sys()
-        c = sys_.owner.counters
-        last = (time.monotonic(), c.frames_in, c.frames_out)
-        bits = frame_time(8, 1.0, sys_.settings.bus.fd, sys_.settings.bus.data_bitrate / sys_.settings.bus.bitrate
-                          if sys_.settings.bus.fd else None)   # bit times of one 8-byte frame at 1 bit/s
+        owner = sys_.owner
+        c = owner.counters
+        seconds = frame_seconds(sys_.settings.bus, len(owner.frames_by_length))
+        last = (time.monotonic(), c.frames_in, c.frames_out, list(owner.frames_by_length))
         while True:
             await asyncio.sleep(period)
-            now = (time.monotonic(), c.frames_in, c.frames_out)
+            now = (time.monotonic(), c.frames_in, c.frames_out, list(owner.frames_by_length))
             dt = now[0] - last[0]
             fin, fout = (now[1] - last[1]) / dt, (now[2] - last[2]) / dt
-            self._rates = {"frames_in_per_s": fin, "frames_out_per_s": fout,
-                           "load": (fin + fout) * bits / sys_.settings.bus.bitrate}
+            busy = sum((b - a) * t for a, b, t in zip(last[3], now[3], seconds) if b != a)
+            self._rates = {"frames_in_per_s": fin, "frames_out_per_s": fout, "load": busy / dt}
             last = now
 
     def bus(self) -> dict[str, Any]:
@@ -598,7 +607,8 @@ class Service:
             "load": {"measured": self._rates["load"], "frames_in_per_s": self._rates["frames_in_per_s"],
                      "frames_out_per_s": self._rates["frames_out_per_s"],
                      "worst_case_cycle": bl.load, "max_accepted": bl.max_load, "max_rate_hz": bl.max_rate_hz,
-                     "note": "measured: frame rate x worst-case 8-byte frame time (an upper bound)"},
+                     "note": "measured: the frames this host sent and received over the last second, each at its own "
+                             "length with worst-case bit stuffing, as the bus-load model counts them"},
             "counters": snap["counters"], "last_error": snap["last_error"],
             "nodes": [{k: n[k] for k in ("node", "name", "alive", "heartbeat_age_s", "feedback_age_s",
                                          "version_mismatch", "counters")} for n in [*snap["joints"], snap["base"]]],
